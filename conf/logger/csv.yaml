@@ -1,0 +1,2 @@
+_target_: torchrl.record.loggers.CSVLogger
+_partial_: true

@@ -1,0 +1,2 @@
+_target_: torchrl.record.loggers.TensorboardLogger
+_partial_: true

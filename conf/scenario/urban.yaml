@@ -1,0 +1,15 @@
+# Urban mix for case generalization (paper §IV-C): every seed builds a route of `num_blocks`
+# blocks drawn from intersections, curves and roundabouts, with denser traffic.
+kind: urban
+traffic_density: 0.25
+horizon: 1500
+train_seeds: {start: 0, num: 5000}
+eval_seeds: {start: 100000, num: 500}
+reward: {c1: 1.0, c2: 0.1, success_reward: 10.0, crash_penalty: 5.0, out_of_road_penalty: 5.0}
+metadrive:
+  num_blocks: 3
+  destination: null
+  lane_num: 2
+  curve_radius: [20.0, 40.0]
+  curve_angle: [45.0, 135.0]
+highway: {}

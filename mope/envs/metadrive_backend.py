@@ -1,0 +1,248 @@
+"""MetaDrive backend: the scenarios on MetaDrive 0.4.3, physics only, with no asset download.
+
+MetaDrive's default state observation already is the paper's 259-dim layout
+(:mod:`mope.envs.layout`); this backend adds the scenario's map, the eq. 4 reward with its terms
+in ``info``, the shared info keys, and seeding from the scenario's train / eval ranges.
+
+MetaDrive allows one engine per process: build one env per worker process (the TorchRL factory in
+:mod:`mope.envs.factory` does), and ``close()`` it before building another in the same process.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from mope.envs.layout import ACTION_DIM, OBS_DIM, make_info, terminal_reward
+from mope.envs.scenarios import ScenarioSpec
+
+_METADRIVE_KEYS = {"map", "destination", "lane_num", "curve_radius", "curve_angle", "num_blocks", "lane_width"}
+
+
+def disable_asset_download() -> None:
+    """Makes MetaDrive's engine skip its asset check and download.
+
+    In physics-only mode MetaDrive opens no asset file, but its engine calls
+    ``BaseEngine.try_pull_asset()`` on first reset, which downloads ``assets.zip`` when
+    ``metadrive/assets/`` is missing. mope runs with no network, so the check is replaced by a no-op
+    before any engine is built. Rendering with textures (``use_render=True``) would need the assets
+    installed by hand (``python -m metadrive.pull_asset``).
+    """
+    from metadrive.engine.base_engine import BaseEngine
+
+    BaseEngine.try_pull_asset = staticmethod(lambda: None)
+
+
+def _block_dist_config(spec: ScenarioSpec):
+    """MetaDrive's block distribution with this scenario's curve parameters pinned.
+
+    ``circular`` uses a one-block sequence whose curve radius and angle come from the spec; ``urban``
+    draws ``num_blocks`` blocks from intersections, curves and roundabouts only.
+    """
+    from metadrive.component.algorithm.blocks_prob_dist import PGBlockDistConfig
+    from metadrive.component.pg_space import BlockParameterSpace, BoxSpace, Parameter, ParameterSpace
+    from metadrive.component.pgblock.curve import Curve
+
+    md = spec.metadrive
+    space = dict(BlockParameterSpace.CURVE)
+    if md.get("curve_radius") is not None:
+        lo, hi = md["curve_radius"]
+        space[Parameter.radius] = BoxSpace(min=float(lo), max=float(hi))
+    if md.get("curve_angle") is not None:
+        lo, hi = md["curve_angle"]
+        space[Parameter.angle] = BoxSpace(min=float(lo), max=float(hi))
+
+    class PinnedCurve(Curve):
+        PARAMETER_SPACE = ParameterSpace(space)
+
+    class ScenarioBlocks(PGBlockDistConfig):
+        BLOCK_TYPE_DISTRIBUTION_V2 = {
+            **{k: 0.0 for k in PGBlockDistConfig.BLOCK_TYPE_DISTRIBUTION_V2},
+            "Curve": 1 / 3,
+            "StdInterSection": 1 / 3,
+            "Roundabout": 1 / 3,
+        }
+
+        @classmethod
+        def get_block(cls, block_id: str, version: str = "v2"):
+            if block_id == Curve.ID:
+                return PinnedCurve
+            return super().get_block(block_id, version)
+
+    return ScenarioBlocks
+
+
+def metadrive_config(spec: ScenarioSpec, split: str, env_cfg: dict[str, Any]) -> dict[str, Any]:
+    """The MetaDrive config dict for a scenario, split and backend options."""
+    from mope.config import ConfigError
+
+    md = dict(spec.metadrive)
+    unknown = sorted(set(md) - _METADRIVE_KEYS)
+    if unknown:
+        raise ConfigError(
+            f"config key `scenarios.{spec.name}.metadrive`: unknown options {unknown}; "
+            f"known options are {sorted(_METADRIVE_KEYS)}"
+        )
+    seeds = spec.seeds(split)
+    level = env_cfg.get("log_level", "WARNING")
+    config: dict[str, Any] = dict(
+        use_render=False,
+        image_observation=False,
+        start_seed=seeds.start,
+        num_scenarios=seeds.num,
+        traffic_density=spec.traffic_density,
+        horizon=spec.horizon,
+        decision_repeat=int(env_cfg.get("decision_repeat", 5)),
+        log_level=getattr(logging, level) if isinstance(level, str) else int(level),
+        block_dist_config=_block_dist_config(spec),
+        # eq. 4 is computed by MopeMetaDriveEnv.reward_function from the spec; these keep
+        # MetaDrive's own bookkeeping consistent with it.
+        driving_reward=spec.reward.c1,
+        speed_reward=spec.reward.c2,
+        success_reward=spec.reward.success_reward,
+        out_of_road_penalty=spec.reward.out_of_road_penalty,
+        crash_vehicle_penalty=spec.reward.crash_penalty,
+        crash_object_penalty=spec.reward.crash_penalty,
+        use_lateral_reward=False,
+    )
+    from metadrive.component.algorithm.BIG import BigGenerateMethod
+    from metadrive.component.map.base_map import BaseMap
+
+    # MetaDrive ignores `map` once `map_config` is given, so the whole map_config is spelled out.
+    if spec.kind == "urban":
+        generate = (BigGenerateMethod.BLOCK_NUM, int(md.get("num_blocks", 3)))
+    else:
+        generate = (BigGenerateMethod.BLOCK_SEQUENCE,
+                    str(md.get("map", {"intersection": "X", "circular": "C", "roundabout": "O"}[spec.kind])))
+    config["map_config"] = {
+        BaseMap.GENERATE_TYPE: generate[0],
+        BaseMap.GENERATE_CONFIG: generate[1],
+        BaseMap.LANE_NUM: int(md.get("lane_num", 3)),
+        BaseMap.LANE_WIDTH: float(md.get("lane_width", 3.5)),
+    }
+    if md.get("destination"):
+        config["vehicle_config"] = dict(destination=str(md["destination"]))
+    return config
+
+
+def _make_metadrive_env_class():
+    """Defines the MetaDriveEnv subclass lazily, so importing mope does not import MetaDrive."""
+    from metadrive.envs.metadrive_env import MetaDriveEnv
+
+    class MopeMetaDriveEnv(MetaDriveEnv):
+        """MetaDriveEnv whose reward is eq. 4 with additive terminal term, terms in ``info``."""
+
+        mope_reward = None  # a RewardSpec, set by MetaDriveDrivingEnv
+
+        def reward_function(self, vehicle_id: str):
+            vehicle = self.agents[vehicle_id]
+            nav = vehicle.navigation
+            if vehicle.lane in nav.current_ref_lanes:
+                lane, direction = vehicle.lane, 1.0
+            else:
+                lane = nav.current_ref_lanes[0]
+                direction = -1.0 if nav.current_road.is_negative_road() else 1.0
+            long_last, _ = lane.local_coordinates(vehicle.last_position)
+            long_now, _ = lane.local_coordinates(vehicle.position)
+            spec = self.mope_reward
+            r_d = spec.c1 * (long_now - long_last) * direction
+            r_s = spec.c2 * (vehicle.speed_km_h / vehicle.max_speed_km_h) * direction
+            success = self._is_arrive_destination(vehicle)
+            crash = bool(vehicle.crash_vehicle or vehicle.crash_object or vehicle.crash_sidewalk
+                         or vehicle.crash_building or vehicle.crash_human)
+            out_of_road = self._is_out_of_road(vehicle)
+            r_t = terminal_reward(spec, success=success, crash=crash, out_of_road=out_of_road)
+            step_info = dict(
+                reward_driving=float(r_d),
+                reward_speed=float(r_s),
+                reward_terminal=float(r_t),
+                route_completion=float(nav.route_completion),
+            )
+            return float(r_d + r_s + r_t), step_info
+
+    return MopeMetaDriveEnv
+
+
+class MetaDriveDrivingEnv(gym.Env):
+    """A mope scenario on MetaDrive, as a gymnasium env.
+
+    ``reset(seed=s)`` seeds the episode sampler; the MetaDrive scenario seed is then drawn from the
+    spec's ``split`` range (so any gymnasium seed is valid). ``reset(options={"scenario_seed": k})``
+    runs scenario ``k`` exactly (it must lie in the split's range).
+
+    Args:
+        spec: the scenario.
+        split: ``train`` or ``eval``: which seed range episodes come from.
+        env_cfg: backend options (``conf/env/metadrive.yaml``).
+    """
+
+    metadata = {"render_modes": ["topdown"]}
+
+    def __init__(self, spec: ScenarioSpec, split: str = "train", env_cfg: dict[str, Any] | None = None,
+                 render_mode: str | None = None):
+        disable_asset_download()
+        self.spec_ = spec
+        self.split = split
+        self.seed_range = spec.seeds(split)
+        self.render_mode = render_mode
+        self._config = metadrive_config(spec, split, dict(env_cfg or {}))
+        cls = _make_metadrive_env_class()
+        self._env = cls(self._config)
+        self._env.mope_reward = spec.reward
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (OBS_DIM,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+        self.scenario_seed: int | None = None
+
+    @property
+    def metadrive(self):
+        """The wrapped ``MetaDriveEnv`` (for tests and tools that need the simulator itself)."""
+        return self._env
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        if "scenario_seed" in options:
+            scenario_seed = int(options["scenario_seed"])
+            if scenario_seed not in self.seed_range:
+                raise ValueError(
+                    f"scenario_seed {scenario_seed} is outside scenarios.{self.spec_.name}.{self.split}_seeds "
+                    f"[{self.seed_range.start}, {self.seed_range.stop})"
+                )
+        else:
+            scenario_seed = self.seed_range.start + int(self.np_random.integers(self.seed_range.num))
+        self.scenario_seed = scenario_seed
+        obs, info = self._env.reset(seed=scenario_seed)
+        return obs.astype(np.float32, copy=False), self._info(info, reset=True)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self._env.step(np.asarray(action, dtype=np.float32))
+        out = self._info(info)
+        # MetaDrive ends the episode on arrival, crash and leaving the road (terminated) and at the
+        # horizon (truncated); an episode that ends both ways counts as terminated.
+        truncated = bool(truncated) and not bool(terminated)
+        return obs.astype(np.float32, copy=False), float(reward), bool(terminated), truncated, out
+
+    def _info(self, info: dict, reset: bool = False) -> dict:
+        return make_info(
+            success=bool(info.get("arrive_dest", False)),
+            crash=bool(info.get("crash", False)) or bool(info.get("crash_sidewalk", False)),
+            out_of_road=bool(info.get("out_of_road", False)),
+            timeout=bool(info.get("max_step", False)) and not info.get("arrive_dest", False),
+            route_completion=float(info.get("route_completion", 0.0)),
+            reward_driving=0.0 if reset else info["reward_driving"],
+            reward_speed=0.0 if reset else info["reward_speed"],
+            reward_terminal=0.0 if reset else info["reward_terminal"],
+            extra={"scenario_seed": np.int64(self.scenario_seed)},
+        )
+
+    def render(self):
+        """A top-down RGB frame (MetaDrive's 2-D renderer; needs no assets)."""
+        return self._env.render(mode="topdown", window=False, screen_size=(400, 400))
+
+    def close(self):
+        if getattr(self, "_env", None) is not None:
+            self._env.close()
+            self._env = None

@@ -1,0 +1,184 @@
+"""Scenario specs: what a driving task is, independent of the simulator that runs it.
+
+A spec is built from one entry of the ``scenarios`` config node (``conf/scenario/<name>.yaml``)
+and validated at start-up, so a wrong value fails before any simulator starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from mope.config import ConfigError, check_choice, require, to_container
+
+#: Scenario kinds the backends know how to build.
+KINDS = ("intersection", "circular", "roundabout", "urban")
+#: Simulators a scenario can run on.
+BACKENDS = ("metadrive", "highway")
+#: Which seed range an env draws its episodes from.
+SPLITS = ("train", "eval")
+
+
+@dataclass(frozen=True)
+class SeedRange:
+    """Seeds ``start, start + 1, ..., start + num - 1``."""
+
+    start: int
+    num: int
+
+    def __contains__(self, seed: int) -> bool:
+        return self.start <= seed < self.start + self.num
+
+    def overlaps(self, other: "SeedRange") -> bool:
+        """Whether two ranges share a seed."""
+        return self.start < other.start + other.num and other.start < self.start + self.num
+
+    @property
+    def stop(self) -> int:
+        return self.start + self.num
+
+
+@dataclass(frozen=True)
+class RewardSpec:
+    """Eq. 4 of the paper: ``R = c1·(d_t − d_{t−1}) + c2·v_t/v_max + R_t``."""
+
+    c1: float = 1.0
+    c2: float = 0.1
+    success_reward: float = 10.0
+    crash_penalty: float = 5.0
+    out_of_road_penalty: float = 5.0
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """One driving task.
+
+    Attributes:
+        name: the key under ``scenarios`` (e.g. ``intersection``).
+        kind: one of :data:`KINDS`; decides the road layout on every backend.
+        traffic_density: IDM traffic density (vehicles per lane per ~10 m on MetaDrive; the
+            highway backend maps it onto its own vehicle count).
+        horizon: env steps (0.1 s each) before an episode times out.
+        train_seeds: the seeds training episodes draw from.
+        eval_seeds: held-out seeds for evaluation; disjoint from ``train_seeds``.
+        reward: the eq. 4 coefficients and terminal values.
+        metadrive: MetaDrive-specific options (map, destination lane, block parameters).
+        highway: highway-env-specific options.
+    """
+
+    name: str
+    kind: str
+    traffic_density: float
+    horizon: int
+    train_seeds: SeedRange
+    eval_seeds: SeedRange
+    reward: RewardSpec = field(default_factory=RewardSpec)
+    metadrive: Mapping[str, Any] = field(default_factory=dict)
+    highway: Mapping[str, Any] = field(default_factory=dict)
+
+    def seeds(self, split: str) -> SeedRange:
+        """The seed range of ``split`` (``train`` or ``eval``)."""
+        check_choice(split, SPLITS, "split")
+        return self.train_seeds if split == "train" else self.eval_seeds
+
+    def to_dict(self) -> dict[str, Any]:
+        """A plain dict that :meth:`from_config` turns back into an equal spec."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_config(cls, name: str, cfg: Mapping[str, Any]) -> "ScenarioSpec":
+        """Validates one ``scenarios.<name>`` config node and builds its spec.
+
+        Raises:
+            ConfigError: naming the offending key (``scenarios.<name>.<field>``) and what to do.
+        """
+        cfg = dict(to_container(cfg))
+        cfg.pop("name", None)
+        key = f"scenarios.{name}"
+        known = {f.name for f in dataclasses.fields(cls)} - {"name"}
+        unknown = sorted(set(cfg) - known)
+        require(not unknown, f"{key}", f"unknown fields {unknown}; known fields are {sorted(known)}")
+        for required in ("kind", "traffic_density", "horizon", "train_seeds", "eval_seeds"):
+            require(required in cfg, f"{key}.{required}", "missing; add it to the scenario's yaml")
+        check_choice(cfg["kind"], KINDS, f"{key}.kind")
+        density = cfg["traffic_density"]
+        require(
+            isinstance(density, (int, float)) and 0.0 <= density <= 1.0,
+            f"{key}.traffic_density",
+            f"got {density!r}; it must be a number in [0, 1]",
+        )
+        horizon = cfg["horizon"]
+        require(
+            isinstance(horizon, int) and not isinstance(horizon, bool) and horizon > 0,
+            f"{key}.horizon",
+            f"got {horizon!r}; it must be a positive integer (env steps of 0.1 s)",
+        )
+        ranges = {}
+        for split in SPLITS:
+            rkey = f"{key}.{split}_seeds"
+            raw = cfg[f"{split}_seeds"]
+            require(
+                isinstance(raw, Mapping) and set(raw) == {"start", "num"},
+                rkey,
+                f"got {raw!r}; write it as {{start: <int >= 0>, num: <int > 0>}}",
+            )
+            require(isinstance(raw["start"], int) and raw["start"] >= 0, f"{rkey}.start", "must be an integer >= 0")
+            require(isinstance(raw["num"], int) and raw["num"] > 0, f"{rkey}.num", "must be an integer > 0")
+            ranges[split] = SeedRange(int(raw["start"]), int(raw["num"]))
+        require(
+            not ranges["train"].overlaps(ranges["eval"]),
+            f"{key}.eval_seeds",
+            f"[{ranges['eval'].start}, {ranges['eval'].stop}) overlaps train_seeds "
+            f"[{ranges['train'].start}, {ranges['train'].stop}); held-out seeds must be disjoint",
+        )
+        reward_cfg = dict(cfg.get("reward") or {})
+        reward_fields = {f.name for f in dataclasses.fields(RewardSpec)}
+        bad = sorted(set(reward_cfg) - reward_fields)
+        require(not bad, f"{key}.reward", f"unknown terms {bad}; known terms are {sorted(reward_fields)}")
+        for term in ("crash_penalty", "out_of_road_penalty"):
+            if term in reward_cfg:
+                require(reward_cfg[term] >= 0, f"{key}.reward.{term}", "a penalty is subtracted: give it as a value >= 0")
+        return cls(
+            name=name,
+            kind=cfg["kind"],
+            traffic_density=float(density),
+            horizon=int(horizon),
+            train_seeds=ranges["train"],
+            eval_seeds=ranges["eval"],
+            reward=RewardSpec(**{k: float(v) for k, v in reward_cfg.items()}),
+            metadrive=dict(cfg.get("metadrive") or {}),
+            highway=dict(cfg.get("highway") or {}),
+        )
+
+
+def scenario_from_config(cfg: Any, name: str | None = None) -> ScenarioSpec:
+    """Picks scenario ``name`` (default: ``cfg.scenario``) from a composed top-level config."""
+    name = cfg.scenario if name is None else name
+    scenarios = cfg.scenarios
+    check_choice(name, list(scenarios.keys()), "scenario")
+    return ScenarioSpec.from_config(name, scenarios[name])
+
+
+def load_scenario(name: str, overrides: Mapping[str, Any] | None = None) -> ScenarioSpec:
+    """Loads the shipped spec ``conf/scenario/<name>.yaml`` (used by the gymnasium ids).
+
+    Args:
+        name: a file name in ``conf/scenario/``.
+        overrides: top-level fields to replace, e.g. ``{"traffic_density": 0.0}``.
+    """
+    from omegaconf import OmegaConf
+
+    from mope.config import CONF_DIR
+
+    path = CONF_DIR / "scenario" / f"{name}.yaml"
+    choices = sorted(p.stem for p in (CONF_DIR / "scenario").glob("*.yaml"))
+    if not path.exists():
+        raise ConfigError(f"scenario {name!r} is not in {CONF_DIR / 'scenario'}; valid choices are {', '.join(choices)}")
+    cfg = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    for k, v in (overrides or {}).items():
+        if isinstance(v, Mapping) and isinstance(cfg.get(k), Mapping):
+            cfg[k] = {**cfg[k], **v}
+        else:
+            cfg[k] = v
+    return ScenarioSpec.from_config(name, cfg)

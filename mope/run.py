@@ -1,0 +1,59 @@
+"""The one place that orders mope's stages: ``run(cfg)`` dispatches on ``cfg.stage``.
+
+Each stage is a plain function ``fn(cfg, run_dir) -> dict`` in its own module, imported only
+when selected (so ``stage=demo`` never imports the learning code). Tests call :func:`run` with a
+config from :func:`mope.config.compose`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+from typing import Any, Callable
+
+from omegaconf import DictConfig
+
+from mope.config import check_choice
+
+#: stage name -> "module:function".
+STAGES: dict[str, str] = {
+    "demo": "mope.demo:run_demo",
+}
+
+
+def register_stage(name: str, target: str) -> None:
+    """Adds a stage (``"package.module:function"``) that ``stage=<name>`` selects."""
+    STAGES[name] = target
+
+
+def _resolve(target: str) -> Callable[..., Any]:
+    module, func = target.split(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def run_dir_of(cfg: DictConfig) -> Path:
+    """The current run's output folder: Hydra's run dir, or ``cfg.run_dir`` outside Hydra."""
+    if cfg.get("run_dir"):
+        return Path(cfg.run_dir)
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:
+        return Path(cfg.hydra.run.dir) if "hydra" in cfg else Path("runs") / str(cfg.stage)
+
+
+def run(cfg: DictConfig) -> dict:
+    """Validates the config and runs ``cfg.stage``.
+
+    Returns:
+        The stage's result dict (also what Hydra's multirun collects per job).
+    """
+    import torch
+
+    stage = check_choice(cfg.stage, STAGES, "stage")
+    torch.set_num_threads(int(cfg.get("num_threads", 1)))
+    torch.manual_seed(int(cfg.seed))
+    run_dir = run_dir_of(cfg)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return _resolve(STAGES[stage])(cfg, run_dir)
