@@ -7,12 +7,14 @@ indices           size   meaning
 ================  =====  ==============================================================
 ``[0:9]`` ego     9      0 distance to the left road edge, 1 distance to the right road edge
                          (both / total road width), 2 heading difference to the reference lane
-                         (0.5 = aligned), 3 speed / max speed, 4 steering, 5 last steering
-                         action, 6 last throttle action (actions mapped from [-1, 1] to [0, 1]),
-                         7 yaw rate, 8 lateral offset from the lane centre (0.5 = centred)
-``[9:19]`` nav    10     two route checkpoints × (forward distance, rightward distance,
-                         bend radius, bend direction, bend angle), distances mapped from
-                         [-50 m, 50 m] to [0, 1]
+                         (cosine to the lane's lateral direction, 0.5 = aligned), 3 speed / max
+                         speed, 4 steering, 5 last steering action, 6 last throttle action
+                         (actions mapped from [-1, 1] to [0, 1]), 7 yaw rate (rad per 0.1 s,
+                         clipped), 8 lateral offset from the lane centre (0.5 = centred, > 0.5 =
+                         right of it)
+``[9:19]`` nav    10     two route checkpoints × (forward distance, sideways distance (> 0.5 =
+                         to the left, as MetaDrive 0.4.3 computes it), bend radius, bend
+                         direction, bend angle); distances mapped from [-50 m, 50 m] to [0, 1]
 ``[19:259]`` lidar 240   LiDAR distance / 50 m per beam; beam 0 points along the nose and
                          beams advance clockwise (seen from above) in 1.5° steps; 1 = nothing
 ================  =====  ==============================================================

@@ -1,7 +1,8 @@
 """MetaDrive backend: the scenarios on MetaDrive 0.4.3, physics only, with no asset download.
 
 MetaDrive's default state observation already is the paper's 259-dim layout
-(:mod:`mope.envs.layout`); this backend adds the scenario's map, the eq. 4 reward with its terms
+(:mod:`mope.envs.layout`) but for the LiDAR's direction (MetaDrive 0.4.3 numbers its beams
+counter-clockwise; they are reordered to run clockwise); this backend adds the scenario's map, the eq. 4 reward with its terms
 in ``info``, the shared info keys, and seeding from the scenario's train / eval ranges.
 
 MetaDrive allows one engine per process: build one env per worker process (the TorchRL factory in
@@ -16,8 +17,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from mope.envs.layout import ACTION_DIM, OBS_DIM, make_info, terminal_reward
+from mope.envs.layout import ACTION_DIM, LIDAR, LIDAR_BEAMS, OBS_DIM, make_info, terminal_reward
 from mope.envs.scenarios import ScenarioSpec
+
+#: MetaDrive 0.4.3 numbers its LiDAR beams counter-clockwise seen from above (beam k at heading
+#: + k·1.5°); the paper's layout is clockwise. Beam k of ours is MetaDrive's beam (240 − k) mod 240.
+_CLOCKWISE = np.r_[np.arange(LIDAR.start), LIDAR.start + (-np.arange(LIDAR_BEAMS)) % LIDAR_BEAMS]
 
 _METADRIVE_KEYS = {"map", "destination", "lane_num", "curve_radius", "curve_angle", "num_blocks", "lane_width"}
 
@@ -195,6 +200,7 @@ class MetaDriveDrivingEnv(gym.Env):
         self.observation_space = gym.spaces.Box(0.0, 1.0, (OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.scenario_seed: int | None = None
+        self._driver = None
 
     @property
     def metadrive(self):
@@ -214,8 +220,9 @@ class MetaDriveDrivingEnv(gym.Env):
         else:
             scenario_seed = self.seed_range.start + int(self.np_random.integers(self.seed_range.num))
         self.scenario_seed = scenario_seed
+        self._driver = None
         obs, info = self._env.reset(seed=scenario_seed)
-        return obs.astype(np.float32, copy=False), self._info(info, reset=True)
+        return self._obs(obs), self._info(info, reset=True)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self._env.step(np.asarray(action, dtype=np.float32))
@@ -223,7 +230,11 @@ class MetaDriveDrivingEnv(gym.Env):
         # MetaDrive ends the episode on arrival, crash and leaving the road (terminated) and at the
         # horizon (truncated); an episode that ends both ways counts as terminated.
         truncated = bool(truncated) and not bool(terminated)
-        return obs.astype(np.float32, copy=False), float(reward), bool(terminated), truncated, out
+        return self._obs(obs), float(reward), bool(terminated), truncated, out
+
+    @staticmethod
+    def _obs(obs: np.ndarray) -> np.ndarray:
+        return np.asarray(obs, dtype=np.float32)[_CLOCKWISE]
 
     def _info(self, info: dict, reset: bool = False) -> dict:
         return make_info(
@@ -237,6 +248,19 @@ class MetaDriveDrivingEnv(gym.Env):
             reward_terminal=0.0 if reset else info["reward_terminal"],
             extra={"scenario_seed": np.int64(self.scenario_seed)},
         )
+
+    def scripted_action(self) -> np.ndarray:
+        """The action MetaDrive's IDM + PID lane-following driver would take now (privileged state).
+
+        Follows the route to the scenario's destination and keeps IDM distance to the car ahead; it
+        does not yield at intersections, so it crashes in some episodes with traffic. Used by the
+        demo, by tests, and as a demonstrator.
+        """
+        if self._driver is None:
+            from metadrive.policy.idm_policy import IDMPolicy
+
+            self._driver = IDMPolicy(self._env.agent, random_seed=self.scenario_seed)
+        return np.clip(np.asarray(self._driver.act(), dtype=np.float32), -1.0, 1.0)
 
     def render(self):
         """A top-down RGB frame (MetaDrive's 2-D renderer; needs no assets)."""

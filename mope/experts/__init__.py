@@ -1,0 +1,1 @@
+"""SAC experts per scenario (TorchRL) and the expert datasets they produce."""

@@ -1,0 +1,199 @@
+"""Mixture of Progressive Experts: progressive columns mixed by a softmax gate (eqs. 10–12, 14).
+
+The gate reads the observation (``state``, the paper's X_t), the concatenated expert actions
+(``actions``, the authors' released code) or ``both``; it grows one output (and, when it reads
+actions, ``action_dim`` inputs) per added expert, keeping the old rows.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from mope.config import check_choice, require
+from mope.modules.progressive import ProgressiveColumns
+from mope.modules.squash import get_squash, squash_derivative
+
+GATE_INPUTS = ("state", "actions", "both")
+
+
+class Gate(nn.Module):
+    """One linear layer and a softmax over experts (eq. 11).
+
+    Args:
+        obs_dim: observation size.
+        action_dim: action size.
+        num_experts: outputs now.
+        gate_input: ``state`` | ``actions`` | ``both``.
+        new_expert_prior: the gate probability an added expert starts with (on the bias part of
+            the logits); ``None`` gives it an equal share, ``1 / num_experts``.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        num_experts: int = 1,
+        gate_input: str = "state",
+        new_expert_prior: float | None = None,
+    ) -> None:
+        super().__init__()
+        self.gate_input = check_choice(gate_input, GATE_INPUTS, "policy.gate_input")
+        require(
+            new_expert_prior is None or 0.0 < new_expert_prior < 1.0,
+            "policy.new_expert_prior",
+            f"must be null or in (0, 1), got {new_expert_prior}",
+        )
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.new_expert_prior = new_expert_prior
+        self.linear = nn.Linear(self._in_features(num_experts), num_experts)
+        # One expert: its weight is always 1, so the logits start at 0 rather than at random.
+        nn.init.zeros_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
+
+    def _in_features(self, num_experts: int) -> int:
+        reads_state = self.gate_input in ("state", "both")
+        reads_actions = self.gate_input in ("actions", "both")
+        return self.obs_dim * reads_state + self.action_dim * num_experts * reads_actions
+
+    @property
+    def num_experts(self) -> int:
+        return self.linear.out_features
+
+    def add_expert(self) -> None:
+        """Adds one output; old rows are kept, the new row has zero weights and a bias that
+        gives the new expert ``new_expert_prior`` of the bias-only softmax mass."""
+        old = self.linear
+        n = old.out_features + 1
+        new = nn.Linear(self._in_features(n), n).to(old.weight.device, old.weight.dtype)
+        with torch.no_grad():
+            new.weight.zero_()
+            if self.gate_input == "state":
+                new.weight[:-1] = old.weight
+            else:
+                # Inputs are [state? , a_0, …, a_{n-2}] then the new expert's action (zero column).
+                new.weight[:-1, : old.in_features] = old.weight
+            prior = self.new_expert_prior if self.new_expert_prior is not None else 1.0 / n
+            new.bias[:-1] = old.bias
+            new.bias[-1] = torch.logsumexp(old.bias, 0) + math.log(prior / (1.0 - prior))
+        self.linear = new
+
+    def forward(self, observation: torch.Tensor, expert_actions: torch.Tensor) -> torch.Tensor:
+        """Returns gate weights ``[..., num_experts]`` summing to 1."""
+        if self.gate_input == "state":
+            x = observation
+        else:
+            acts = expert_actions.flatten(-2)
+            x = acts if self.gate_input == "actions" else torch.cat([observation, acts], -1)
+        return torch.softmax(self.linear(x), -1)
+
+
+class MoPE(nn.Module):
+    """Progressive columns whose squashed actions are mixed by a softmax gate (eq. 12).
+
+    ``forward`` returns ``(action, gate_weights, expert_actions)``; as a policy it writes them
+    to ``action``, ``gate_weights`` and ``expert_actions`` (the per-expert actions eq. 13 needs).
+
+    Args:
+        obs_dim: observation size (from the env spec).
+        action_dim: action size (from the env spec).
+        hidden_sizes: hidden widths of every column.
+        num_experts: experts to start with.
+        gate_input: ``state`` (paper) | ``actions`` (authors' code) | ``both``.
+        squash: ``tanh`` | ``clamp`` | ``none``, applied to each expert's output before mixing,
+            so the convex mixture stays in [-1, 1].
+        new_expert_prior: see :class:`Gate`.
+    """
+
+    out_keys = ("action", "gate_weights", "expert_actions")
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden_sizes: Sequence[int] = (256, 256),
+        num_experts: int = 1,
+        gate_input: str = "state",
+        squash: str = "tanh",
+        new_expert_prior: float | None = None,
+    ) -> None:
+        super().__init__()
+        self.columns = ProgressiveColumns(obs_dim, action_dim, hidden_sizes, num_experts)
+        self.gate = Gate(obs_dim, action_dim, num_experts, gate_input, new_expert_prior)
+        self.squash_name = squash
+        self._squash = get_squash(squash)
+
+    @property
+    def num_experts(self) -> int:
+        return self.columns.num_experts
+
+    def add_expert(self) -> int:
+        """Adds a column (zero output) and a gate output; returns the new expert's index."""
+        self.gate.add_expert()
+        return self.columns.add_expert()
+
+    def freeze(self) -> None:
+        """Freezes every existing column; the gate stays trainable."""
+        self.columns.freeze()
+
+    def forward(self, observation: torch.Tensor):
+        expert_actions = self._squash(self.columns(observation))
+        weights = self.gate(observation, expert_actions)
+        action = (weights.unsqueeze(-1) * expert_actions).sum(-2)
+        return action, weights, expert_actions
+
+
+@torch.no_grad()
+def least_squares_output_update(
+    net: MoPE,
+    observation: torch.Tensor,
+    target: torch.Tensor,
+    expert: int = -1,
+    ridge: float = 1e-3,
+) -> torch.Tensor:
+    """Eq. 14: a least-squares (pseudo-inverse) step on one expert's output layer.
+
+    Solves, per action dimension, ``min_Δ ||c ⊙ (Φ Δ) − (y − H)||² + ridge ||Δ||²`` where Φ are
+    the features the expert's output layer reads (plus a bias column), ``y − H`` the residual of
+    the mixed action (eq. 14's ``y_t − E_t``) and ``c = ω_m · squash'`` the first-order effect of
+    the expert's pre-activation on the mixed action; then adds Δ to that layer's weight and bias.
+    The step is exact with ``squash="none"`` and a gate that reads only the state; otherwise it is
+    a Gauss-Newton step.
+
+    Args:
+        net: the MoPE network (its ``module`` when wrapped as a policy).
+        observation: ``[B, obs_dim]`` inputs, e.g. a large batch of W̃_i.
+        target: ``[B, action_dim]`` expert actions.
+        expert: which expert's output layer to update (default: the newest).
+        ridge: Tikhonov damping; keeps the step finite where the expert's gate weight is small.
+
+    Returns:
+        The mixed-action MSE (sum over action dims, mean over the batch) after the update.
+    """
+    n = net.num_experts
+    m = expert % n
+    layer = net.columns.columns[m][-1]
+    require(
+        layer.weight.requires_grad,
+        "method.least_squares",
+        f"expert {m} is frozen; the least-squares step applies to the expert being trained",
+    )
+    out, hidden = net.columns(observation, return_hidden=True)
+    expert_actions = net._squash(out)
+    weights = net.gate(observation, expert_actions)
+    mixed = (weights.unsqueeze(-1) * expert_actions).sum(-2)
+    width = net.columns.sizes[-2]
+    phi = torch.cat([hidden[:, : (m + 1) * width], torch.ones_like(hidden[:, :1])], -1)
+    coef = weights[:, m : m + 1] * squash_derivative(net.squash_name, expert_actions[:, m])
+    residual = target - mixed
+    eye = torch.eye(phi.shape[1], dtype=phi.dtype, device=phi.device)
+    for d in range(target.shape[-1]):
+        a = coef[:, d : d + 1] * phi
+        delta = torch.linalg.solve(a.T @ a + ridge * eye, a.T @ residual[:, d])
+        layer.weight[d] += delta[:-1]
+        layer.bias[d] += delta[-1]
+    action, _, _ = net(observation)
+    return (action - target).pow(2).sum(-1).mean()
