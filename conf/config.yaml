@@ -1,12 +1,16 @@
 # mope — top-level config. Groups mirror the code folders (see README "Configuration").
-# `scenarios` holds every scenario spec (one file each in conf/scenario/); `scenario` names the
-# one that single-scenario stages (demo, expert, collect) use.
+# `scenarios` holds every scenario spec (one file each in conf/scenarios/, so that
+# `scenarios.<name>.<field>=...` changes one); `scenario` names the one that single-scenario stages
+# (expert, collect) use: `python train.py scenario=roundabout`. (The folder is not called `scenario/`
+# because Hydra would then read `scenario=roundabout` as a config-group choice.)
 defaults:
   - env: metadrive
-  - scenario@scenarios.intersection: intersection
-  - scenario@scenarios.circular: circular
-  - scenario@scenarios.roundabout: roundabout
-  - scenario@scenarios.urban: urban
+  - scenarios@scenarios.intersection: intersection
+  - scenarios@scenarios.circular: circular
+  - scenarios@scenarios.roundabout: roundabout
+  - scenarios@scenarios.urban: urban
+  - expert: sac
+  - dataset: default
   - logger: tensorboard
   - hydra: default
   - _self_

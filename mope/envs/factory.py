@@ -23,7 +23,7 @@ def make_gym_env(
     """Builds a scenario as a gymnasium env on one backend.
 
     Args:
-        scenario: a shipped scenario name (``conf/scenario/<name>.yaml``), a spec, or a
+        scenario: a shipped scenario name (``conf/scenarios/<name>.yaml``), a spec, or a
             ``{"name": ..., **fields}`` mapping.
         backend: ``metadrive`` or ``highway``.
         split: ``train`` or ``eval`` (which seed range episodes use).

@@ -1,6 +1,6 @@
 """Scenario specs: what a driving task is, independent of the simulator that runs it.
 
-A spec is built from one entry of the ``scenarios`` config node (``conf/scenario/<name>.yaml``)
+A spec is built from one entry of the ``scenarios`` config node (``conf/scenarios/<name>.yaml``)
 and validated at start-up, so a wrong value fails before any simulator starts.
 """
 
@@ -161,20 +161,21 @@ def scenario_from_config(cfg: Any, name: str | None = None) -> ScenarioSpec:
 
 
 def load_scenario(name: str, overrides: Mapping[str, Any] | None = None) -> ScenarioSpec:
-    """Loads the shipped spec ``conf/scenario/<name>.yaml`` (used by the gymnasium ids).
+    """Loads the shipped spec ``conf/scenarios/<name>.yaml`` (used by the gymnasium ids).
 
     Args:
-        name: a file name in ``conf/scenario/``.
+        name: a file name in ``conf/scenarios/``.
         overrides: top-level fields to replace, e.g. ``{"traffic_density": 0.0}``.
     """
     from omegaconf import OmegaConf
 
     from mope.config import CONF_DIR
 
-    path = CONF_DIR / "scenario" / f"{name}.yaml"
-    choices = sorted(p.stem for p in (CONF_DIR / "scenario").glob("*.yaml"))
+    folder = CONF_DIR / "scenarios"
+    path = folder / f"{name}.yaml"
     if not path.exists():
-        raise ConfigError(f"scenario {name!r} is not in {CONF_DIR / 'scenario'}; valid choices are {', '.join(choices)}")
+        choices = sorted(p.stem for p in folder.glob("*.yaml"))
+        raise ConfigError(f"scenario {name!r} is not in {folder}; valid choices are {', '.join(choices)}")
     cfg = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
     for k, v in (overrides or {}).items():
         if isinstance(v, Mapping) and isinstance(cfg.get(k), Mapping):

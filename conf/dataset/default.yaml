@@ -1,0 +1,14 @@
+# Expert dataset collection (mope/experts/datasets.py): `python train.py stage=collect scenario=...`.
+# Datasets land in `root/<backend>/<scenario>/<hash>/`; the hash covers this node, the scenario,
+# the env and the expert's sha256, so an unchanged config reuses the dataset.
+root: runs/datasets
+# The expert to roll out (its policy.pt); defaults to the SAC expert of this scenario.
+expert: ${expert.out_dir}/policy.pt
+# Transitions to store (collection stops after the episode that reaches it).
+transitions: 50000
+# Keep only episodes that reach the destination.
+only_success: true
+# Std of Gaussian noise added to the executed action (the stored label is the expert's mean action).
+noise_std: 0.0
+# Give up after this many episodes even if `transitions` is not reached.
+max_episodes: 2000

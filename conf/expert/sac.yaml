@@ -1,0 +1,36 @@
+# SAC expert per scenario (mope/experts/trainer.py). Network sizes come from the env specs.
+# The output folder is fixed by the config (not Hydra's timestamped run dir): running the same
+# command again resumes from its last checkpoint.
+out_dir: runs/experts/${env.backend}/${scenario}
+# Total env frames, and the uniformly random frames collected before the policy acts / learning starts.
+frames: 300000
+warmup_frames: 5000
+# Env frames per collector batch, and gradient updates per env frame (update-to-data ratio).
+frames_per_batch: 100
+utd_ratio: 1.0
+# Collector worker processes, one env each (1: the env runs in the training process).
+num_workers: 1
+batch_size: 256
+buffer_size: 300000
+hidden: [256, 256]
+activation: relu
+lr: {actor: 3.0e-4, critic: 3.0e-4, alpha: 3.0e-4}
+gamma: 0.99
+tau: 0.005
+alpha_init: 1.0
+# "auto" = -|A| (from the action spec), or a number.
+target_entropy: auto
+# Update path: fused (SACLoss's losses on plain tensors, twin Q as one ensemble; faster) or sacloss.
+update: fused
+# Evaluation on the scenario's held-out eval seeds (deterministic actions).
+eval:
+  every_frames: 10000
+  episodes: 10
+# Episodes of the backend's scripted driver put in the replay buffer before training (0: none).
+demonstrations:
+  episodes: 0
+checkpoint_every_frames: 10000
+log_every_frames: 1000
+# Episodes in the rolling train/success and train/return.
+train_window: 50
+progress_bar: true

@@ -1,0 +1,118 @@
+"""Config composition, start-up validation and the logger group."""
+
+import pickle
+
+import pytest
+from omegaconf import OmegaConf
+
+from mope.config import CONF_DIR, ConfigError, compose
+from mope.envs import ScenarioSpec, load_scenario, scenario_from_config
+from mope.envs.factory import make_env_factory
+
+GROUPS = {group: sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml")) for group in ("env", "logger")}
+
+
+def test_default_config_composes_with_every_scenario():
+    cfg = compose()
+    assert cfg.stage == "demo" and cfg.env.backend == "metadrive"
+    assert set(cfg.scenarios) == {"intersection", "circular", "roundabout", "urban"}
+    for name in cfg.scenarios:
+        spec = scenario_from_config(cfg, name)
+        assert spec.train_seeds.start == cfg.scenarios[name].train_seeds.start
+        assert not spec.train_seeds.overlaps(spec.eval_seeds)
+    assert cfg.hydra.run.dir.startswith("runs/")
+
+
+@pytest.mark.parametrize("group,option", [(g, o) for g, opts in GROUPS.items() for o in opts])
+def test_every_group_option_composes(group, option):
+    cfg = compose([f"{group}={option}"])
+    assert cfg[group] is not None
+
+
+@pytest.mark.parametrize("group,option", [("logger", o) for o in GROUPS["logger"]])
+def test_every_logger_writes_under_the_run_dir(tmp_path, group, option):
+    from mope.logging import make_logger
+
+    cfg = compose([f"logger={option}"])
+    logger = make_logger(cfg, tmp_path, exp_name="t")
+    logger.log_scalar("eval/success", 0.5, step=1)
+    if option == "wandb":
+        import wandb
+
+        wandb.finish()
+    assert any(p.is_file() for p in tmp_path.rglob("*")), f"{option} wrote nothing under the run dir"
+
+
+def test_unknown_scenario_names_the_key_and_choices():
+    cfg = compose(["scenario=highway_merge"])
+    with pytest.raises(ConfigError, match=r"`scenario`.*circular, intersection, roundabout, urban"):
+        scenario_from_config(cfg)
+
+
+def test_unknown_backend_names_the_key():
+    cfg = compose(["env.backend=carla"])
+    with pytest.raises(ConfigError, match=r"`env.backend`.*highway, metadrive"):
+        make_env_factory(cfg)
+
+
+def test_unknown_stage_names_the_key():
+    from mope.run import run
+
+    with pytest.raises(ConfigError, match=r"`stage`.*demo"):
+        run(compose(["stage=nope"]))
+
+
+@pytest.mark.parametrize("override,key", [
+    ("scenarios.roundabout.traffic_density=-0.1", "scenarios.roundabout.traffic_density"),
+    ("scenarios.roundabout.traffic_density=1.5", "scenarios.roundabout.traffic_density"),
+    ("scenarios.roundabout.horizon=0", "scenarios.roundabout.horizon"),
+    ("scenarios.roundabout.horizon=-5", "scenarios.roundabout.horizon"),
+    ("scenarios.roundabout.eval_seeds.start=100", "scenarios.roundabout.eval_seeds"),
+    ("scenarios.roundabout.train_seeds.num=0", "scenarios.roundabout.train_seeds.num"),
+    ("scenarios.roundabout.kind=motorway", "scenarios.roundabout.kind"),
+    ("+scenarios.roundabout.lanes=3", "scenarios.roundabout"),
+    ("scenarios.roundabout.reward.crash_penalty=-5", "scenarios.roundabout.reward.crash_penalty"),
+])
+def test_impossible_values_fail_at_start_up(override, key):
+    cfg = compose(["scenario=roundabout", override])
+    with pytest.raises(ConfigError, match=f"`{key}`"):
+        scenario_from_config(cfg)
+
+
+def test_unknown_metadrive_option_names_the_key():
+    from mope.envs.metadrive_backend import metadrive_config
+
+    spec = load_scenario("circular", {"metadrive": {"radius": 10}})
+    with pytest.raises(ConfigError, match=r"`scenarios.circular.metadrive`.*radius"):
+        metadrive_config(spec, "train", {})
+
+
+def test_spec_round_trips_through_a_plain_dict():
+    spec = load_scenario("urban")
+    raw = spec.to_dict()
+    assert ScenarioSpec.from_config(raw.pop("name"), raw) == spec
+
+
+def test_env_factory_is_picklable_and_holds_plain_data():
+    cfg = compose(["scenario=circular", "scenarios.circular.traffic_density=0.0"])
+    factory = make_env_factory(cfg, split="eval", seed=3)
+    clone = pickle.loads(pickle.dumps(factory))
+    assert clone == factory and clone.scenario["traffic_density"] == 0.0 and clone.split == "eval"
+    OmegaConf.create(clone.scenario)  # plain containers only
+
+
+def _rollout_in_worker(factory):
+    env = factory()
+    try:
+        td = env.rollout(5)
+        return tuple(td["next", "observation"].shape)
+    finally:
+        env.close()
+
+
+def test_env_factory_builds_in_a_spawned_process():
+    import multiprocessing as mp
+
+    factory = make_env_factory(compose(["scenario=circular"]), seed=0)
+    with mp.get_context("spawn").Pool(1) as pool:
+        assert pool.apply(_rollout_in_worker, (factory,)) == (5, 259)
