@@ -1,0 +1,279 @@
+"""Closed-loop evaluation: episodes on held-out seeds, run in worker processes, actions batched.
+
+The parent process holds the policy. Each worker process holds one simulator (MetaDrive allows one
+per process) and plays the episodes it is handed; at every step the parent gathers the
+observations of all running episodes, asks the :class:`Actor` for all their actions in one batched
+forward pass, and sends them back, so the simulators step in parallel while the network runs once.
+
+No task label reaches the policy: an actor sees observations and an opaque episode slot only.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Protocol, Sequence
+
+import numpy as np
+
+from mope.envs.layout import OUTCOME_KEYS
+from mope.envs.scenarios import ScenarioSpec
+
+
+@dataclass
+class EpisodeResult:
+    """The outcome of one evaluation episode."""
+
+    scenario: str
+    scenario_seed: int
+    success: bool
+    crash: bool
+    out_of_road: bool
+    timeout: bool
+    return_: float
+    length: int
+    route_completion: float
+    observations: np.ndarray | None = None  # (length, obs_dim), when requested
+    extra: dict = field(default_factory=dict)  # what the actor adds at end_episode (e.g. gate weights)
+
+
+class Actor(Protocol):
+    """What evaluation needs of a policy. Slots identify concurrent episodes, not tasks."""
+
+    def act(self, obs: np.ndarray, slots: Sequence[int]) -> np.ndarray:
+        """Actions ``(n, action_dim)`` for observations ``(n, obs_dim)`` of episodes ``slots``."""
+
+    def begin_episode(self, slot: int) -> None:
+        """A new episode starts in ``slot``."""
+
+    def end_episode(self, slot: int, result: EpisodeResult) -> None:
+        """The episode in ``slot`` ended; the actor may learn from its return and fill ``result.extra``."""
+
+
+class _EnvHolder:
+    """Keeps one env, rebuilding it only when the scenario changes (one simulator at a time)."""
+
+    def __init__(self, backend: str, env_cfg: dict):
+        self.backend, self.env_cfg = backend, env_cfg
+        self.key, self.env = None, None
+
+    def reset(self, spec: dict, scenario_seed: int):
+        from mope.envs.factory import make_gym_env
+
+        key = repr(sorted(spec.items()))
+        if key != self.key:
+            self.close()
+            self.env = make_gym_env(spec, backend=self.backend, split="eval", env_cfg=self.env_cfg)
+            self.key = key
+        obs, _ = self.env.reset(options={"scenario_seed": int(scenario_seed)})
+        return obs
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        outcome = {k: bool(info[k]) for k in OUTCOME_KEYS}
+        outcome["route_completion"] = float(info["route_completion"])
+        return obs, float(reward), bool(terminated or truncated), outcome
+
+    def close(self):
+        if self.env is not None:
+            self.env.close()
+            self.env, self.key = None, None
+
+
+def _worker(conn, backend: str, env_cfg: dict) -> None:
+    import os
+
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    import torch
+
+    torch.set_num_threads(1)
+    holder = _EnvHolder(backend, env_cfg)
+    try:
+        while True:
+            cmd, payload = conn.recv()
+            if cmd == "reset":
+                conn.send(holder.reset(*payload))
+            elif cmd == "step":
+                conn.send(holder.step(payload))
+            elif cmd == "close":
+                break
+    except Exception as exc:  # report, don't hang the parent
+        conn.send(("error", repr(exc)))
+    finally:
+        holder.close()
+        conn.close()
+
+
+class _LocalWorker:
+    """The in-process stand-in for a worker (``num_workers=0``)."""
+
+    def __init__(self, backend, env_cfg):
+        self.holder = _EnvHolder(backend, env_cfg)
+        self._reply = None
+
+    def send(self, msg):
+        cmd, payload = msg
+        if cmd == "reset":
+            self._reply = self.holder.reset(*payload)
+        elif cmd == "step":
+            self._reply = self.holder.step(payload)
+        elif cmd == "close":
+            self.holder.close()
+
+    def recv(self):
+        return self._reply
+
+
+class _RemoteWorker:
+    def __init__(self, ctx, backend, env_cfg):
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker, args=(child, backend, env_cfg), daemon=True)
+        self.proc.start()
+        child.close()
+
+    def send(self, msg):
+        self.conn.send(msg)
+
+    def recv(self):
+        reply = self.conn.recv()
+        if isinstance(reply, tuple) and len(reply) == 2 and reply[0] == "error":
+            raise RuntimeError(f"evaluation worker failed: {reply[1]}")
+        return reply
+
+
+def run_episodes(
+    actor: Actor,
+    jobs: Sequence[tuple[ScenarioSpec, int]],
+    backend: str,
+    env_cfg: dict | None = None,
+    num_workers: int = 2,
+    record_observations: bool = False,
+    max_steps: int | None = None,
+    progress: bool = True,
+) -> list[EpisodeResult]:
+    """Plays one episode per ``(spec, scenario_seed)`` job with ``actor`` and returns their results.
+
+    Args:
+        actor: the policy under evaluation.
+        jobs: episodes to play; seeds must lie in each spec's ``eval_seeds``.
+        backend: ``metadrive`` or ``highway``.
+        env_cfg: backend options.
+        num_workers: simulator processes (0: play in this process, one episode at a time).
+        record_observations: keep each episode's observations (for data aggregation).
+        max_steps: cap on steps per episode (the scenario horizon applies anyway).
+        progress: show a tqdm bar over episodes.
+
+    Returns:
+        Results in the order of ``jobs``.
+    """
+    from tqdm.auto import tqdm
+
+    env_cfg = {k: v for k, v in dict(env_cfg or {}).items() if k != "backend"}
+    order = sorted(range(len(jobs)), key=lambda i: jobs[i][0].name)  # keep a worker on one scenario
+    pending = [(i, jobs[i][0].to_dict(), jobs[i][0].name, int(jobs[i][1])) for i in order]
+    if num_workers > 0:
+        ctx = mp.get_context("spawn")
+        workers = [_RemoteWorker(ctx, backend, env_cfg) for _ in range(min(num_workers, len(jobs)))]
+    else:
+        workers = [_LocalWorker(backend, env_cfg)]
+    results: list[EpisodeResult | None] = [None] * len(jobs)
+    state: dict[int, dict[str, Any]] = {}  # slot -> running episode
+    last_scenario: dict[int, str] = {}
+    bar = tqdm(total=len(jobs), desc="eval episodes", disable=not progress, leave=False)
+
+    def start(slot: int) -> None:
+        if not pending:
+            return
+        # Prefer a job of the scenario this worker already holds.
+        pick = next((k for k, job in enumerate(pending) if job[2] == last_scenario.get(slot)), 0)
+        index, spec, name, seed = pending.pop(pick)
+        workers[slot].send(("reset", (spec, seed)))
+        last_scenario[slot] = name
+        state[slot] = dict(index=index, name=name, seed=seed, obs=None, ret=0.0, steps=0, seen=[])
+        actor.begin_episode(slot)
+
+    try:
+        for slot in range(len(workers)):
+            start(slot)
+        for slot in list(state):
+            state[slot]["obs"] = workers[slot].recv()
+        while state:
+            slots = sorted(state)
+            obs = np.stack([state[s]["obs"] for s in slots]).astype(np.float32)
+            actions = np.asarray(actor.act(obs, slots), dtype=np.float32)
+            for k, slot in enumerate(slots):
+                if record_observations:
+                    state[slot]["seen"].append(state[slot]["obs"])
+                workers[slot].send(("step", actions[k]))
+            restarted = []
+            for slot in slots:
+                ob, reward, done, outcome = workers[slot].recv()
+                ep = state[slot]
+                ep["obs"], ep["ret"], ep["steps"] = ob, ep["ret"] + reward, ep["steps"] + 1
+                if done or (max_steps is not None and ep["steps"] >= max_steps):
+                    result = EpisodeResult(
+                        scenario=ep["name"], scenario_seed=ep["seed"], return_=ep["ret"], length=ep["steps"],
+                        route_completion=outcome["route_completion"],
+                        observations=np.stack(ep["seen"]) if record_observations else None,
+                        **{k: outcome[k] for k in OUTCOME_KEYS},
+                    )
+                    if not done:
+                        result.timeout = True
+                    actor.end_episode(slot, result)
+                    results[ep["index"]] = result
+                    del state[slot]
+                    bar.update(1)
+                    start(slot)
+                    if slot in state:
+                        restarted.append(slot)
+            for slot in restarted:
+                state[slot]["obs"] = workers[slot].recv()
+    finally:
+        bar.close()
+        for w in workers:
+            try:
+                w.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for w in workers:
+            if isinstance(w, _RemoteWorker):
+                w.proc.join(timeout=10)
+                if w.proc.is_alive():
+                    w.proc.terminate()
+    return results  # type: ignore[return-value]
+
+
+def summarize(results: Iterable[EpisodeResult]) -> dict[str, dict[str, float]]:
+    """Per-scenario rates (success, crash, out_of_road, timeout), mean return / length / route completion."""
+    by: dict[str, list[EpisodeResult]] = defaultdict(list)
+    for r in results:
+        by[r.scenario].append(r)
+    out = {}
+    for name, rs in by.items():
+        out[name] = dict(
+            episodes=len(rs),
+            success=float(np.mean([r.success for r in rs])),
+            crash=float(np.mean([r.crash for r in rs])),
+            out_of_road=float(np.mean([r.out_of_road for r in rs])),
+            timeout=float(np.mean([r.timeout for r in rs])),
+            return_=float(np.mean([r.return_ for r in rs])),
+            length=float(np.mean([r.length for r in rs])),
+            route_completion=float(np.mean([r.route_completion for r in rs])),
+        )
+    return out
+
+
+def eval_jobs(specs: Sequence[ScenarioSpec], episodes: int) -> list[tuple[ScenarioSpec, int]]:
+    """The first ``episodes`` held-out seeds of every spec: the same episodes for every method."""
+    jobs = []
+    for spec in specs:
+        if episodes > spec.eval_seeds.num:
+            from mope.config import ConfigError
+
+            raise ConfigError(
+                f"config key `eval.episodes`: {episodes} episodes asked but scenarios.{spec.name}.eval_seeds "
+                f"holds {spec.eval_seeds.num}; lower eval.episodes or raise eval_seeds.num"
+            )
+        jobs += [(spec, spec.eval_seeds.start + i) for i in range(episodes)]
+    return jobs
