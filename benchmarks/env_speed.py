@@ -90,10 +90,18 @@ def raw_highway(spec, env_cfg):
         "policy_frequency": env_cfg.get("policy_frequency", 10),
         "duration": spec.horizon,
     }
+    if spec.kind == "roundabout":
+        # Its _rewards does `action in [0, 2]` on an array, which fails with continuous actions
+        # (STACK-NOTES); the constructor already calls it, so subclass rather than patch.
+        from highway_env.envs.roundabout_env import RoundaboutEnv
+
+        class ContinuousRoundabout(RoundaboutEnv):
+            def _rewards(self, action):
+                return {"collision_reward": float(self.vehicle.crashed), "high_speed_reward": 0.0,
+                        "lane_change_reward": 0.0, "on_road_reward": float(self.vehicle.on_road)}
+
+        return ContinuousRoundabout(config=config)
     env = gym.make(env_id, config=config).unwrapped
-    if spec.kind == "roundabout":  # its reward does `action in [0, 2]` on an array (STACK-NOTES)
-        env._rewards = lambda action: {"collision_reward": float(env.vehicle.crashed)}
-        env._reward = lambda action: 0.0
     return env
 
 

@@ -12,4 +12,20 @@ metadrive:
   # Curve radius and angle ranges (m, degrees) sampled per seed; MetaDrive's own are 25–60 m, 45–135°.
   curve_radius: [20.0, 25.0]
   curve_angle: [90.0, 135.0]
-highway: {}
+highway:
+  # Entry straight -> one arc (radius = innermost lane centre, <= 25 m) -> exit straight, same-direction IDM traffic.
+  lane_width: 3.5
+  lanes: 2
+  radius: [20.0, 25.0]          # m, sampled per seed
+  angle: [90.0, 135.0]          # degrees, sampled per seed
+  directions: [left, right]     # bend direction, drawn per seed
+  entry_length: 30.0
+  exit_length: 40.0             # the destination is the end of the exit road
+  ego_start: [5.0, 12.0]        # m along the entry road
+  ego_speed: [0.0, 5.0]
+  npc_speed: [6.0, 10.0]
+  speed_limit: 15.0
+  slot_length: 8.0
+  max_vehicles: 24
+  v_max: 22.22
+  arrive_margin: 5.0

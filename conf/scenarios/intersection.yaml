@@ -13,4 +13,19 @@ metadrive:
   # MetaDrive's X block exits: 1X0_1_ right, 1X1_1_ straight, 1X2_1_ left.
   destination: 1X2_1_
   lane_num: 2
-highway: {}
+highway:
+  # mope's own 4-arm junction (highway-env lanes, plain Road: no RegulatedRoad), one lane per direction.
+  # The ego comes from the south and must turn left (west exit) across the oncoming IDM stream from the north.
+  lane_width: 3.5
+  access_length: 100.0          # m, approach roads (oncoming traffic spawns along the north one)
+  exit_length: 40.0             # m, exit roads; the destination is the end of the west exit
+  ego_start: [40.0, 60.0]       # m along the south approach, sampled per seed (junction at 100 m)
+  ego_speed: [0.0, 5.0]         # m/s
+  npc_turns: [straight, straight, left]   # oncoming routes, drawn uniformly per vehicle
+  npc_speed: [6.0, 10.0]        # m/s, IDM initial / target speed
+  speed_limit: 15.0             # m/s
+  turn_speed_limit: 8.0         # m/s inside the junction
+  slot_length: 6.0              # m; every slot holds an IDM vehicle with probability traffic_density
+  max_vehicles: 24
+  v_max: 22.22                  # m/s (80 km/h): speed normaliser of obs and of eq. 4's speed term
+  arrive_margin: 5.0            # m before the end of the route counts as arrived

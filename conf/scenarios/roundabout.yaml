@@ -9,4 +9,20 @@ metadrive:
   map: O
   destination: null
   lane_num: 2
-highway: {}
+highway:
+  # Multi-lane ring with 4 single-lane arms (tangent entry / exit arcs); ego enters from the south.
+  lane_width: 4.0
+  lanes: 2
+  radius: [20.0, 20.0]          # m, inner ring lane centre, sampled per seed
+  entry_radius: 15.0            # m, entry / exit arcs
+  access_length: 60.0
+  exit_length: 40.0
+  exit: 2                       # 1: first exit (east), 2: second (north), 3: third (west)
+  ego_start: [5.0, 15.0]        # m along the south approach
+  ego_speed: [0.0, 5.0]
+  npc_speed: [6.0, 9.0]
+  speed_limit: 15.0
+  slot_length: 8.0              # slots on the ring and on the other three approaches
+  max_vehicles: 24
+  v_max: 22.22
+  arrive_margin: 5.0

@@ -12,4 +12,10 @@ metadrive:
   lane_num: 2
   curve_radius: [20.0, 40.0]
   curve_angle: [45.0, 135.0]
-highway: {}
+highway:
+  # Every scenario seed draws one layout; each layout uses the backend defaults (the values written out
+  # in conf/scenarios/<layout>.yaml) merged with the overrides below, and this scenario's traffic_density.
+  layouts: [intersection, circular, roundabout]
+  intersection: {}
+  circular: {radius: [20.0, 40.0], angle: [45.0, 135.0]}
+  roundabout: {}

@@ -28,7 +28,7 @@ Observation (259 float32 in [0, 1]; MetaDrive's ``state_obs.py`` / ``_get_info_f
       ``|Δheading| / Δt`` (Δt = one env step, 0.1 s at 10 Hz, as MetaDrive), clipped to 1.
       ``[8]`` ``(lateral · 2 / 4.5 + 1) / 2`` on the route lane the ego is on.
     * ``[9:19]`` two checkpoints: the end of the current route road and of the next one (the same
-      one on the last road), at the road's lateral middle; forward / rightward offset in the ego
+      one on the last road), at the road's lateral middle; forward / leftward offset in the ego
       frame clipped to 50 m and mapped to [0, 1]; then bend radius / (60 m + lanes · width),
       clockwise flag (1 = right bend, 0 = left bend, 0.5 straight), arc angle / 135° mapped
       ``(x + 1) / 2``. Differences to MetaDrive: the "roads" are highway-env's (from, to) node pairs
@@ -69,7 +69,13 @@ Traffic: every layout lists spawn slots every ``slot_length`` m along its traffi
 
 Urban: each scenario seed draws one of ``layouts`` (intersection / circular / roundabout) with that
     layout's options (defaults merged with ``highway.<layout>``) and the urban scenario's denser
-    ``traffic_density``.
+    ``traffic_density``. The action ranges (``max_acceleration``, ``max_steering_deg``) and render
+    settings are fixed when the highway-env env is built, from the first layout's options.
+
+Speed: highway-env's ``get_closest_lane_index`` (a Python loop over every lane, per vehicle and
+    simulation step) is replaced, on mope's own road networks only, by a vectorised version that
+    returns the same lane; what remains is mostly IDM / MOBIL behaviour (``IDMVehicle.act``) and
+    highway-env's pairwise collision checks, then the LiDAR ray cast.
 
 Seeding: ``reset(seed=s)`` seeds ``self.np_random``, which draws the scenario seed from the split's
     range; the scenario seed then seeds highway-env's ``np_random`` (layout sampling, traffic, IDM
@@ -225,7 +231,6 @@ class HighwayDrivingEnv(gym.Env):
 
     def _build(self, core) -> None:
         from highway_env.road.road import Road
-        from highway_env.vehicle.behavior import IDMVehicle
 
         from mope.envs.highway_layouts import BUILDERS
 
@@ -252,7 +257,6 @@ class HighwayDrivingEnv(gym.Env):
             lane_index, s = layout.slots[int(i)]
             core.road.vehicles.append(self._make_npc(core.road, lane_index, s, rng))
         self._crash_time: dict[int, float] = {}
-        _ = IDMVehicle
 
     def _make_npc(self, road, lane_index, s, rng):
         from highway_env.vehicle.behavior import IDMVehicle
@@ -311,8 +315,38 @@ class HighwayDrivingEnv(gym.Env):
         ego = self.ego
         self._prev_pos = ego.position.copy()
         self._prev_heading = float(ego.heading)
+        self._route_path = None
         obs = self.observe()
         return obs, self._make_info(False, False, False, False, 0.0, 0.0, 0.0)
+
+    def route_polyline(self, step: float = 1.0) -> np.ndarray:
+        """Centre line of the ego's route (one lane per road), sampled every ``step`` metres."""
+        net = self.layout.net
+        lane = net.get_lane(self.layout.ego_lane)
+        pts = [lane.position(s, 0.0) for s in np.arange(0.0, lane.length, step)]
+        end = lane.position(lane.length, 0.0)
+        for a, b in self.route[1:]:
+            lane = min(net.graph[a][b], key=lambda l: np.linalg.norm(l.position(0.0, 0.0) - end))
+            pts += [lane.position(s, 0.0) for s in np.arange(0.0, lane.length, step)]
+            end = lane.position(lane.length, 0.0)
+        pts.append(end)
+        return np.array(pts)
+
+    def scripted_action(self, target_speed: float = 7.0, lookahead: float = 6.0) -> np.ndarray:
+        """Pure pursuit along the route with privileged state, in mope's action convention.
+
+        Blind to traffic (it crashes in some episodes with traffic); used by the demo and tests.
+        """
+        if self._route_path is None:
+            self._route_path = self.route_polyline()
+        path, ego = self._route_path, self.ego
+        i = int(np.argmin(np.linalg.norm(path - ego.position, axis=1)))
+        d = path[min(i + int(lookahead), len(path) - 1)] - ego.position
+        alpha = (math.atan2(d[1], d[0]) - ego.heading + math.pi) % (2 * math.pi) - math.pi
+        # alpha > 0: the target is clockwise (to the right in highway-env's y-down frame): steer right
+        steer = -float(np.clip(2.0 * alpha, -1.0, 1.0))
+        throttle = float(np.clip(0.5 * (target_speed - ego.speed), -1.0, 1.0))
+        return np.array([steer, throttle], dtype=np.float32)
 
     def _make_core(self):
         o = self.options if self.spec_.kind != "urban" else self.options[self.options["layouts"][0]]
@@ -330,8 +364,7 @@ class HighwayDrivingEnv(gym.Env):
             "centering_position": [0.5, 0.5],
             "offscreen_rendering": True,
         }
-        # the constructor resets once (scenario 0 of the split) before our own reset
-        self.scenario_seed = self.seed_range.start
+        # (the constructor builds one throw-away scene; reset() rebuilds it from the scenario seed)
         return _core_class()(self._build, config)
 
     def step(self, action):
@@ -514,7 +547,8 @@ class HighwayDrivingEnv(gym.Env):
                 vec = vec / norm * _NAVI_DIST
             base = 9 + 5 * j
             obs[base] = _clip01((float(vec @ fwd) / _NAVI_DIST + 1) / 2)
-            obs[base + 1] = _clip01((float(vec @ right) / _NAVI_DIST + 1) / 2)
+            # sideways offset positive to the LEFT, as MetaDrive 0.4.3 computes it
+            obs[base + 1] = _clip01((float(-(vec @ right)) / _NAVI_DIST + 1) / 2)
             if hasattr(ref_lane, "center"):
                 span = _CURVE_RADIUS_MAX + len(road_lanes) * ref_lane.width
                 obs[base + 2] = _clip01(ref_lane.radius / span)

@@ -6,6 +6,10 @@ leftmost lane, positive lateral offsets are to the driver's right, ``clockwise=T
 right). A layout fixes the ego's route (its destination is the end of the route's last road) and the
 slots IDM vehicles may start in.
 
+Exit roads are ``exit_length`` long and continue (as a separate road, off the ego's route) up to
+``access_length``, so every arm is a two-way road of one length; the ego's destination is the end of
+its ``exit_length`` exit road.
+
 * ``intersection``: a 4-arm junction with one lane per direction (highway-env's own junction
   geometry: right-turn radius ``lane_width + 5``, left-turn radius one lane wider). The ego comes
   from the south and must turn **left** (to the west arm) across the oncoming stream, which enters
@@ -222,6 +226,9 @@ def build_intersection(o: Mapping[str, Any], rng) -> Layout:
                                                      line_types=[s, c], speed_limit=vlim))
         net.add_lane(f"il{k}", f"ox{k}", StraightLane(R @ [-w / 2, dist], R @ [-w / 2, dist + ext], width=w,
                                                       line_types=[n, c], speed_limit=vlim))
+        if acc > ext:  # the rest of the exit, so that every arm is a two-way road of one length
+            net.add_lane(f"ox{k}", f"of{k}", StraightLane(R @ [-w / 2, dist + ext], R @ [-w / 2, dist + acc],
+                                                          width=w, line_types=[n, c], speed_limit=vlim))
         net.add_lane(f"ir{k}", f"il{(k + 3) % 4}", CircularLane(R @ [dist, dist], right_r, th + math.pi,
                                                                 th + 1.5 * math.pi, clockwise=True, width=w,
                                                                 line_types=[n, n], speed_limit=tlim))
@@ -231,14 +238,15 @@ def build_intersection(o: Mapping[str, Any], rng) -> Layout:
                                                                 th - math.pi / 2, clockwise=False, width=w,
                                                                 line_types=[n, n], speed_limit=tlim))
     route = [("o0", "ir0"), ("ir0", "il1"), ("il1", "ox1")]
-    turn_dest = {"straight": "ox0", "left": "ox3", "right": "ox1"}
+    end = "of" if acc > ext else "ox"
+    turn_dest = {"straight": f"{end}0", "left": f"{end}3", "right": f"{end}1"}
     turns = list(o["npc_turns"])
     slots = _slots_on(net, ("o2", "ir2", 0), float(o["slot_length"]), hi_margin=3.0)
     return Layout(
         kind="intersection", net=net, route=route, ego_lane=("o0", "ir0", 0),
         ego_long=_uniform(rng, o["ego_start"]), ego_speed=_uniform(rng, o["ego_speed"]), slots=slots,
         destination=lambda lane_index, r: turn_dest[turns[int(r.integers(len(turns)))]],
-        respawn=[("o2", "ir2", 0)], terminal_nodes={"ox0", "ox1", "ox2", "ox3"},
+        respawn=[("o2", "ir2", 0)], terminal_nodes={f"{end}{k}" for k in range(4)},
         params={"junction_distance": dist},
     )
 
@@ -328,6 +336,9 @@ def build_roundabout(o: Mapping[str, Any], rng) -> Layout:
                                                       width=w, line_types=[n, c], speed_limit=vlim))
         net.add_lane(f"xi{k}", f"xo{k}", StraightLane(R @ [-xa, yc], R @ [-xa, yc + ext], width=w,
                                                       line_types=[n, c], speed_limit=vlim))
+        if acc > ext:  # the rest of the exit: every arm is a two-way road of one length
+            net.add_lane(f"xo{k}", f"xf{k}", StraightLane(R @ [-xa, yc + ext], R @ [-xa, yc + acc], width=w,
+                                                          line_types=[n, c], speed_limit=vlim))
         phi_x = math.pi - beta + al  # ring phase where the exit of arm k leaves
         phi_e = beta + al  # ring phase where the entry of arm k merges
         phi_x_next = math.pi - beta + al - math.pi / 2
@@ -358,12 +369,14 @@ def build_roundabout(o: Mapping[str, Any], rng) -> Layout:
     def destination(lane_index, r):
         arm = lane_index[0][-1]
         choices = [j for j in range(4) if not (lane_index[0].startswith("ao") and str(j) == arm)]
-        return f"xo{choices[int(r.integers(len(choices)))]}"
+        return f"{end}{choices[int(r.integers(len(choices)))]}"
+
+    end = "xf" if acc > ext else "xo"
 
     return Layout(
         kind="roundabout", net=net, route=route, ego_lane=("ao0", "ai0", 0), ego_long=_uniform(rng, o["ego_start"]),
         ego_speed=_uniform(rng, o["ego_speed"]), slots=slots, destination=destination,
-        respawn=[(f"ao{k}", f"ai{k}", 0) for k in range(4)], terminal_nodes={f"xo{k}" for k in range(4)},
+        respawn=[(f"ao{k}", f"ai{k}", 0) for k in range(4)], terminal_nodes={f"{end}{k}" for k in range(4)},
         params={"radius": radius, "entry_angle_deg": math.degrees(beta), "exit": ex},
     )
 

@@ -1,0 +1,233 @@
+"""Behaviour of the highway-env backend (mope/envs/highway_backend.py): contract, LiDAR, outcomes."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mope.config import ConfigError
+from mope.envs.factory import make_gym_env, make_torchrl_env
+from mope.envs.layout import INFO_KEYS, LIDAR, LIDAR_RANGE_M, OBS_DIM
+from mope.envs.scenarios import load_scenario
+
+SCENARIOS = ("intersection", "circular", "roundabout", "urban")
+
+
+def empty_env(name, **kw):
+    return make_gym_env(load_scenario(name, {"traffic_density": 0.0}), backend="highway", **kw)
+
+
+def add_vehicle(env, position, heading, speed=0.0):
+    """Puts a plain (stationary) highway-env vehicle on the road."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    v = Vehicle(env.core.road, np.asarray(position, dtype=float), float(heading), speed)
+    env.core.road.vehicles.append(v)
+    return v
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_torchrl_specs(name):
+    from torchrl.envs.utils import check_env_specs
+
+    env = make_torchrl_env(load_scenario(name), "highway", seed=0)
+    check_env_specs(env)
+    td = env.rollout(5)
+    assert td["next", "observation"].shape[-1] == OBS_DIM
+    env.close()
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_observation_and_reward_terms(name):
+    env = make_gym_env(name, backend="highway")
+    assert env.observation_space.shape == (OBS_DIM,) and env.action_space.shape == (2,)
+    obs, info = env.reset(seed=1)
+    assert set(INFO_KEYS) <= set(info) and info["scenario_seed"] in env.seed_range
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        obs, reward, term, trunc, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        assert obs.shape == (OBS_DIM,) and obs.dtype == np.float32
+        assert obs.min() >= 0.0 and obs.max() <= 1.0
+        terms = float(info["reward_driving"]) + float(info["reward_speed"]) + float(info["reward_terminal"])
+        assert reward == pytest.approx(terms, abs=1e-5)
+        assert 0.0 <= info["route_completion"] <= 1.0
+        if term or trunc:
+            assert term != trunc
+            obs, info = env.reset()
+    env.close()
+
+
+def test_scenario_seed_contract():
+    env = empty_env("circular")
+    with pytest.raises(ValueError, match="outside"):
+        env.reset(options={"scenario_seed": env.seed_range.stop})
+    _, info = env.reset(options={"scenario_seed": 7})
+    assert info["scenario_seed"] == 7
+    a = env.reset(seed=123)[1]["scenario_seed"]
+    b = env.reset(seed=123)[1]["scenario_seed"]
+    assert a == b
+
+
+def test_same_scenario_seed_same_observations():
+    actions = np.random.default_rng(3).uniform(-0.4, 1.0, (40, 2)).astype(np.float32)
+    runs = []
+    for _ in range(2):
+        env = make_gym_env("roundabout", backend="highway")  # density 0.2: traffic on the ring
+        obs, _ = env.reset(options={"scenario_seed": 11})
+        seq = [obs]
+        for a in actions:
+            obs, *_ = env.step(a)
+            seq.append(obs)
+        runs.append(np.stack(seq))
+        env.close()
+    assert np.array_equal(runs[0], runs[1])
+    env = make_gym_env("roundabout", backend="highway")
+    other = env.reset(options={"scenario_seed": 12})[0]
+    assert not np.array_equal(other, runs[0][0])
+
+
+def test_lidar_front_vehicle_distance_and_road_edges():
+    env = empty_env("intersection")
+    obs, _ = env.reset(options={"scenario_seed": 0})
+    ego = env.ego
+    lidar = obs[LIDAR] * LIDAR_RANGE_M
+    # on the single-lane south approach, centred: the right curb is half a lane away, the left one
+    # (beyond the oncoming lane) one and a half lanes; clockwise beams: 60 = right, 180 = left.
+    w = env.layout_options["lane_width"]
+    assert lidar[60] == pytest.approx(w / 2, abs=0.1)
+    assert lidar[180] == pytest.approx(1.5 * w, abs=0.1)
+    assert lidar[0] > 30.0
+    # a stopped car whose rear is 20 m ahead
+    add_vehicle(env, ego.position + (20.0 + 2.5) * ego.direction, ego.heading)
+    lidar = env.observe()[LIDAR] * LIDAR_RANGE_M
+    for beam in (239, 0, 1):
+        assert lidar[beam] == pytest.approx(20.0, abs=1.0)
+
+
+def test_lidar_is_clockwise_seen_from_above():
+    env = empty_env("intersection")
+    env.reset(options={"scenario_seed": 0})
+    ego = env.ego
+    # put the ego in the middle of the junction on the straight-through lane, heading north
+    lane = env.layout.net.get_lane(("ir0", "il2", 0))
+    s = lane.length / 2
+    ego.position = lane.position(s, 0.0)
+    ego.heading = lane.heading_at(s)
+    base = env.lidar()
+    # 45° to the front right, with "right" taken from highway-env's own lane frame (positive lateral)
+    add_vehicle(env, lane.position(s + 4.0, 4.0), ego.heading)
+    hit = np.flatnonzero(env.lidar() < base - 0.5)
+    assert len(hit) > 0
+    assert abs(hit.mean() - 30) <= 6 and np.all(hit < 60), hit  # front right, not 210 (front left would be 210)
+
+
+def test_action_convention_positive_steers_left():
+    env = empty_env("roundabout")
+    env.reset(options={"scenario_seed": 0})
+    ego = env.ego
+    p0, h0 = ego.position.copy(), ego.heading
+    left = np.array([math.sin(h0), -math.cos(h0)])  # left of the nose in the y-down frame
+    for _ in range(8):
+        env.step(np.array([0.5, 1.0], np.float32))
+    assert (ego.position - p0) @ left > 0.3
+    v = ego.speed
+    for _ in range(5):
+        env.step(np.array([0.0, -1.0], np.float32))
+    assert ego.speed < v and ego.speed >= 0.0
+
+
+@pytest.mark.parametrize("name", ["intersection", "circular", "roundabout"])
+def test_scripted_drive_reaches_destination(name):
+    env = empty_env(name)
+    for seed in (0, 1):
+        env.reset(options={"scenario_seed": seed})
+        for _ in range(env.spec_.horizon):
+            obs, reward, term, trunc, info = env.step(env.scripted_action())
+            if term or trunc:
+                break
+        assert info["success"] and term and not info["crash"] and not info["out_of_road"], (seed, dict(info))
+        assert info["reward_terminal"] == env.spec_.reward.success_reward
+        assert info["route_completion"] > 0.9
+
+
+def test_left_turn_route_and_wrong_exit():
+    env = empty_env("intersection")
+    env.reset(options={"scenario_seed": 0})
+    assert env.route[1] == ("ir0", "il1")  # south -> west: a left turn
+    lane = env.layout.net.get_lane(("ir0", "il1", 0))
+    assert not lane.clockwise  # counter-clockwise seen from above = left
+    # driving straight on through the junction never arrives
+    for _ in range(400):
+        _, _, term, trunc, info = env.step(np.array([0.0, 0.5], np.float32))
+        if term or trunc:
+            break
+    assert term and not info["success"] and info["out_of_road"]
+
+
+def test_crash_into_stopped_vehicle():
+    env = empty_env("intersection")
+    env.reset(options={"scenario_seed": 0})
+    ego = env.ego
+    add_vehicle(env, ego.position + 15.0 * ego.direction, ego.heading)
+    for _ in range(100):
+        _, reward, term, trunc, info = env.step(np.array([0.0, 1.0], np.float32))
+        if term or trunc:
+            break
+    assert term and info["crash"] and not info["success"]
+    assert info["reward_terminal"] == -env.spec_.reward.crash_penalty
+
+
+def test_out_of_road_and_timeout():
+    env = empty_env("circular")
+    env.reset(options={"scenario_seed": 0})
+    for _ in range(100):
+        _, _, term, trunc, info = env.step(np.array([-1.0, 1.0], np.float32))
+        if term or trunc:
+            break
+    assert term and info["out_of_road"]
+    assert info["reward_terminal"] == -env.spec_.reward.out_of_road_penalty
+    short = make_gym_env(load_scenario("circular", {"traffic_density": 0.0, "horizon": 5}), backend="highway")
+    short.reset(seed=0)
+    for _ in range(5):
+        _, _, term, trunc, info = short.step(np.zeros(2, np.float32))
+    assert trunc and not term and info["timeout"]
+
+
+def test_traffic_density_maps_to_vehicle_count():
+    counts = []
+    for density in (0.0, 0.3, 1.0):
+        env = make_gym_env(load_scenario("circular", {"traffic_density": density}), backend="highway")
+        env.reset(options={"scenario_seed": 0})
+        counts.append(len(env.core.road.vehicles) - 1)
+    assert counts[0] == 0 and 0 < counts[1] < counts[2]
+    assert counts[2] == min(24, len(env.layout.slots))
+
+
+def test_urban_mixes_layouts():
+    env = make_gym_env("urban", backend="highway")
+    kinds = {env.reset(options={"scenario_seed": s})[1]["layout"] for s in range(12)}
+    assert kinds == {"intersection", "circular", "roundabout"}
+
+
+@pytest.mark.parametrize("override, key", [
+    ({"bogus": 1}, "scenarios.roundabout.highway.bogus"),
+    ({"lanes": 0}, "scenarios.roundabout.highway.lanes"),
+    ({"radius": [30.0, 20.0]}, "scenarios.roundabout.highway.radius"),
+])
+def test_bad_highway_option_names_the_key(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        make_gym_env(load_scenario("roundabout", {"highway": override}), backend="highway")
+
+
+def test_bad_urban_sub_option_names_the_key():
+    with pytest.raises(ConfigError, match=r"scenarios\.urban\.highway\.circular\.angle"):
+        make_gym_env(load_scenario("urban", {"highway": {"circular": {"angle": "wide"}}}), backend="highway")
+
+
+def test_render_returns_rgb_frame():
+    env = empty_env("roundabout")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
+    assert frame.std() > 1.0  # something is drawn
+    env.close()
