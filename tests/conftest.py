@@ -8,6 +8,18 @@ import pytest
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 
+@pytest.fixture(autouse=True, scope="session")
+def one_torch_thread():
+    """One torch thread, as runs use (``num_threads: 1``): the networks here gain nothing from
+    two, and two threads on a shared 2-core machine can run many times slower."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture
 def md_env():
     """Builds MetaDrive gym envs through make_gym_env and closes them at teardown."""

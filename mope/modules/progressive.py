@@ -76,10 +76,11 @@ class ProgressiveColumns(nn.Module):
         return i
 
     def freeze(self) -> None:
-        """Freezes every existing column (its own layers and its laterals)."""
+        """Freezes every existing column (its own layers and its laterals); drops stale gradients."""
         for column in self.columns:
             for p in column.parameters():
                 p.requires_grad_(False)
+                p.grad = None
 
     def forward(self, x: torch.Tensor, return_hidden: bool = False):
         """Runs every column.

@@ -1,0 +1,13 @@
+# Experience replay from the reservoir of earlier tasks (conf/replay).
+_target_: mope.cl_baselines.make_method
+name: er
+policy: mlp
+# Imitation loss: mse (eq. 5) | kl (needs action_loc / action_scale in the data).
+imitation: mse
+# Batch key of the expert action (the mse target).
+target_key: action
+# kl only: action_loc / action_scale are the expert's Gaussian before its tanh (as the datasets store it).
+expert_pre_tanh: true
+# Share of every batch drawn from the history; null samples current ∪ history uniformly.
+history_ratio: 0.5
+seed: ${seed}

@@ -1,0 +1,11 @@
+# Joint training on every task's data so far (upper bound).
+_target_: mope.cl_baselines.make_method
+name: joint
+policy: mlp
+# Imitation loss: mse (eq. 5) | kl (needs action_loc / action_scale in the data).
+imitation: mse
+# Batch key of the expert action (the mse target).
+target_key: action
+# kl only: action_loc / action_scale are the expert's Gaussian before its tanh (as the datasets store it).
+expert_pre_tanh: true
+seed: ${seed}

@@ -1,0 +1,13 @@
+# Mixture of Progressive Experts: one column per task, softmax gate over the experts' actions.
+# The authors' released columns: hidden_sizes: [1024, 2048, 1024, 1024, 256].
+_target_: mope.modules.make_policy
+_partial_: true
+_convert_: all
+name: mope
+hidden_sizes: [256, 256]
+num_experts: 1
+# state (paper, eq. 11 on X_t) | actions (authors' code: concatenated expert actions) | both
+gate_input: state
+# Initial gate probability of an added expert; null gives it an equal share 1/M.
+new_expert_prior: null
+squash: tanh

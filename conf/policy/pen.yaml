@@ -1,0 +1,8 @@
+# Progressive expert network: the MoPE columns with no gate; the newest column acts (ablation).
+_target_: mope.modules.make_policy
+_partial_: true
+_convert_: all
+name: pen
+hidden_sizes: [256, 256]
+num_experts: 1
+squash: tanh

@@ -1,0 +1,128 @@
+"""The hook interface every continual-learning method implements.
+
+The loop owns the order of things; a method only answers questions at fixed points:
+
+``before_task`` → (``train_data`` → ``fit_task``: ``loss`` + ``extra_losses`` per step) →
+``after_task`` → evaluation: ``begin_eval``, then per episode ``begin_episode`` → ``act`` per step →
+``observe_episode``.
+
+Hooks return what they add (a policy, a data source, ``loss_*`` tensors); they never reach
+into the loop's state. A method may keep its own state (EWC's Fisher, OWL's bandit).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from mope.cl_baselines.losses import IMITATION_LOSSES, imitation_error
+from mope.config import check_choice
+from mope.replay.buffers import DataSource
+
+
+class Method:
+    """Plain behaviour cloning, task after task; every hook a no-op. Subclasses override a few.
+
+    Args:
+        imitation: ``mse`` (eq. 5) | ``kl`` (see :mod:`mope.cl_baselines.losses`).
+        target_key: the batch key holding the expert's action.
+        expert_pre_tanh: for ``kl``: ``action_loc``/``action_scale`` are the expert's Gaussian
+            before its tanh (TorchRL's TanhNormal, as ``mope.experts.datasets`` writes them).
+        tolerance: Algorithm 1's Γ: after the configured steps ``fit_task`` keeps training while
+            the output difference (the policy's imitation error on fresh batches) exceeds it.
+            ``None`` switches it off.
+        tolerance_max_steps: cap on those extra steps.
+        tolerance_check_every: steps between two checks of the output difference.
+    """
+
+    #: The ``conf/policy`` network this method trains unless the config names another.
+    default_policy = "mlp"
+    #: Seeds a method's own random draws (subclasses that draw take it as an option).
+    seed: int | None = None
+
+    def __init__(
+        self,
+        imitation: str = "mse",
+        target_key: str = "action",
+        expert_pre_tanh: bool = True,
+        tolerance: float | None = None,
+        tolerance_max_steps: int = 0,
+        tolerance_check_every: int = 100,
+    ) -> None:
+        self.imitation = check_choice(imitation, IMITATION_LOSSES, "method.imitation")
+        self.target_key = target_key
+        self.expert_pre_tanh = bool(expert_pre_tanh)
+        self.tolerance = tolerance
+        self.tolerance_max_steps = int(tolerance_max_steps)
+        self.tolerance_check_every = int(tolerance_check_every)
+        self.policy_name = self.default_policy
+
+    # --- training -----------------------------------------------------------------------
+    def before_task(self, task_id: int, policy: nn.Module) -> nn.Module:
+        """Called before task ``task_id`` trains; returns the policy to train (may grow it)."""
+        return policy
+
+    def train_data(
+        self, task_id: int, current: DataSource, history: DataSource | None
+    ) -> DataSource:
+        """What task ``task_id`` trains on, given its buffer and the reservoir of earlier tasks."""
+        return current
+
+    def imitation_error(
+        self, action: torch.Tensor, batch: TensorDictBase, scale: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Per-sample imitation loss of ``action`` (with the policy's Gaussian ``scale``, if any)."""
+        return imitation_error(
+            action, batch, self.imitation, self.target_key, scale=scale, pre_tanh=self.expert_pre_tanh
+        )
+
+    def loss(self, batch: TensorDictBase, output: TensorDictBase, policy: nn.Module) -> dict[str, torch.Tensor]:
+        """The task loss from one forward pass ``output = policy(batch)``: ``{"loss_bc": …}``.
+        A Gaussian policy head that writes ``scale`` gets the KL loss against it."""
+        error = self.imitation_error(output.get("action"), batch, output.get("scale", None))
+        return {"loss_bc": error.mean()}
+
+    def extra_losses(
+        self, batch: TensorDictBase, policy: nn.Module, output: TensorDictBase
+    ) -> dict[str, torch.Tensor]:
+        """More ``loss_*`` terms (EWC's penalty, MoPE's gate entropy); ``output`` is the step's
+        forward pass, passed so a term that needs it does not run the policy again."""
+        return {}
+
+    def after_task(self, task_id: int, policy: nn.Module, data: DataSource) -> None:
+        """Called after task ``task_id`` trained; ``data`` is that task's own buffer W_i."""
+
+    def _task_seed(self, task_id: int) -> int | None:
+        """A per-task seed from the method's ``seed`` option (``None`` stays ``None``)."""
+        return None if self.seed is None else int(self.seed) + task_id
+
+    # --- evaluation ---------------------------------------------------------------------
+    # Episodes may run concurrently (``mope.eval`` batches them); ``slot`` names one running
+    # episode, never a task.
+    def begin_eval(self, policy: nn.Module) -> None:
+        """A new evaluation stream starts (e.g. the next scenario). No task label is given."""
+
+    def begin_episode(self, slot: int = 0) -> None:
+        """An episode starts in ``slot``."""
+
+    @torch.no_grad()
+    def act(
+        self, policy: nn.Module, tensordict: TensorDictBase, slots: Sequence[int] | None = None
+    ) -> TensorDictBase:
+        """Writes the test-time ``action`` into ``tensordict`` (a TorchRL-style policy call).
+
+        Args:
+            policy: the trained policy.
+            tensordict: ``observation`` ``[n, obs_dim]`` (or one unbatched observation).
+            slots: the episode slot of each row (``None``: all rows are slot 0).
+        """
+        return policy(tensordict)
+
+    def observe_episode(self, return_: float, slot: int = 0) -> None:
+        """Feedback at the end of the test episode in ``slot`` (OWL's bandit learns from it)."""
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(policy={self.policy_name!r}, imitation={self.imitation!r})"

@@ -1,0 +1,146 @@
+"""Fitting one task: the simulator-free inner loop the continual loop calls once per task."""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from mope.cl_baselines.base import Method
+from mope.config import require
+from mope.replay.buffers import DataSource
+
+
+def forward(policy: nn.Module, batch: TensorDictBase) -> TensorDictBase:
+    """The policy's outputs on ``batch``'s inputs, in a new TensorDict (``batch`` is untouched,
+    so its expert ``action`` is not overwritten by the policy's)."""
+    return policy(batch.select(*policy.in_keys))
+
+
+@torch.no_grad()
+def output_difference(
+    policy: nn.Module, method: Method, source: DataSource, batch_size: int, batches: int = 4
+) -> float:
+    """Algorithm 1's output difference δ: the mean imitation error of the policy's action on
+    ``batches`` fresh batches of ``source``."""
+    total = 0.0
+    for _ in range(batches):
+        batch = source.sample(batch_size)
+        total += float(method.imitation_error(forward(policy, batch).get("action"), batch).mean())
+    return total / batches
+
+
+def train_until_within_tolerance(
+    train_steps: Callable[[int], None],
+    difference: Callable[[], float],
+    tolerance: float,
+    max_steps: int,
+    check_every: int = 100,
+) -> tuple[int, float]:
+    """Algorithm 1, lines 7–10: while δ > Γ, keep updating (at most ``max_steps`` more steps).
+
+    Args:
+        train_steps: runs the given number of gradient steps.
+        difference: returns the current output difference δ.
+        tolerance: Γ.
+        max_steps: cap on the extra steps.
+        check_every: steps between two evaluations of δ.
+
+    Returns:
+        ``(extra_steps, δ)`` at the end.
+    """
+    done, delta = 0, difference()
+    while delta > tolerance and done < max_steps:
+        n = min(check_every, max_steps - done)
+        train_steps(n)
+        done += n
+        delta = difference()
+    return done, delta
+
+
+def fit_task(
+    policy: nn.Module,
+    method: Method,
+    data_source: DataSource,
+    steps: int,
+    batch_size: int,
+    lr: float,
+    *,
+    weight_decay: float = 0.0,
+    grad_clip: float | None = None,
+    log_every: int = 100,
+    log_fn: Callable[[int, dict[str, float]], None] | None = None,
+) -> dict[str, float]:
+    """Trains ``policy`` on one task with ``method``'s losses; then applies the method's Γ.
+
+    Builds a fresh Adam over the parameters that require gradients (so call it after
+    ``method.before_task`` grew or froze the policy). Each step samples a batch, runs one forward
+    pass, sums every ``loss*`` entry of ``method.loss`` and ``method.extra_losses`` and steps.
+
+    Args:
+        policy: the TensorDict policy.
+        method: its continual method (losses, Γ settings).
+        data_source: what ``method.train_data`` returned.
+        steps: gradient steps before the tolerance check.
+        batch_size: samples per step.
+        lr: Adam learning rate.
+        weight_decay: Adam weight decay.
+        grad_clip: max global gradient norm (``None``: no clipping).
+        log_every: steps between two calls of ``log_fn``.
+        log_fn: ``log_fn(step, {"train/loss_bc": …})`` with means since the previous call.
+
+    Returns:
+        ``steps`` and ``extra_steps`` (Γ), ``loss_*`` means over the last ``log_every`` steps,
+        ``output_difference`` (when Γ is on), ``seconds`` and ``samples_per_s``.
+    """
+    params = [p for p in policy.parameters() if p.requires_grad]
+    require(len(params) > 0, "policy", "no trainable parameters (was everything frozen?)")
+    optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+    window: dict[str, list[float]] = defaultdict(list)
+    last: dict[str, float] = {}
+    state = {"step": 0}
+
+    def train_steps(n: int) -> None:
+        for _ in range(n):
+            batch = data_source.sample(batch_size)
+            output = forward(policy, batch)
+            losses = {**method.loss(batch, output, policy), **method.extra_losses(batch, policy, output)}
+            total = sum(v for k, v in losses.items() if k.startswith("loss"))
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            if grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(params, grad_clip)
+            optimizer.step()
+            state["step"] += 1
+            for k, v in losses.items():
+                window[k].append(float(v.detach()))
+            window["loss"].append(float(total.detach()))
+            if state["step"] % log_every == 0:
+                last.clear()
+                last.update({k: sum(v) / len(v) for k, v in window.items()})
+                window.clear()
+                if log_fn is not None:
+                    log_fn(state["step"], {f"train/{k}": v for k, v in last.items()})
+
+    start = time.perf_counter()
+    train_steps(steps)
+    stats: dict[str, float] = {"steps": steps, "extra_steps": 0}
+    if method.tolerance is not None:
+        extra, delta = train_until_within_tolerance(
+            train_steps,
+            lambda: output_difference(policy, method, data_source, batch_size),
+            method.tolerance,
+            method.tolerance_max_steps,
+            method.tolerance_check_every,
+        )
+        stats.update(extra_steps=extra, output_difference=delta)
+    seconds = time.perf_counter() - start
+    if window:
+        last = {k: sum(v) / len(v) for k, v in window.items()}
+    stats.update(last)
+    stats.update(seconds=seconds, samples_per_s=state["step"] * batch_size / max(seconds, 1e-9))
+    return stats

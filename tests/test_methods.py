@@ -1,0 +1,401 @@
+"""Continual methods: losses by hand, EWC, OWL's bandit, Γ, configs, and a toy stream with a known answer."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hydra.utils import instantiate
+from tensordict import TensorDict
+
+from mope import metrics
+from mope.cl_baselines import (
+    METHODS,
+    ExpWeights,
+    Method,
+    diagonal_fisher,
+    fit_task,
+    gate_entropy,
+    imitation_error,
+    make_method,
+    train_until_within_tolerance,
+)
+from mope.cl_baselines.train import forward
+from mope.config import ConfigError, compose
+from mope.modules import make_policy
+from mope.replay import ContinualReplay, UnionSource, make_task_buffer
+
+OBS, ACT = 9, 2
+
+
+def _buffer(n: int = 64, shift: float = 0.0, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, OBS, generator=g) + shift
+    return make_task_buffer(
+        TensorDict({"observation": obs, "action": torch.tanh(obs[:, :ACT] + shift)}, [n]), seed=seed
+    )
+
+
+# --- losses -----------------------------------------------------------------------------------
+
+
+def _mope_batch():
+    batch = TensorDict({"action": torch.tensor([[0.5, -0.5], [0.0, 1.0]])}, [2])
+    experts = torch.tensor([[[0.4, -0.5], [1.0, 0.0]], [[0.0, 0.0], [0.2, 0.8]]])  # [B, M, A]
+    weights = torch.tensor([[0.75, 0.25], [0.5, 0.5]])
+    mixed = (weights.unsqueeze(-1) * experts).sum(-2)
+    output = TensorDict({"action": mixed, "gate_weights": weights, "expert_actions": experts}, [2])
+    return batch, output
+
+
+def test_mope_weighted_loss_is_eq13_by_hand():
+    batch, output = _mope_batch()
+    # Sample 0: 0.75·(0.1² + 0²) + 0.25·(0.5² + 0.5²); sample 1: 0.5·(0² + 1²) + 0.5·(0.2² + 0.2²).
+    hand = ((0.75 * 0.01 + 0.25 * 0.5) + (0.5 * 1.0 + 0.5 * 0.08)) / 2
+    loss = make_method("mope", loss="weighted").loss(batch, output, None)["loss_bc"]
+    assert float(loss) == pytest.approx(hand)
+
+
+def test_mope_mixed_loss_is_the_mse_of_the_mixed_action_by_hand():
+    batch, output = _mope_batch()
+    # Mixed actions: [0.55, -0.375] and [0.1, 0.4].
+    hand = ((0.05**2 + 0.125**2) + (0.1**2 + 0.6**2)) / 2
+    loss = make_method("mope", loss="mixed").loss(batch, output, None)["loss_bc"]
+    assert float(loss) == pytest.approx(hand)
+    assert float(make_method("finetune").loss(batch, output, None)["loss_bc"]) == pytest.approx(hand)
+
+
+def test_kl_imitation_losses():
+    batch = TensorDict(
+        {"action_loc": torch.tensor([[0.2, -0.1]]), "action_scale": torch.tensor([[0.5, 0.1]])}, [1]
+    )
+    action = torch.tensor([[0.3, 0.1]])
+    expert = torch.distributions.Normal(batch["action_loc"], batch["action_scale"])
+    # Deterministic policy: Gaussian NLL of its action under the expert's distribution,
+    # before the tanh (the dataset's convention) or as given.
+    nll_pre = -expert.log_prob(torch.atanh(action)).sum(-1)
+    torch.testing.assert_close(imitation_error(action, batch, "kl"), nll_pre)
+    nll = -expert.log_prob(action).sum(-1)
+    torch.testing.assert_close(imitation_error(action, batch, "kl", pre_tanh=False), nll)
+    # Gaussian policy: KL(expert || policy), with the policy's loc = atanh(action) pre-tanh.
+    scale = torch.tensor([[0.4, 0.2]])
+    policy = torch.distributions.Normal(torch.atanh(action), scale)
+    kl = torch.distributions.kl_divergence(expert, policy).sum(-1)
+    torch.testing.assert_close(imitation_error(action, batch, "kl", scale=scale), kl)
+    # Per-expert actions [B, M, A] broadcast against [B, A] targets.
+    per_expert = imitation_error(torch.stack([action, -action], 1), batch, "kl")
+    assert per_expert.shape == (1, 2)
+    torch.testing.assert_close(per_expert[:, 0], nll_pre)
+    with pytest.raises(ConfigError, match="method.imitation"):
+        imitation_error(action, batch, "l1")
+    with pytest.raises(ConfigError, match="method.imitation"):
+        make_method("finetune", imitation="l1")
+
+
+def test_kl_imitation_trains_a_policy_toward_the_expert_mean():
+    torch.manual_seed(0)
+    obs = torch.randn(128, OBS)
+    loc = 0.5 * obs[:, :ACT]
+    data = TensorDict(
+        {"observation": obs, "action": torch.tanh(loc), "action_loc": loc, "action_scale": torch.full_like(loc, 0.3)},
+        [128],
+    )
+    policy = make_policy("mlp", OBS, ACT, hidden_sizes=[32])
+    method = make_method("finetune", imitation="kl")
+    fit_task(policy, method, make_task_buffer(data, seed=0), steps=300, batch_size=32, lr=3e-3)
+    with torch.no_grad():
+        err = (policy(data.select("observation"))["action"] - data["action"]).pow(2).sum(-1).mean()
+    assert float(err) < 0.05
+
+
+def test_gate_entropy_penalty():
+    uniform = torch.full((4, 3), 1 / 3)
+    assert torch.allclose(gate_entropy(uniform), torch.full((4,), math.log(3)))
+    assert float(gate_entropy(torch.tensor([[1.0, 0.0]]))[0]) == pytest.approx(0.0, abs=1e-9)
+    _, output = _mope_batch()
+    extra = make_method("mope", entropy_weight=0.5).extra_losses(None, None, output)
+    assert float(extra["loss_gate_entropy"]) == pytest.approx(0.5 * float(gate_entropy(output["gate_weights"]).mean()))
+    assert make_method("mope").extra_losses(None, None, output) == {}
+
+
+def test_forward_leaves_the_batch_untouched():
+    policy = make_policy("mlp", OBS, ACT, hidden_sizes=[8])
+    batch = _buffer().sample(5)
+    target = batch["action"].clone()
+    out = forward(policy, batch)
+    assert torch.equal(batch["action"], target) and not torch.equal(out["action"], target)
+
+
+# --- EWC ---------------------------------------------------------------------------------------
+
+
+def test_diagonal_fisher_matches_per_sample_autograd():
+    torch.manual_seed(0)
+    net = make_policy("mlp", OBS, ACT, hidden_sizes=[5, 4]).module
+    obs = torch.randn(12, OBS)
+    params = dict(net.named_parameters())
+    fisher = diagonal_fisher(net, obs, params, sigma=0.5, max_chunk_elements=200)  # several chunks
+    brute = {k: torch.zeros_like(p) for k, p in params.items()}
+    for i in range(len(obs)):
+        for d in range(ACT):
+            net.zero_grad()
+            net(obs[i : i + 1])[0, d].backward()
+            for k, p in params.items():
+                brute[k] += p.grad.pow(2)
+    for k in params:
+        torch.testing.assert_close(fisher[k], brute[k] / (len(obs) * 0.25))
+        assert not fisher[k].requires_grad
+
+
+def test_ewc_penalty_is_zero_on_task0_and_positive_after():
+    torch.manual_seed(0)
+    policy = make_policy("mlp", OBS, ACT, hidden_sizes=[16])
+    ewc = make_method("ewc", ewc_lambda=10.0, fisher_samples=32)
+    buffers = [_buffer(shift=s, seed=int(s)) for s in (0.0, 2.0)]
+    fit_task(policy, ewc, buffers[0], steps=10, batch_size=16, lr=1e-2)
+    assert float(ewc.extra_losses(None, policy, None)["loss_ewc"]) == 0.0
+    ewc.after_task(0, policy, buffers[0])
+    assert float(ewc.extra_losses(None, policy, None)["loss_ewc"].detach()) == 0.0  # still at the anchor
+    stats = fit_task(policy, ewc, buffers[1], steps=10, batch_size=16, lr=1e-2)
+    assert stats["loss_ewc"] > 0 and float(ewc.extra_losses(None, policy, None)["loss_ewc"].detach()) > 0
+    ewc.after_task(1, policy, buffers[1])
+    assert len(ewc.consolidated) == 2
+    online = make_method("ewc", mode="online", gamma=0.5, fisher_samples=32)
+    online.after_task(0, policy, buffers[0])
+    first = {k: v.clone() for k, v in online.consolidated[0][0].items()}
+    online.after_task(1, policy, buffers[1])
+    assert len(online.consolidated) == 1
+    k = next(iter(first))
+    assert torch.all(online.consolidated[0][0][k] >= 0.5 * first[k] - 1e-12)
+
+
+# --- OWL ---------------------------------------------------------------------------------------
+
+
+def test_exp_weights_bandit_finds_the_best_arm():
+    rng = np.random.default_rng(0)
+    bandit = ExpWeights(3, lr=1.0, decay=0.9, epsilon=0.1, seed=0)
+    for _ in range(150):
+        bandit.update((1.0 if bandit.arm == 2 else 0.0) + 0.1 * rng.standard_normal())
+        bandit.sample()
+    assert bandit.probabilities.argmax() == 2
+    assert np.mean(np.array(bandit.choices[-50:]) == 2) > 0.7
+
+
+def test_owl_picks_the_head_whose_returns_are_best_without_a_task_label():
+    torch.manual_seed(0)
+    policy = make_policy("owl", OBS, ACT, hidden_sizes=[8])
+    owl = make_method("owl", seed=0)
+    for task in range(3):
+        policy = owl.before_task(task, policy)
+        assert policy.num_heads == task + 1 and policy.head == task
+    goal = policy.module.all_heads(torch.zeros(1, OBS))[0, 1].detach()  # head 1 drives best
+    owl.begin_eval(policy)
+    td = TensorDict({"observation": torch.zeros(OBS)}, [])
+    for _ in range(150):
+        action = owl.act(policy, td.copy())["action"]
+        owl.observe_episode(-float((action - goal).norm()))  # the episode's return
+    assert owl.bandit.probabilities.argmax() == 1
+    assert np.mean(np.array(owl.bandit.choices[-50:]) == 1) > 0.7
+
+
+def test_owl_concurrent_episodes_each_use_their_own_head():
+    torch.manual_seed(0)
+    policy = make_policy("owl", OBS, ACT, hidden_sizes=[8])
+    owl = make_method("owl", seed=0, bandit_epsilon=1.0)  # uniform draws
+    for task in range(3):
+        owl.before_task(task, policy)
+    owl.begin_eval(policy)
+    for slot in range(4):
+        owl.begin_episode(slot)
+    while len(set(owl._arms.values())) < 2:  # make sure the batch mixes heads
+        owl.begin_episode(3)
+    obs = torch.randn(4, OBS)
+    out = owl.act(policy, TensorDict({"observation": obs}, [4]), slots=[0, 1, 2, 3])
+    every = policy.module.all_heads(obs)
+    for row, slot in enumerate(range(4)):
+        torch.testing.assert_close(out["action"][row], every[row, owl._arms[slot]])
+    owl.observe_episode(1.0, slot=2)
+    assert 2 not in owl._arms and len(owl.bandit.feedback) == 1
+    with pytest.raises(ConfigError, match="slot 2"):
+        owl.observe_episode(1.0, slot=2)
+
+
+def test_owl_regularises_only_the_trunk():
+    policy = make_policy("owl", OBS, ACT, hidden_sizes=[8, 8])
+    owl = make_method("owl", fisher_samples=16)
+    owl.before_task(0, policy)
+    owl.after_task(0, policy, _buffer())
+    names = set(owl.consolidated[0][0])
+    assert names and all(k.startswith("trunk.") for k in names)
+    with pytest.raises(ConfigError, match="multi-head"):
+        owl.before_task(1, make_policy("mlp", OBS, ACT))
+
+
+# --- growing methods, registry, Γ ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["mope", "pen"])
+def test_growing_methods_add_an_expert_per_task_and_freeze(name):
+    policy = make_policy(name, OBS, ACT, hidden_sizes=[8])
+    method = make_method(name)
+    for task in range(3):
+        policy = method.before_task(task, policy)
+        assert policy.num_experts == task + 1 and policy.module.columns.num_frozen == task
+        method.after_task(task, policy, _buffer())
+        assert policy.module.columns.num_frozen == task + 1
+    with pytest.raises(ConfigError, match="policy"):
+        method.before_task(1, make_policy("mlp", OBS, ACT))
+
+
+def test_mope_least_squares_option_fits_the_new_expert():
+    torch.manual_seed(0)
+    policy = make_policy("mope", OBS, ACT, hidden_sizes=[32])
+    method = make_method("mope", least_squares=True, least_squares_samples=256)
+    buffer = _buffer(256)
+    source = method.train_data(0, buffer, None)
+    batch = buffer.sample(256)
+    with torch.no_grad():
+        before = float(method.imitation_error(forward(policy, batch)["action"], batch).mean())
+        method.after_task(0, policy, buffer)
+        after = float(method.imitation_error(forward(policy, batch)["action"], batch).mean())
+    assert source is method._source and after < 0.5 * before
+
+
+def test_joint_trains_on_every_task_so_far():
+    joint = make_method("joint", seed=0)
+    buffers = [_buffer(seed=s) for s in range(3)]
+    for task, buffer in enumerate(buffers):
+        source = joint.train_data(task, buffer, None)
+    assert isinstance(source, UnionSource) and source.sources == buffers
+
+
+def test_registry_and_method_configs():
+    assert set(METHODS) == {"finetune", "joint", "er", "ewc", "owl", "pen", "mope"}
+    with pytest.raises(ConfigError, match="method.name"):
+        make_method("lwf")
+    with pytest.raises(ConfigError, match="method.loss"):
+        make_method("mope", loss="l1")
+    for name in METHODS:
+        cfg = compose([f"+method={name}"])
+        method = instantiate(cfg.method)
+        assert isinstance(method, METHODS[name]) and isinstance(method, Method)
+        policy = instantiate(compose([f"+policy={method.policy_name}"]).policy)(obs_dim=OBS, action_dim=ACT)
+        method.before_task(0, policy)
+
+
+def test_train_until_within_tolerance_stops_at_gamma_or_the_cap():
+    deltas = iter([1.0, 0.5, 0.2, 0.05, 0.01])
+    trained = []
+    extra, delta = train_until_within_tolerance(trained.append, lambda: next(deltas), 0.1, 1000, 10)
+    assert (extra, delta, trained) == (30, 0.05, [10, 10, 10])
+    extra, delta = train_until_within_tolerance(trained.append, lambda: 1.0, 0.1, 25, 10)
+    assert (extra, trained[-3:]) == (25, [10, 10, 5])
+    extra, _ = train_until_within_tolerance(trained.append, lambda: 0.0, 0.1, 25, 10)
+    assert extra == 0
+
+
+def test_fit_task_applies_the_tolerance_and_logs():
+    torch.manual_seed(0)
+    policy = make_policy("mope", OBS, ACT, hidden_sizes=[16])
+    method = make_method("mope", tolerance=1e-9, tolerance_max_steps=20, tolerance_check_every=10)
+    logged = []
+    stats = fit_task(policy, method, _buffer(), steps=10, batch_size=8, lr=1e-3, log_every=5,
+                     log_fn=lambda step, values: logged.append((step, values)))
+    assert stats["extra_steps"] == 20 and stats["output_difference"] > 1e-9
+    assert [s for s, _ in logged] == [5, 10, 15, 20, 25, 30] and "train/loss_bc" in logged[0][1]
+    assert stats["samples_per_s"] > 0
+
+
+# --- a toy continual stream with a known answer ---------------------------------------------------
+
+TOY_OBS = 259
+
+
+def _toy_stream(seed: int = 0, n_train: int = 512, n_test: int = 256):
+    """3 tasks: inputs from distinct clusters, targets tanh(offset_k + A_k (x − μ_k)) per task."""
+    g = torch.Generator().manual_seed(seed)
+    offsets = torch.tensor([[0.6, -0.6], [-0.6, 0.6], [0.6, 0.6]])
+    train, test = [], []
+    for k in range(3):
+        mu = 0.15 * torch.randn(TOY_OBS, generator=g)
+        A = 3 * torch.randn(ACT, TOY_OBS, generator=g) / TOY_OBS**0.5
+
+        def sample(n):
+            x = mu + 0.1 * torch.randn(n, TOY_OBS, generator=g)
+            y = torch.tanh(torch.atanh(offsets[k]) + (x - mu) @ A.T)
+            return TensorDict({"observation": x, "action": y}, [n])
+
+        train.append(sample(n_train))
+        test.append(sample(n_test))
+    return train, test
+
+
+def _run_stream(name: str, policy_name: str, seed: int = 0, **cfg) -> np.ndarray:
+    """Success matrix R[t, j]: share of test samples of task j with squared error < 0.2 after task t."""
+    torch.manual_seed(seed)
+    train, test = _toy_stream(seed)
+    policy = make_policy(policy_name, TOY_OBS, ACT, hidden_sizes=[64, 64])
+    method = make_method(name, **cfg)
+    replay = ContinualReplay(history_size=256, seed=seed)
+    R = np.zeros((3, 3))
+    for t in range(3):
+        current = replay.task_buffer(t, train[t])
+        policy = method.before_task(t, policy)
+        fit_task(policy, method, method.train_data(t, current, replay.history), steps=200, batch_size=64, lr=1e-3)
+        method.after_task(t, policy, current)
+        replay.add_to_history(t)
+        with torch.no_grad():
+            for j in range(3):
+                err = (forward(policy, test[j])["action"] - test[j]["action"]).pow(2).sum(-1)
+                R[t, j] = float((err < 0.2).float().mean())
+    return R
+
+
+@pytest.fixture(scope="module")
+def finetune_matrix():
+    return _run_stream("finetune", "mlp")
+
+
+def test_toy_stream_finetune_learns_each_task_then_forgets(finetune_matrix):
+    R = finetune_matrix
+    assert np.diag(R).min() > 0.85  # every task is learnt when it is trained
+    assert metrics.forgetting(R) > 0.2
+
+
+@pytest.mark.parametrize(
+    "name, policy_name, cfg, max_forgetting",
+    [
+        ("er", "mlp", {"seed": 0}, 0.1),
+        # Diagonal EWC is the weakest here (0.06 at this seed, 0.0–0.15 over seeds 0–3).
+        ("ewc", "mlp", {"ewc_lambda": 100.0}, 0.15),
+        ("mope", "mope", {"seed": 0}, 0.1),
+    ],
+)
+def test_toy_stream_methods_forget_less_than_finetune(finetune_matrix, name, policy_name, cfg, max_forgetting):
+    R = _run_stream(name, policy_name, **cfg)
+    assert np.diag(R).min() > 0.85
+    assert metrics.forgetting(R) < max_forgetting
+    assert metrics.forgetting(R) < 0.5 * metrics.forgetting(finetune_matrix)
+    assert metrics.final_success(R) > metrics.final_success(finetune_matrix) + 0.1
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_smoke_growing_policy_replay_and_ewc_on_cuda():
+    """Smoke test: growth, reservoir replay, EWC and eq. 14 keep every tensor on the GPU."""
+    replay = ContinualReplay(history_size=32, seed=0, device="cuda")
+    for name in ("mope", "ewc", "owl"):
+        method = make_method(name, **({"least_squares": True, "least_squares_samples": 64} if name == "mope" else {}))
+        policy = make_policy(method.policy_name, OBS, ACT, hidden_sizes=[8]).to("cuda")
+        for task in range(2):
+            data = _buffer(seed=task).sample(64)
+            current = replay.task_buffer(task, data.exclude("index"))
+            policy = method.before_task(task, policy)
+            fit_task(policy, method, method.train_data(task, current, replay.history), 3, 8, 1e-3)
+            method.after_task(task, policy, current)
+            replay.add_to_history(task)
+        assert all(p.is_cuda for p in policy.parameters())
+        out = method.act(policy, TensorDict({"observation": torch.rand(2, OBS, device="cuda")}, [2]))
+        assert out["action"].is_cuda
