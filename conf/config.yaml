@@ -9,6 +9,10 @@ defaults:
   - scenarios@scenarios.circular: circular
   - scenarios@scenarios.roundabout: roundabout
   - scenarios@scenarios.urban: urban
+  - tasks: paper
+  - policy: mope
+  - method: mope
+  - replay: default
   - expert: sac
   - dataset: default
   - logger: tensorboard
@@ -28,3 +32,29 @@ demo:
   episodes: 1
   # Cap on steps per demo episode (the scenario horizon applies too).
   max_steps: 400
+
+# Names result folders of sweeps; experiment configs set it.
+experiment_name: default
+
+# The continual loop (stage=continual, mope/continual.py). The task stream is `tasks.order`
+# (group conf/tasks/: `tasks=reverse`, or `tasks.order=[circular,roundabout]`).
+continual:
+  # Gradient steps per task (before Algorithm 1's tolerance, if the method sets one), batch size, Adam.
+  steps_per_task: 5000
+  batch_size: 512
+  lr: 1.0e-3
+  weight_decay: 0.0
+  grad_clip: null
+  log_every: 100
+  # Fixed result folder, so running the same command again resumes at the first unfinished task.
+  out_dir: runs/continual/${experiment_name}/${env.backend}/${tasks.name}/${method.name}/seed=${seed}
+  progress: true
+  eval:
+    # Held-out episodes per scenario after every task (the first `episodes` eval seeds of each scenario).
+    episodes: 20
+    # Simulator worker processes (one env each); actions are batched across them.
+    num_workers: 2
+    # Scenarios evaluated after every task (null: the task stream's).
+    scenarios: null
+    # Also evaluate the untrained policy (the b_i of GEM's forward transfer).
+    initial: true

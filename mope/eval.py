@@ -142,106 +142,150 @@ class _RemoteWorker:
         return reply
 
 
+class EpisodeRunner:
+    """A pool of simulator worker processes that plays evaluation episodes for an :class:`Actor`.
+
+    The workers live until :meth:`close` (or the end of a ``with`` block), so consecutive calls of
+    :meth:`run` (one per scenario, one per task) pay the process start-up once.
+
+    Args:
+        backend: ``metadrive`` or ``highway``.
+        env_cfg: backend options.
+        num_workers: simulator processes (0: play in this process, one episode at a time).
+    """
+
+    def __init__(self, backend: str, env_cfg: dict | None = None, num_workers: int = 2):
+        self.backend = backend
+        self.env_cfg = {k: v for k, v in dict(env_cfg or {}).items() if k != "backend"}
+        self.num_workers = int(num_workers)
+        self._workers: list = []
+
+    def _ensure_workers(self, n: int) -> list:
+        if self.num_workers <= 0:
+            if not self._workers:
+                self._workers = [_LocalWorker(self.backend, self.env_cfg)]
+            return self._workers
+        ctx = mp.get_context("spawn")
+        while len(self._workers) < min(self.num_workers, n):
+            self._workers.append(_RemoteWorker(ctx, self.backend, self.env_cfg))
+        return self._workers[: min(self.num_workers, n)]
+
+    def run(
+        self,
+        actor: Actor,
+        jobs: Sequence[tuple[ScenarioSpec, int]],
+        record_observations: bool = False,
+        max_steps: int | None = None,
+        progress: bool = True,
+        desc: str = "eval episodes",
+    ) -> list[EpisodeResult]:
+        """Plays one episode per ``(spec, scenario_seed)`` job and returns their results in job order.
+
+        Args:
+            actor: the policy under evaluation.
+            jobs: episodes to play; seeds must lie in each spec's ``eval_seeds``.
+            record_observations: keep each episode's observations (for data aggregation).
+            max_steps: cap on steps per episode (the scenario horizon applies anyway).
+            progress: show a tqdm bar over episodes.
+            desc: the bar's label.
+        """
+        from tqdm.auto import tqdm
+
+        if not jobs:
+            return []
+        order = sorted(range(len(jobs)), key=lambda i: jobs[i][0].name)  # keep a worker on one scenario
+        pending = [(i, jobs[i][0].to_dict(), jobs[i][0].name, int(jobs[i][1])) for i in order]
+        workers = self._ensure_workers(len(jobs))
+        results: list[EpisodeResult | None] = [None] * len(jobs)
+        state: dict[int, dict[str, Any]] = {}  # slot -> running episode
+        bar = tqdm(total=len(jobs), desc=desc, disable=not progress, leave=False)
+
+        def start(slot: int) -> None:
+            if not pending:
+                return
+            held = getattr(workers[slot], "scenario", None)
+            pick = next((k for k, job in enumerate(pending) if job[2] == held), 0)
+            index, spec, name, seed = pending.pop(pick)
+            workers[slot].send(("reset", (spec, seed)))
+            workers[slot].scenario = name
+            state[slot] = dict(index=index, name=name, seed=seed, obs=None, ret=0.0, steps=0, seen=[])
+            actor.begin_episode(slot)
+
+        try:
+            for slot in range(len(workers)):
+                start(slot)
+            for slot in list(state):
+                state[slot]["obs"] = workers[slot].recv()
+            while state:
+                slots = sorted(state)
+                obs = np.stack([state[s]["obs"] for s in slots]).astype(np.float32)
+                actions = np.asarray(actor.act(obs, slots), dtype=np.float32)
+                for k, slot in enumerate(slots):
+                    if record_observations:
+                        state[slot]["seen"].append(state[slot]["obs"])
+                    workers[slot].send(("step", actions[k]))
+                restarted = []
+                for slot in slots:
+                    ob, reward, done, outcome = workers[slot].recv()
+                    ep = state[slot]
+                    ep["obs"], ep["ret"], ep["steps"] = ob, ep["ret"] + reward, ep["steps"] + 1
+                    if done or (max_steps is not None and ep["steps"] >= max_steps):
+                        result = EpisodeResult(
+                            scenario=ep["name"], scenario_seed=ep["seed"], return_=ep["ret"], length=ep["steps"],
+                            route_completion=outcome["route_completion"],
+                            observations=np.stack(ep["seen"]) if record_observations else None,
+                            **{k: outcome[k] for k in OUTCOME_KEYS},
+                        )
+                        if not done:
+                            result.timeout = True
+                        actor.end_episode(slot, result)
+                        results[ep["index"]] = result
+                        del state[slot]
+                        bar.update(1)
+                        start(slot)
+                        if slot in state:
+                            restarted.append(slot)
+                for slot in restarted:
+                    state[slot]["obs"] = workers[slot].recv()
+        except BaseException:
+            self.close()  # workers may be mid-episode: never reuse them
+            raise
+        finally:
+            bar.close()
+        return results  # type: ignore[return-value]
+
+    def close(self) -> None:
+        """Stops the worker processes."""
+        for w in self._workers:
+            try:
+                w.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for w in self._workers:
+            if isinstance(w, _RemoteWorker):
+                w.proc.join(timeout=10)
+                if w.proc.is_alive():
+                    w.proc.terminate()
+        self._workers = []
+
+    def __enter__(self) -> "EpisodeRunner":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def run_episodes(
     actor: Actor,
     jobs: Sequence[tuple[ScenarioSpec, int]],
     backend: str,
     env_cfg: dict | None = None,
     num_workers: int = 2,
-    record_observations: bool = False,
-    max_steps: int | None = None,
-    progress: bool = True,
+    **kwargs: Any,
 ) -> list[EpisodeResult]:
-    """Plays one episode per ``(spec, scenario_seed)`` job with ``actor`` and returns their results.
-
-    Args:
-        actor: the policy under evaluation.
-        jobs: episodes to play; seeds must lie in each spec's ``eval_seeds``.
-        backend: ``metadrive`` or ``highway``.
-        env_cfg: backend options.
-        num_workers: simulator processes (0: play in this process, one episode at a time).
-        record_observations: keep each episode's observations (for data aggregation).
-        max_steps: cap on steps per episode (the scenario horizon applies anyway).
-        progress: show a tqdm bar over episodes.
-
-    Returns:
-        Results in the order of ``jobs``.
-    """
-    from tqdm.auto import tqdm
-
-    env_cfg = {k: v for k, v in dict(env_cfg or {}).items() if k != "backend"}
-    order = sorted(range(len(jobs)), key=lambda i: jobs[i][0].name)  # keep a worker on one scenario
-    pending = [(i, jobs[i][0].to_dict(), jobs[i][0].name, int(jobs[i][1])) for i in order]
-    if num_workers > 0:
-        ctx = mp.get_context("spawn")
-        workers = [_RemoteWorker(ctx, backend, env_cfg) for _ in range(min(num_workers, len(jobs)))]
-    else:
-        workers = [_LocalWorker(backend, env_cfg)]
-    results: list[EpisodeResult | None] = [None] * len(jobs)
-    state: dict[int, dict[str, Any]] = {}  # slot -> running episode
-    last_scenario: dict[int, str] = {}
-    bar = tqdm(total=len(jobs), desc="eval episodes", disable=not progress, leave=False)
-
-    def start(slot: int) -> None:
-        if not pending:
-            return
-        # Prefer a job of the scenario this worker already holds.
-        pick = next((k for k, job in enumerate(pending) if job[2] == last_scenario.get(slot)), 0)
-        index, spec, name, seed = pending.pop(pick)
-        workers[slot].send(("reset", (spec, seed)))
-        last_scenario[slot] = name
-        state[slot] = dict(index=index, name=name, seed=seed, obs=None, ret=0.0, steps=0, seen=[])
-        actor.begin_episode(slot)
-
-    try:
-        for slot in range(len(workers)):
-            start(slot)
-        for slot in list(state):
-            state[slot]["obs"] = workers[slot].recv()
-        while state:
-            slots = sorted(state)
-            obs = np.stack([state[s]["obs"] for s in slots]).astype(np.float32)
-            actions = np.asarray(actor.act(obs, slots), dtype=np.float32)
-            for k, slot in enumerate(slots):
-                if record_observations:
-                    state[slot]["seen"].append(state[slot]["obs"])
-                workers[slot].send(("step", actions[k]))
-            restarted = []
-            for slot in slots:
-                ob, reward, done, outcome = workers[slot].recv()
-                ep = state[slot]
-                ep["obs"], ep["ret"], ep["steps"] = ob, ep["ret"] + reward, ep["steps"] + 1
-                if done or (max_steps is not None and ep["steps"] >= max_steps):
-                    result = EpisodeResult(
-                        scenario=ep["name"], scenario_seed=ep["seed"], return_=ep["ret"], length=ep["steps"],
-                        route_completion=outcome["route_completion"],
-                        observations=np.stack(ep["seen"]) if record_observations else None,
-                        **{k: outcome[k] for k in OUTCOME_KEYS},
-                    )
-                    if not done:
-                        result.timeout = True
-                    actor.end_episode(slot, result)
-                    results[ep["index"]] = result
-                    del state[slot]
-                    bar.update(1)
-                    start(slot)
-                    if slot in state:
-                        restarted.append(slot)
-            for slot in restarted:
-                state[slot]["obs"] = workers[slot].recv()
-    finally:
-        bar.close()
-        for w in workers:
-            try:
-                w.send(("close", None))
-            except (BrokenPipeError, OSError):
-                pass
-        for w in workers:
-            if isinstance(w, _RemoteWorker):
-                w.proc.join(timeout=10)
-                if w.proc.is_alive():
-                    w.proc.terminate()
-    return results  # type: ignore[return-value]
+    """One-shot :meth:`EpisodeRunner.run` (starts and stops its own workers)."""
+    with EpisodeRunner(backend, env_cfg, num_workers) as runner:
+        return runner.run(actor, jobs, **kwargs)
 
 
 def summarize(results: Iterable[EpisodeResult]) -> dict[str, dict[str, float]]:

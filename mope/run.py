@@ -18,6 +18,9 @@ from mope.config import check_choice
 #: stage name -> "module:function".
 STAGES: dict[str, str] = {
     "demo": "mope.demo:run_demo",
+    "expert": "mope.experts.trainer:train_expert",
+    "collect": "mope.experts.datasets:run_collect",
+    "continual": "mope.continual:run_continual",
 }
 
 

@@ -1,7 +1,11 @@
 # Joint training on every task's data so far (upper bound).
+defaults:
+  # The network this method trains (`policy=<name>` on the command line replaces it).
+  - override /policy@_global_.policy: mlp
+  - _self_
+
 _target_: mope.cl_baselines.make_method
 name: joint
-policy: mlp
 # Imitation loss: mse (eq. 5) | kl (needs action_loc / action_scale in the data).
 imitation: mse
 # Batch key of the expert action (the mse target).

@@ -1,7 +1,11 @@
 # MoPE (Algorithm 1): new column + gate output per task, old columns frozen, trained on W~_i.
+defaults:
+  # The network this method trains (`policy=<name>` on the command line replaces it).
+  - override /policy@_global_.policy: mope
+  - _self_
+
 _target_: mope.cl_baselines.make_method
 name: mope
-policy: mope
 # Imitation loss: mse (eq. 5) | kl (needs action_loc / action_scale in the data).
 imitation: mse
 # Batch key of the expert action (the mse target).

@@ -1,8 +1,12 @@
 # OWL: per-task heads, EWC on the shared trunk, an exponential-weights bandit over heads at test
 # time driven by episode returns (no task label).
+defaults:
+  # The network this method trains (`policy=<name>` on the command line replaces it).
+  - override /policy@_global_.policy: owl
+  - _self_
+
 _target_: mope.cl_baselines.make_method
 name: owl
-policy: owl
 # Imitation loss: mse (eq. 5) | kl (needs action_loc / action_scale in the data).
 imitation: mse
 # Batch key of the expert action (the mse target).

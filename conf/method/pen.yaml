@@ -1,7 +1,11 @@
 # PEN: a new progressive column per task, no gate (the MoPE ablation); trains on W~_i.
+defaults:
+  # The network this method trains (`policy=<name>` on the command line replaces it).
+  - override /policy@_global_.policy: pen
+  - _self_
+
 _target_: mope.cl_baselines.make_method
 name: pen
-policy: pen
 # Imitation loss: mse (eq. 5) | kl (needs action_loc / action_scale in the data).
 imitation: mse
 # Batch key of the expert action (the mse target).

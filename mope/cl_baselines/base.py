@@ -124,5 +124,18 @@ class Method:
     def observe_episode(self, return_: float, slot: int = 0) -> None:
         """Feedback at the end of the test episode in ``slot`` (OWL's bandit learns from it)."""
 
+    # --- checkpointing ------------------------------------------------------------------
+    #: Attributes that hold data sources: not checkpointed, rebuilt when the loop replays the
+    #: stream's ``train_data`` calls on resume.
+    data_attributes: tuple[str, ...] = ()
+
+    def state_dict(self) -> dict:
+        """The method's learned state (EWC's Fisher and anchors, OWL's bandit…), for a checkpoint."""
+        return {k: v for k, v in vars(self).items() if k not in self.data_attributes}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restores what :meth:`state_dict` returned."""
+        vars(self).update(state)
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(policy={self.policy_name!r}, imitation={self.imitation!r})"

@@ -14,6 +14,8 @@ class Joint(Method):
         **kwargs: see :class:`~mope.cl_baselines.base.Method`.
     """
 
+    data_attributes = ("_seen",)
+
     def __init__(self, seed: int | None = None, **kwargs) -> None:
         super().__init__(**kwargs)
         self.seed = seed

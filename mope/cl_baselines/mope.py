@@ -32,6 +32,8 @@ class MoPE(PEN):
 
     default_policy = "mope"
 
+    data_attributes = ("_source",)
+
     def __init__(
         self,
         loss: str = "weighted",

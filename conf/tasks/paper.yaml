@@ -1,0 +1,3 @@
+# The paper's stream (§IV-B): intersection → circular → roundabout.
+name: paper
+order: [intersection, circular, roundabout]

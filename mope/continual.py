@@ -1,0 +1,360 @@
+"""``stage=continual``: the continual-learning loop of Algorithm 1, for every method.
+
+For each task of the stream (``tasks.order``): build W̃_i (the task's expert dataset and the
+reservoir of earlier tasks' data), let the method grow / prepare the policy, train it, then
+evaluate it closed-loop on every evaluation scenario over held-out seeds. The success matrix
+``R[t, j]`` (success on scenario j after task t) and the crash / out-of-road matrices are written
+after every task; the policy and the method's state are checkpointed per task, so running the same
+command again resumes at the first unfinished task.
+
+The recipe, in order: ``make_datasets → make_policy → make_method → make_replay → make_runner``,
+then the explicit task loop in :func:`run_continual`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig
+from tensordict import TensorDict
+
+from mope import metrics
+from mope.config import ConfigError, check_choice, require, to_container
+from mope.envs.scenarios import ScenarioSpec, scenario_from_config
+from mope.eval import EpisodeResult, EpisodeRunner, eval_jobs, summarize
+
+RESULTS = "results.json"
+#: Outcome matrices kept per run (rows: after task t; columns: evaluation scenario j).
+MATRICES = ("success", "crash", "out_of_road", "timeout", "route_completion", "return_")
+
+
+# --------------------------------------------------------------------------- the recipe's parts
+def make_datasets(cfg: DictConfig, tasks: Sequence[str]) -> list[TensorDict]:
+    """Each task's expert dataset (collected on first use, reused after), all of one size."""
+    from mope.experts.datasets import dataset_for, load_dataset
+
+    datasets = []
+    for name in tasks:
+        data = load_dataset(dataset_for(cfg, name))
+        if datasets and data["observation"].shape[-1] != datasets[0]["observation"].shape[-1]:
+            raise ConfigError(
+                f"config key `tasks.order`: the datasets of {tasks[0]!r} and {name!r} have different "
+                "observation sizes; collect them on the same env")
+        datasets.append(data.select("observation", "action", "action_loc", "action_scale"))
+    return datasets
+
+
+def make_policy(cfg: DictConfig, obs_dim: int, action_dim: int):
+    """The policy network of ``cfg.policy`` with sizes from the data."""
+    return instantiate(cfg.policy)(obs_dim=obs_dim, action_dim=action_dim)
+
+
+def make_method(cfg: DictConfig):
+    """The continual method of ``cfg.method``."""
+    return instantiate(cfg.method)
+
+
+def make_replay(cfg: DictConfig):
+    """Per-task buffers and the reservoir history (``cfg.replay``)."""
+    return instantiate(cfg.replay)
+
+
+class PolicyActor:
+    """Evaluation's view of a (policy, method) pair: batched actions, per-episode gate statistics.
+
+    The method's ``act`` decides how the policy acts at test time (OWL's bandit picks a head per
+    episode slot); no task label is passed.
+    """
+
+    def __init__(self, policy, method):
+        self.policy, self.method = policy, method
+        self._gate: dict[int, list[np.ndarray]] = {}
+
+    def act(self, obs: np.ndarray, slots: Sequence[int]) -> np.ndarray:
+        td = TensorDict({"observation": torch.as_tensor(obs)}, batch_size=[len(obs)])
+        with torch.no_grad():
+            out = self.method.act(self.policy, td, list(slots))
+        gates = out.get("gate_weights", None)
+        if gates is not None:
+            for k, slot in enumerate(slots):
+                self._gate.setdefault(slot, []).append(gates[k].numpy().astype(np.float64))
+        return out.get("action").numpy()
+
+    def begin_episode(self, slot: int) -> None:
+        self._gate[slot] = []
+        self.method.begin_episode(slot)
+
+    def end_episode(self, slot: int, result: EpisodeResult) -> None:
+        self.method.observe_episode(result.return_, slot)
+        g = self._gate.pop(slot, [])
+        if g:
+            g = np.stack(g)
+            result.extra["gate_weights"] = g.mean(0).tolist()
+            result.extra["gate_entropy"] = float(-(g * np.log(np.clip(g, 1e-12, None))).sum(1).mean())
+
+
+def evaluate(policy, method, runner: EpisodeRunner, specs: Sequence[ScenarioSpec], episodes: int,
+             progress: bool = True) -> dict[str, dict[str, Any]]:
+    """Closed-loop evaluation on every scenario; one evaluation stream per scenario (no task label).
+
+    Returns:
+        Per scenario: the rates of :func:`mope.eval.summarize`, the mean gate weights and entropy
+        (mixtures), and the per-episode outcomes.
+    """
+    policy.eval()
+    out = {}
+    for spec in specs:
+        method.begin_eval(policy)
+        actor = PolicyActor(policy, method)
+        results = runner.run(actor, eval_jobs([spec], episodes), progress=progress, desc=f"eval {spec.name}")
+        row = summarize(results)[spec.name]
+        gates = [r.extra["gate_weights"] for r in results if "gate_weights" in r.extra]
+        if gates:
+            row["gate_weights"] = np.mean(gates, 0).tolist()
+            row["gate_entropy"] = float(np.mean([r.extra["gate_entropy"] for r in results]))
+        row["episodes_detail"] = [
+            dict(seed=r.scenario_seed, success=r.success, crash=r.crash, out_of_road=r.out_of_road,
+                 timeout=r.timeout, return_=round(r.return_, 3), length=r.length) for r in results]
+        out[spec.name] = row
+    policy.train()
+    return out
+
+
+# ------------------------------------------------------------------------------ results on disk
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _matrix_csv(names: Sequence[str], tasks: Sequence[str], R: np.ndarray) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["after_task", *names])
+    for t, row in enumerate(R):
+        w.writerow([tasks[t], *("" if math.isnan(x) else f"{x:.4f}" for x in row)])
+    return buf.getvalue()
+
+
+def format_matrix(names: Sequence[str], tasks: Sequence[str], R: np.ndarray, title: str = "success") -> str:
+    """The matrix as an aligned text table (rows: after task t; columns: scenario j)."""
+    width = max(12, *(len(n) + 2 for n in names))
+    lines = [f"{title + ' after task':<22}" + "".join(f"{n:>{width}}" for n in names)]
+    for t, row in enumerate(R):
+        cells = "".join(f"{'-':>{width}}" if math.isnan(x) else f"{x:>{width}.3f}" for x in row)
+        lines.append(f"{f'{t}: {tasks[t]}':<22}" + cells)
+    return "\n".join(lines)
+
+
+def cl_metrics(R: np.ndarray, tasks: Sequence[str], names: Sequence[str], R_init: np.ndarray | None) -> dict:
+    """Average final success, forgetting, BWT and (GEM) FWT over the task scenarios."""
+    done = int(np.sum(~np.isnan(R).all(1)))
+    if done == 0 or any(t not in names for t in tasks):
+        return {}
+    cols = [list(names).index(t) for t in tasks]
+    Rt = R[:done][:, cols]
+    out = {"cl/final_success": metrics.final_success(Rt) if done == len(tasks) else float("nan"),
+           "cl/avg_success": float(np.nanmean(R[done - 1])),
+           "cl/forgetting": metrics.forgetting(Rt), "cl/bwt": metrics.backward_transfer(Rt)}
+    if R_init is not None and done > 1:
+        out["cl/fwt"] = metrics.forward_transfer_gem(Rt, R_init[cols][:done])
+    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
+
+
+# -------------------------------------------------------------------------------------- the loop
+def check_continual_config(cfg: DictConfig) -> None:
+    """Validates ``tasks`` and ``continual``; raises :class:`ConfigError` naming the key."""
+    order = cfg.tasks.order
+    require(order is not None and len(order) > 0, "tasks.order", "give at least one scenario name")
+    for name in order:
+        check_choice(name, list(cfg.scenarios.keys()), "tasks.order")
+    require(len(set(order)) == len(order), "tasks.order", f"{list(order)} repeats a scenario")
+    c = cfg.continual
+    for key in ("steps_per_task", "batch_size"):
+        v = c[key]
+        require(isinstance(v, int) and v > 0, f"continual.{key}", f"got {v!r}; it must be a positive integer")
+    require(c.lr > 0, "continual.lr", f"got {c.lr}; it must be > 0")
+    require(isinstance(c.eval.episodes, int) and c.eval.episodes >= 0, "continual.eval.episodes",
+            f"got {c.eval.episodes!r}; it must be an integer >= 0")
+    for name in c.eval.scenarios or []:
+        check_choice(name, list(cfg.scenarios.keys()), "continual.eval.scenarios")
+
+
+def output_dir(cfg: DictConfig, run_dir: Path) -> Path:
+    """The run's result folder: ``continual.out_dir`` (deterministic, so reruns resume) or the run dir."""
+    return Path(cfg.continual.out_dir) if cfg.continual.get("out_dir") else Path(run_dir)
+
+
+def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
+    """Runs the task stream for ``cfg.method``; returns the results dict written to ``results.json``."""
+    from mope.cl_baselines import fit_task
+    from mope.logging import make_logger
+
+    check_continual_config(cfg)
+    c = cfg.continual
+    tasks = list(cfg.tasks.order)
+    eval_names = list(c.eval.scenarios or tasks)
+    specs = [scenario_from_config(cfg, n) for n in eval_names]
+    out = output_dir(cfg, run_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_dir = out / "checkpoints"
+    ckpt_dir.mkdir(exist_ok=True)
+    identity = {"tasks": tasks, "eval": eval_names, "method": to_container(cfg.method),
+                "policy": to_container(cfg.policy), "replay": to_container(cfg.replay),
+                "continual": {k: v for k, v in to_container(c).items() if k not in ("out_dir", "progress")},
+                "env": to_container(cfg.env), "seed": int(cfg.seed)}
+    _check_same_run(out, identity)
+
+    datasets = make_datasets(cfg, tasks)
+    obs_dim, action_dim = datasets[0]["observation"].shape[-1], datasets[0]["action"].shape[-1]
+    policy = make_policy(cfg, obs_dim, action_dim)
+    method = make_method(cfg)
+    replay = make_replay(cfg)
+    logger = make_logger(cfg, out, exp_name=f"{cfg.method.name}")
+    env_cfg = to_container(cfg.env)
+    backend = env_cfg.pop("backend")
+
+    T, J = len(tasks), len(eval_names)
+    mats = {k: np.full((T, J), np.nan) for k in MATRICES}
+    gates: dict[str, list] = {}
+    R_init = None
+    task_stats: list[dict] = []
+
+    start = _last_finished(ckpt_dir, T) + 1
+    if start > 0:
+        state = torch.load(ckpt_dir / f"task_{start - 1}.pt", weights_only=False)
+        policy = state["policy"]
+        method.load_state_dict(state["method"])
+        prev = json.loads((out / RESULTS).read_text())
+        for k in MATRICES:
+            mats[k][:start] = np.asarray(prev["matrices"][k], dtype=float)[:start]
+        gates, task_stats = prev.get("gates", {}), prev.get("task_stats", [])[:start]
+        R_init = None if prev.get("initial") is None else np.asarray(prev["initial"]["success"], dtype=float)
+        # Rebuild the data state deterministically (seeded buffers): task buffers, the methods'
+        # data sources and the reservoir of the finished tasks.
+        for t in range(start):
+            current = replay.task_buffer(t, datasets[t])
+            method.train_data(t, current, replay.history if len(replay.history) else None)
+            replay.add_to_history(t)
+        print(f"resuming {out} at task {start} ({tasks[start] if start < T else 'done'})")
+
+    def results(complete: bool) -> dict:
+        return {
+            "format": "mope-continual-v1", "complete": complete, "method": cfg.method.name,
+            "policy": cfg.policy.name, "seed": int(cfg.seed), "backend": backend, "tasks": tasks,
+            "task_order": cfg.tasks.get("name", "custom"), "experiment": cfg.get("experiment_name", "default"),
+            "eval_scenarios": eval_names, "eval_episodes": int(c.eval.episodes),
+            "matrices": {k: [[None if math.isnan(x) else x for x in row] for row in m.tolist()] for k, m in mats.items()},
+            "initial": None if R_init is None else {"success": R_init.tolist()},
+            "metrics": cl_metrics(mats["success"], tasks, eval_names, R_init),
+            "gates": gates, "task_stats": task_stats, "identity": identity,
+        }
+
+    step0 = sum(s.get("steps", 0) + s.get("extra_steps", 0) for s in task_stats)
+    with EpisodeRunner(backend, env_cfg, int(c.eval.num_workers)) as runner:
+        if c.eval.initial and R_init is None and c.eval.episodes > 0 and start == 0:
+            init = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress)
+            R_init = np.array([init[n]["success"] for n in eval_names])
+        for t in range(start, T):
+            # Each task draws from its own seed, so a resumed run trains exactly as an unbroken one.
+            torch.manual_seed(int(cfg.seed) * 1000 + t)
+            current = replay.task_buffer(t, datasets[t])
+            policy = method.before_task(t, policy)
+            source = method.train_data(t, current, replay.history if len(replay.history) else None)
+
+            def log_fn(step: int, values: dict, _t=t) -> None:
+                if logger is not None:
+                    for k, v in values.items():
+                        logger.log_scalar(k, v, step=step0 + step)
+
+            stats = fit_task(policy, method, source, steps=int(c.steps_per_task), batch_size=int(c.batch_size),
+                             lr=float(c.lr), weight_decay=float(c.weight_decay),
+                             grad_clip=None if c.grad_clip is None else float(c.grad_clip),
+                             log_every=int(c.log_every), log_fn=log_fn)
+            step0 += stats.get("steps", 0) + stats.get("extra_steps", 0)
+            method.after_task(t, policy, current)
+            replay.add_to_history(t)
+            stats = {"task": tasks[t], **{k: float(v) for k, v in stats.items()}}
+            task_stats.append(stats)
+
+            if c.eval.episodes > 0:
+                ev = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress)
+                for j, name in enumerate(eval_names):
+                    for k in MATRICES:
+                        mats[k][t, j] = ev[name][k]
+                    if "gate_weights" in ev[name]:
+                        gates.setdefault(name, []).append(
+                            {"after_task": t, "weights": ev[name]["gate_weights"], "entropy": ev[name]["gate_entropy"]})
+                _log_eval(logger, t, ev, eval_names, mats["success"], tasks)
+                _atomic_write(out / f"episodes_task_{t}.json", json.dumps({n: ev[n]["episodes_detail"] for n in eval_names}))
+            # Checkpoint first, then results: a results.json row always has its checkpoint.
+            tmp = ckpt_dir / f"task_{t}.pt.tmp"
+            torch.save({"policy": policy, "method": method.state_dict(), "task": t}, tmp)
+            tmp.replace(ckpt_dir / f"task_{t}.pt")
+            _atomic_write(out / RESULTS, json.dumps(results(complete=t == T - 1), indent=1))
+            _atomic_write(out / "success_matrix.csv", _matrix_csv(eval_names, tasks, mats["success"]))
+            print(f"task {t} ({tasks[t]}) trained: {stats['steps']:.0f} steps, loss_bc {stats.get('loss_bc', float('nan')):.4f}; "
+                  + ", ".join(f"{n} {mats['success'][t, j]:.2f}" for j, n in enumerate(eval_names)))
+
+    final = results(complete=True)
+    _atomic_write(out / RESULTS, json.dumps(final, indent=1))
+    _atomic_write(out / "success_matrix.csv", _matrix_csv(eval_names, tasks, mats["success"]))
+    print(f"\n{cfg.method.name} on {backend}, seed {cfg.seed}: success matrix R[t, j] ({c.eval.episodes} held-out episodes each)")
+    print(format_matrix(eval_names, tasks, mats["success"]))
+    print("  ".join(f"{k} {v:.3f}" for k, v in final["metrics"].items() if v is not None))
+    print(f"results: {out / RESULTS}")
+    if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "flush"):
+        logger.experiment.flush()
+    return final
+
+
+def _log_eval(logger, t: int, ev: dict, names: Sequence[str], R: np.ndarray, tasks: Sequence[str]) -> None:
+    if logger is None:
+        return
+    for name in names:
+        for k in ("success", "crash", "out_of_road", "return_"):
+            logger.log_scalar(f"eval/{name}/{k.rstrip('_')}", ev[name][k], step=t)
+        for k, w in enumerate(ev[name].get("gate_weights", [])):
+            logger.log_scalar(f"moe/{name}/gate_weight_{k}", w, step=t)
+        if "gate_entropy" in ev[name]:
+            logger.log_scalar(f"moe/{name}/gate_entropy", ev[name]["gate_entropy"], step=t)
+    if "gate_entropy" in ev[names[0]]:
+        logger.log_scalar("moe/gate_entropy", float(np.mean([ev[n]["gate_entropy"] for n in names])), step=t)
+        K = len(ev[names[0]]["gate_weights"])
+        for k in range(K):
+            logger.log_scalar(f"moe/gate_weight_{k}", float(np.mean([ev[n]["gate_weights"][k] for n in names])), step=t)
+    for k, v in cl_metrics(R, tasks, names, None).items():
+        if v is not None:
+            logger.log_scalar(k, v, step=t)
+
+
+def _last_finished(ckpt_dir: Path, T: int) -> int:
+    """The last task index whose checkpoint exists (−1: none)."""
+    done = -1
+    for t in range(T):
+        if (ckpt_dir / f"task_{t}.pt").is_file():
+            done = t
+        else:
+            break
+    return done
+
+
+def _check_same_run(out: Path, identity: dict) -> None:
+    """Refuses to resume a folder written by a different config (it would mix two runs' results)."""
+    path = out / RESULTS
+    if not path.is_file():
+        return
+    prev = json.loads(path.read_text()).get("identity")
+    if prev is not None and prev != json.loads(json.dumps(identity)):
+        diff = sorted(k for k in set(prev) | set(identity) if prev.get(k) != json.loads(json.dumps(identity)).get(k))
+        raise ConfigError(
+            f"{path} was written by a run with a different config (differs in: {', '.join(diff)}); "
+            "set `continual.out_dir` to a new folder, or delete that folder to start over")

@@ -1,0 +1,305 @@
+"""Expert datasets: an expert's rollouts on one scenario, as a TensorDict memmap on disk.
+
+``python train.py stage=collect scenario=<name>`` (or :func:`dataset_for` from another stage)
+rolls out the scenario's expert on its *train* seeds (disjoint from the evaluation seeds) and
+writes ``<dataset.root>/<backend>/<scenario>/<key>/``:
+
+- ``data/``: a TensorDict memmap with one row per transition:
+  ``observation`` ``[N, obs_dim]``; ``action`` ``[N, A]`` (the expert's deterministic action, the
+  behaviour-cloning label); ``action_loc`` / ``action_scale`` ``[N, A]`` (the expert's
+  pre-tanh Gaussian); ``reward`` / ``done`` ``[N, 1]``; ``success`` ``[N]`` (whether the
+  transition's episode reached the destination); ``episode`` ``[N]`` (episode index in the
+  dataset); ``scenario`` ``[N]`` (the scenario's index in ``meta.json["scenarios"]``).
+- ``meta.json``: config, the expert's sha256, sizes, and the success rate of all collecting episodes.
+
+``<key>`` hashes the dataset config, the scenario, the env and the expert's sha256: an unchanged
+config reuses the dataset, a changed one collects a new one. The folder is written as a temporary
+sibling and renamed into place.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from mope.config import require, to_container
+from mope.experts.checkpoint import config_hash, file_sha256, load_policy
+
+FORMAT = "mope-expert-dataset-v1"
+#: Per-transition keys and their trailing shapes (``obs`` / ``act`` stand for the dims in meta.json).
+KEYS = {
+    "observation": ("obs",), "action": ("act",), "action_loc": ("act",), "action_scale": ("act",),
+    "reward": (1,), "done": (1,), "success": (), "episode": (), "scenario": (),
+}
+
+
+class DatasetError(ValueError):
+    """A dataset on disk is missing, truncated or does not match what is asked of it."""
+
+
+# ------------------------------------------------------------------------------------- config
+def for_scenario(cfg: DictConfig, scenario: str | None) -> DictConfig:
+    """A copy of ``cfg`` whose ``scenario`` is ``scenario`` (so ``${scenario}`` paths follow it)."""
+    if scenario is None or scenario == cfg.scenario:
+        return cfg
+    out = cfg.copy()
+    OmegaConf.update(out, "scenario", scenario)
+    return out
+
+
+def check_dataset_config(ds: Any) -> None:
+    """Validates the ``dataset`` node; raises :class:`~mope.config.ConfigError` naming the key."""
+    for key in ("transitions", "max_episodes"):
+        v = ds.get(key)
+        require(isinstance(v, int) and not isinstance(v, bool) and v > 0, f"dataset.{key}",
+                f"got {v!r}; it must be an integer > 0")
+    require(isinstance(ds.noise_std, (int, float)) and ds.noise_std >= 0, "dataset.noise_std",
+            f"got {ds.noise_std!r}; it must be a number >= 0")
+    require(isinstance(ds.only_success, bool), "dataset.only_success", f"got {ds.only_success!r}; use true or false")
+
+
+def _identity(cfg: DictConfig, expert_sha: str) -> dict:
+    """What determines a dataset (its folder key): collection options, task, expert and seed."""
+    from mope.experts.trainer import task_identity
+
+    ds = {k: v for k, v in to_container(cfg.dataset).items() if k not in ("root", "expert")}
+    return {"dataset": ds, "scenario": cfg.scenario, "task": task_identity(cfg), "expert_sha256": expert_sha,
+            "seed": int(cfg.seed)}
+
+
+def dataset_path(cfg: DictConfig, scenario: str | None = None) -> Path:
+    """Where the dataset of this config and expert lives (whether or not it exists yet)."""
+    cfg = for_scenario(cfg, scenario)
+    expert = Path(cfg.dataset.expert)
+    if not expert.is_file():
+        raise FileNotFoundError(
+            f"expert policy {expert} (config key `dataset.expert`) does not exist; train it first with "
+            f"`python train.py stage=expert scenario={cfg.scenario} env={cfg.env.backend}`")
+    key = config_hash(_identity(cfg, file_sha256(expert)))[:16]
+    return Path(cfg.dataset.root) / str(cfg.env.backend) / str(cfg.scenario) / key
+
+
+# -------------------------------------------------------------------------------------- collect
+class ExpertPolicy(nn.Module):
+    """The expert's deterministic action (the label), optionally executed with Gaussian noise."""
+
+    def __init__(self, actor, noise_std: float):
+        super().__init__()
+        self.net = actor.module[0].module
+        prob = actor.module[-1]
+        self.dist_class, self.dist_kwargs = prob.distribution_class, dict(prob.distribution_kwargs)
+        self.noise_std = float(noise_std)
+
+    def forward(self, obs: torch.Tensor):
+        loc, scale = self.net(obs)
+        mean = self.dist_class(loc, scale, **self.dist_kwargs).deterministic_sample
+        low, high = self.dist_kwargs["low"], self.dist_kwargs["high"]
+        executed = mean if self.noise_std == 0 else torch.clamp(mean + self.noise_std * torch.randn_like(mean), low, high)
+        return executed, mean, loc, scale
+
+
+@torch.no_grad()
+def collect(cfg: DictConfig, out_dir: Path) -> dict:
+    """Rolls out ``cfg.dataset.expert`` on ``cfg.scenario`` and writes the dataset to ``out_dir``.
+
+    Returns:
+        The dataset's ``meta.json`` content.
+    """
+    from mope.experts.trainer import episode_cap, make_isolated_env
+
+    ds = cfg.dataset
+    check_dataset_config(ds)
+    expert_path = Path(ds.expert)
+    expert_sha = file_sha256(expert_path)
+    actor, info = load_policy(expert_path)
+    policy = TensorDictModule(ExpertPolicy(actor, ds.noise_std), in_keys=["observation"],
+                              out_keys=["action", "expert_action", "action_loc", "action_scale"])
+    scenarios = list(cfg.scenarios.keys())
+    scenario_index = scenarios.index(cfg.scenario) if cfg.scenario in scenarios else -1
+    env = make_isolated_env(cfg, split="train", seed=int(cfg.seed))
+    cap = episode_cap(cfg)
+    target = int(ds.transitions)
+    parts, kept, successes, episodes = [], 0, 0, 0
+    try:
+        env.set_seed(int(cfg.seed))
+        while kept < target and episodes < int(ds.max_episodes):
+            td = env.rollout(max_steps=cap, policy=policy, break_when_any_done=True).reshape(-1)
+            episodes += 1
+            success = bool(td[-1].get(("next", "success")))
+            successes += int(success)
+            if ds.only_success and not success:
+                continue
+            n = td.numel()
+            parts.append(TensorDict(
+                observation=td.get("observation"), action=td.get("expert_action"),
+                action_loc=td.get("action_loc"), action_scale=td.get("action_scale"),
+                reward=td.get(("next", "reward")), done=td.get(("next", "done")),
+                success=torch.full((n,), success), episode=torch.full((n,), len(parts), dtype=torch.int64),
+                scenario=torch.full((n,), scenario_index, dtype=torch.int64), batch_size=[n]))
+            kept += n
+    finally:
+        env.close()
+    if not parts:
+        raise DatasetError(
+            f"the expert {expert_path} succeeded in none of {episodes} episodes on {cfg.scenario}, so no episode "
+            "was kept; train the expert further or set dataset.only_success=false")
+    data = torch.cat(parts)[:target]
+    meta = {
+        "scenario": cfg.scenario, "scenario_index": scenario_index, "scenarios": scenarios,
+        "backend": str(cfg.env.backend),
+        "config": _identity(cfg, expert_sha),
+        "expert": {"path": str(expert_path), "sha256": expert_sha, "frames": info.get("frames"), "eval": info.get("eval")},
+        "episodes_collected": episodes,
+        "success_rate": successes / episodes,
+    }
+    return write_dataset(data, meta, out_dir, episodes=len(parts))
+
+
+def write_dataset(data: TensorDict, meta: dict, out_dir: Path, episodes: int | None = None) -> dict:
+    """Writes ``data`` (the keys of :data:`KEYS`) and ``meta`` as a dataset folder, atomically.
+
+    Args:
+        data: a TensorDict ``[N]``.
+        meta: extra ``meta.json`` fields (format, sizes and key shapes are added here).
+        out_dir: the final folder; it is written as a temporary sibling and renamed into place
+            (if another process published it first, theirs is kept).
+        episodes: the number of episodes in ``data`` (default: distinct ``episode`` values).
+
+    Returns:
+        The full ``meta.json`` content.
+    """
+    out_dir = Path(out_dir)
+    missing = [k for k in KEYS if k not in data.keys()]
+    if missing:
+        raise DatasetError(f"cannot write {out_dir}: keys {missing} are missing from the data")
+    data = data.select(*KEYS)
+    meta = {
+        "format": FORMAT, **meta,
+        "sizes": {"transitions": data.numel(),
+                  "episodes": int(episodes if episodes is not None else data["episode"].unique().numel()),
+                  "obs_dim": int(data["observation"].shape[-1]), "action_dim": int(data["action"].shape[-1])},
+        "keys": {k: {"shape": list(data[k].shape), "dtype": str(data[k].dtype).removeprefix("torch.")} for k in KEYS},
+    }
+    tmp = out_dir.with_name(f"{out_dir.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    data.memmap(tmp / "data")
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
+    try:
+        os.replace(tmp, out_dir)
+    except OSError:  # another process published the same dataset first: keep theirs
+        shutil.rmtree(tmp, ignore_errors=True)
+    return meta
+
+
+# ----------------------------------------------------------------------------------------- load
+def _expected_bytes(shape: list[int], dtype: str) -> int:
+    return math.prod(shape) * torch.empty((), dtype=getattr(torch, dtype)).element_size()
+
+
+def load_dataset(path: str | Path, obs_dim: int | None = None, action_dim: int | None = None) -> TensorDict:
+    """Opens a dataset written by :func:`collect` (memory-mapped, read-only use intended).
+
+    Args:
+        path: the dataset folder (holding ``meta.json`` and ``data/``).
+        obs_dim, action_dim: sizes the caller needs; a dataset of other sizes is refused.
+
+    Returns:
+        A TensorDict ``[N]`` with the keys of :data:`KEYS`.
+
+    Raises:
+        DatasetError: naming the file and what is wrong (missing, truncated, wrong size, missing key).
+    """
+    path = Path(path)
+    meta_path = path / "meta.json"
+    if not meta_path.is_file():
+        raise DatasetError(f"{meta_path} is missing: {path} is not a complete mope dataset "
+                           "(delete the folder and collect it again with `python train.py stage=collect`)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{meta_path} is not valid JSON ({exc}); delete {path} and collect it again") from exc
+    if meta.get("format") != FORMAT:
+        raise DatasetError(f"{meta_path}: format {meta.get('format')!r} is not {FORMAT!r}")
+    sizes = meta["sizes"]
+    dims = {"obs": sizes["obs_dim"], "act": sizes["action_dim"]}
+    for name, want in (("obs_dim", obs_dim), ("action_dim", action_dim)):
+        if want is not None and sizes[name] != want:
+            raise DatasetError(f"{meta_path}: the dataset has {name}={sizes[name]} but {want} is needed "
+                               f"(was it collected on another env or observation layout?)")
+    data_dir = path / "data"
+    for key, trailing in KEYS.items():
+        shape = [sizes["transitions"], *(dims.get(d, d) for d in trailing)]
+        declared = meta["keys"].get(key)
+        if declared is None:
+            raise DatasetError(f"{meta_path}: key {key!r} is missing from the dataset")
+        if declared["shape"] != shape:
+            raise DatasetError(f"{meta_path}: key {key!r} has shape {declared['shape']}, expected {shape} from its sizes")
+        file = data_dir / f"{key}.memmap"
+        if not file.is_file():
+            raise DatasetError(f"{file} is missing: the dataset has no {key!r} data")
+        want_bytes = _expected_bytes(shape, declared["dtype"])
+        if file.stat().st_size != want_bytes:
+            raise DatasetError(f"{file} is truncated or damaged: {file.stat().st_size} bytes, expected {want_bytes} "
+                               f"for {key} {shape} {declared['dtype']}; delete {path} and collect it again")
+    try:
+        data = TensorDict.load_memmap(data_dir)
+    except Exception as exc:  # noqa: BLE001 — any unreadable memmap gets the same clear message
+        raise DatasetError(f"{data_dir} cannot be opened as a TensorDict memmap ({exc})") from exc
+    for key in KEYS:
+        if key not in data.keys():
+            raise DatasetError(f"{data_dir}: key {key!r} is missing")
+        if list(data[key].shape) != meta["keys"][key]["shape"]:
+            raise DatasetError(f"{data_dir / (key + '.memmap')}: shape {list(data[key].shape)} does not match "
+                               f"{meta_path} ({meta['keys'][key]['shape']})")
+    return data
+
+
+def load_meta(path: str | Path) -> dict:
+    """A dataset's ``meta.json``."""
+    return json.loads((Path(path) / "meta.json").read_text())
+
+
+def dataset_for(cfg: DictConfig, scenario: str | None = None) -> Path:
+    """The dataset folder of ``scenario``'s expert under this config: reused if present, else collected.
+
+    Args:
+        cfg: the composed top-level config (``dataset``, ``env``, ``scenarios``, ``seed``).
+        scenario: the scenario name (default: ``cfg.scenario``).
+
+    Returns:
+        The dataset folder, for :func:`load_dataset`.
+    """
+    cfg = for_scenario(cfg, scenario)
+    check_dataset_config(cfg.dataset)
+    path = dataset_path(cfg)
+    if path.is_dir():
+        load_dataset(path)  # refuses a damaged one with a clear message
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    collect(cfg, path)
+    return path
+
+
+def run_collect(cfg: DictConfig, run_dir: Path) -> dict:
+    """``stage=collect``: collect (or reuse) the dataset of ``cfg.scenario``'s expert."""
+    path = dataset_path(cfg)
+    reused = path.is_dir()
+    path = dataset_for(cfg)
+    meta = load_meta(path)
+    verb = "reused" if reused else "collected"
+    print(f"{verb} {path}: {meta['sizes']['transitions']} transitions, {meta['sizes']['episodes']} episodes; "
+          f"expert success while collecting {meta['success_rate']:.2f} over {meta['episodes_collected']} episodes")
+    result = {"path": str(path), "reused": reused, **meta["sizes"], "success_rate": meta["success_rate"]}
+    (Path(run_dir) / "dataset.json").write_text(json.dumps(result, indent=2))
+    return result

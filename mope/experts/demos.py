@@ -1,0 +1,67 @@
+"""Demonstrations from the backend's scripted driver, to seed an expert's replay buffer.
+
+SAC explores the driving scenarios slowly (plain SAC needs >100k frames before its first arrivals
+at the left turn); transitions of the scripted lane-following driver (MetaDrive's IDM + PID,
+``env.scripted_action()``) show it the route and the arrival reward from the start. They are
+ordinary off-policy data: they enter the buffer once, before training, and age out with it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDict
+
+from mope.config import ConfigError, to_container
+
+
+def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int) -> tuple[TensorDict, dict]:
+    """Drives ``episodes`` train-split episodes with the scripted driver.
+
+    The env is closed before returning, so the calling process can build its own MetaDrive engine.
+
+    Returns:
+        ``(transitions, stats)``: a TensorDict with the replay-buffer keys (``observation``,
+        ``action``, ``next.{observation, reward, terminated, done}``) and
+        ``{"episodes", "frames", "success"}``.
+    """
+    from mope.envs.factory import make_gym_env
+    from mope.envs.scenarios import scenario_from_config
+
+    env_cfg = to_container(cfg.env)
+    backend = env_cfg.pop("backend")
+    env = make_gym_env(scenario_from_config(cfg), backend=backend, split="train", env_cfg=env_cfg)
+    if not hasattr(env.unwrapped, "scripted_action"):
+        env.close()
+        raise ConfigError(f"config key `expert.demonstrations.episodes`: the {backend} backend has no scripted "
+                          "driver; set it to 0")
+    obs_l, act_l, next_l, rew_l, term_l, done_l = [], [], [], [], [], []
+    successes = 0
+    try:
+        for ep in range(episodes):
+            obs, info = env.reset(seed=seed + ep)
+            terminated = truncated = False
+            while not (terminated or truncated):
+                action = np.clip(np.asarray(env.unwrapped.scripted_action(), dtype=np.float32), -1.0, 1.0)
+                nobs, reward, terminated, truncated, info = env.step(action)
+                obs_l.append(obs), act_l.append(action), next_l.append(nobs), rew_l.append(reward)
+                term_l.append(terminated), done_l.append(terminated or truncated)
+                obs = nobs
+            successes += int(bool(info["success"]))
+    finally:
+        env.close()
+    n = len(obs_l)
+    td = TensorDict(
+        observation=torch.as_tensor(np.stack(obs_l), dtype=torch.float32),
+        action=torch.as_tensor(np.stack(act_l), dtype=torch.float32),
+        next=TensorDict(
+            observation=torch.as_tensor(np.stack(next_l), dtype=torch.float32),
+            reward=torch.as_tensor(rew_l, dtype=torch.float32).unsqueeze(-1),
+            terminated=torch.as_tensor(term_l).unsqueeze(-1),
+            done=torch.as_tensor(done_l).unsqueeze(-1),
+            batch_size=[n],
+        ),
+        batch_size=[n],
+    )
+    return td, {"episodes": episodes, "frames": n, "success": successes / max(episodes, 1)}

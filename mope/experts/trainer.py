@@ -1,0 +1,388 @@
+"""``stage=expert``: train one SAC expert per scenario, resumably.
+
+The recipe: ``make_expert_env_factory -> make_actor / make_qvalue -> make_loss -> make_optimizer
+-> make_replay_buffer -> make_collector``, then one explicit loop. Everything lands in the
+config-determined ``expert.out_dir`` (``runs/experts/<backend>/<scenario>/``):
+
+- ``checkpoint/``: ``state.pt`` (networks, optimiser, α, RNG, counters; ``weights_only``-loadable)
+  and ``buffer/`` (the replay buffer), written as ``checkpoint.tmp/`` and renamed into place.
+- ``policy.pt``: the small actor file (:func:`mope.experts.checkpoint.save_policy`).
+- ``logs/``: TensorBoard curves (``eval/*``, ``train/*``), continued across resumes.
+
+A checkpoint is taken after a collected batch is in the replay buffer and before the updates
+that follow it; a resumed run does those updates first, so its next losses equal the
+uninterrupted run's (the simulator's in-flight episode cannot be saved: collection restarts
+with a fresh episode).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+
+from mope.config import ConfigError, check_choice, require, to_container
+from mope.experts.checkpoint import (atomic_torch_save, atomic_write_text, changed_keys, config_hash, publish_dir,
+                                    recover_published, save_policy)
+from mope.experts.demos import scripted_demonstrations
+from mope.experts.sac import ACTIVATIONS, BATCH_KEYS, UPDATES, SACUpdater, make_actor, make_loss, make_optimizer, make_qvalue
+
+#: ``expert`` keys that may change between a run and its resume (they do not change what is learnt).
+SCHEDULE_KEYS = ("frames", "eval", "checkpoint_every_frames", "log_every_frames", "progress_bar", "num_workers",
+                 "out_dir", "train_window")
+STATE_FILE = "state.pt"
+
+
+# ----------------------------------------------------------------------------------------- config
+def check_expert_config(ex: Any) -> None:
+    """Validates the ``expert`` node; raises :class:`ConfigError` naming the offending key."""
+
+    def positive_int(key: str, allow_zero: bool = False) -> int:
+        v = ex.get(key) if "." not in key else ex.get(key.split(".")[0]).get(key.split(".")[1])
+        ok = isinstance(v, int) and not isinstance(v, bool) and (v >= 0 if allow_zero else v > 0)
+        require(ok, f"expert.{key}", f"got {v!r}; it must be an integer {'>= 0' if allow_zero else '> 0'}")
+        return v
+
+    for key in ("frames", "frames_per_batch", "batch_size", "buffer_size", "num_workers", "checkpoint_every_frames",
+                "log_every_frames", "train_window", "eval.every_frames"):
+        positive_int(key)
+    positive_int("warmup_frames", allow_zero=True)
+    positive_int("eval.episodes", allow_zero=True)
+    positive_int("demonstrations.episodes", allow_zero=True)
+    require(ex.frames >= ex.warmup_frames, "expert.frames",
+            f"{ex.frames} is less than expert.warmup_frames={ex.warmup_frames}; training would never start")
+    require(ex.buffer_size >= ex.batch_size, "expert.buffer_size", f"{ex.buffer_size} < expert.batch_size={ex.batch_size}")
+    require(isinstance(ex.utd_ratio, (int, float)) and ex.utd_ratio > 0, "expert.utd_ratio",
+            f"got {ex.utd_ratio!r}; gradient updates per env frame must be > 0")
+    hidden = list(ex.hidden)
+    require(len(hidden) > 0 and all(isinstance(h, int) and h > 0 for h in hidden), "expert.hidden",
+            f"got {hidden!r}; give a list of positive layer widths, e.g. [256, 256]")
+    check_choice(ex.activation, ACTIVATIONS, "expert.activation")
+    check_choice(ex["update"], UPDATES, "expert.update")
+    for key in ("actor", "critic", "alpha"):
+        lr = ex.lr.get(key)
+        require(isinstance(lr, (int, float)) and lr > 0, f"expert.lr.{key}", f"got {lr!r}; it must be > 0")
+    require(0 < ex.gamma <= 1, "expert.gamma", f"got {ex.gamma!r}; it must be in (0, 1]")
+    require(0 < ex.tau <= 1, "expert.tau", f"got {ex.tau!r}; it must be in (0, 1]")
+    require(ex.alpha_init > 0, "expert.alpha_init", f"got {ex.alpha_init!r}; it must be > 0")
+    te = ex.target_entropy
+    require(te == "auto" or (isinstance(te, (int, float)) and not isinstance(te, bool)), "expert.target_entropy",
+            f"got {te!r}; use auto (-|A|) or a number")
+
+
+# ------------------------------------------------------------------------------------------- envs
+def make_expert_env_factory(cfg: DictConfig, split: str = "train", seed: int | None = None, scenario: str | None = None):
+    """A picklable env factory for ``cfg.env.backend`` (the driving backends, or the ``toy`` task)."""
+    env_cfg = to_container(cfg.env)
+    if env_cfg.get("backend") == "toy":
+        from mope.envs.toy import ToyEnvFactory
+
+        return ToyEnvFactory(params={k: v for k, v in env_cfg.items() if k != "backend"}, split=split, seed=seed)
+    from mope.envs.factory import make_env_factory
+
+    return make_env_factory(cfg, scenario, split=split, seed=seed)
+
+
+def episode_cap(cfg: DictConfig, scenario: str | None = None) -> int:
+    """The longest possible episode (env steps) of the configured task."""
+    if cfg.env.backend == "toy":
+        return int(cfg.env.horizon)
+    from mope.envs.scenarios import scenario_from_config
+
+    return scenario_from_config(cfg, scenario).horizon
+
+
+def make_isolated_env(cfg: DictConfig, split: str, seed: int, scenario: str | None = None):
+    """An env for evaluation or data collection. MetaDrive allows one engine per process, so a
+    MetaDrive env runs in a worker process (a one-env ``ParallelEnv``)."""
+    factory = make_expert_env_factory(cfg, split=split, seed=seed, scenario=scenario)
+    if cfg.env.backend == "metadrive":
+        from torchrl.envs import ParallelEnv
+
+        return ParallelEnv(1, factory, mp_start_method="spawn")
+    return factory()
+
+
+def task_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
+    """What defines the task: the env options and (for the driving backends) the scenario spec."""
+    if cfg.env.backend == "toy":
+        return to_container(cfg.env)
+    return {"env": to_container(cfg.env), "scenario": to_container(cfg.scenarios[scenario or cfg.scenario])}
+
+
+def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
+    """What determines an expert: task, env, seed and SAC settings (not the schedule keys)."""
+    sac = {k: v for k, v in to_container(cfg.expert).items() if k not in SCHEDULE_KEYS}
+    return {"scenario": scenario or cfg.scenario, "task": task_identity(cfg, scenario), "sac": sac, "seed": int(cfg.seed)}
+
+
+def _config_key(identity_key: str, cfg: DictConfig) -> str:
+    """The config key a key of :func:`expert_identity` comes from (for error messages)."""
+    for prefix, key in (("sac.", "expert."), ("task.env.", "env."), ("task.scenario.", f"scenarios.{cfg.scenario}."),
+                        ("task.", "env.")):
+        if identity_key.startswith(prefix):
+            return key + identity_key[len(prefix):]
+    return identity_key
+
+
+# -------------------------------------------------------------------------------------- evaluation
+@torch.no_grad()
+def evaluate(policy, env, episodes: int, seed: int, max_steps: int) -> dict[str, float]:
+    """Runs ``episodes`` deterministic episodes; the same ``seed`` gives the same episodes.
+
+    Returns:
+        ``eval/success``, ``eval/crash``, ``eval/out_of_road``, ``eval/return`` (means),
+        ``eval/route_completion`` where the env reports it, and ``eval/length``.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    env.set_seed(seed)
+    rows = []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            td = env.rollout(max_steps=max_steps, policy=policy, break_when_any_done=True).reshape(-1)
+            last = td[-1].get("next")
+            row = {k: float(last.get(k)) for k in ("success", "crash", "out_of_road")}
+            row["return"] = float(td.get(("next", "reward")).sum())
+            row["length"] = float(td.numel())
+            if "route_completion" in last.keys():
+                row["route_completion"] = float(last.get("route_completion"))
+            rows.append(row)
+    if not rows:
+        return {}
+    return {f"eval/{k}": sum(r[k] for r in rows) / len(rows) for k in rows[0]}
+
+
+# ----------------------------------------------------------------------------------- building blocks
+def make_replay_buffer(ex: Any):
+    """A uniform ``TensorDictReplayBuffer`` on a ``LazyTensorStorage`` of ``expert.buffer_size``."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(int(ex.buffer_size)), batch_size=int(ex.batch_size))
+
+
+def make_collector(cfg: DictConfig, policy, total_frames: int, random_frames: int, seed: int):
+    """``Collector`` (one env, in process) or ``MultiSyncCollector`` (one env per worker process)."""
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    ex = cfg.expert
+    kw = dict(frames_per_batch=int(ex.frames_per_batch), total_frames=int(total_frames),
+              init_random_frames=int(random_frames), auto_register_policy_transforms=False)
+    if int(ex.num_workers) == 1:
+        return Collector(make_expert_env_factory(cfg, "train", seed), policy, **kw)
+    factories = [make_expert_env_factory(cfg, "train", seed + 7919 * i) for i in range(int(ex.num_workers))]
+    return MultiSyncCollector(factories, policy, **kw)
+
+
+def env_specs(cfg: DictConfig) -> tuple[int, Any]:
+    """``(obs_dim, action_spec)`` read from a freshly built train env (closed again, so that
+    MetaDrive's one-engine-per-process rule still lets this process build the collector's env)."""
+    env = make_expert_env_factory(cfg, "train", 0)()
+    try:
+        return int(env.observation_spec["observation"].shape[-1]), env.action_spec.clone()
+    finally:
+        env.close()
+
+
+def select_batch(batch: TensorDictBase) -> TensorDictBase:
+    """The keys an update reads, flattened to one batch dimension."""
+    return batch.reshape(-1).select(*BATCH_KEYS)
+
+
+# -------------------------------------------------------------------------------------------- stage
+class _Means:
+    """Running means of scalar tensors between two log lines."""
+
+    def __init__(self):
+        self.sums: dict[str, float] = {}
+        self.n = 0
+
+    def add(self, values: dict[str, torch.Tensor]) -> None:
+        for k, v in values.items():
+            self.sums[k] = self.sums.get(k, 0.0) + float(v)
+        self.n += 1
+
+    def pop(self) -> dict[str, float]:
+        out = {k: v / self.n for k, v in self.sums.items()} if self.n else {}
+        self.sums, self.n = {}, 0
+        return out
+
+
+def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
+    """Trains (or resumes) the SAC expert of ``cfg.scenario`` on ``cfg.env``.
+
+    Args:
+        cfg: the composed top-level config (``expert``, ``env``, ``scenarios``, ``scenario``, ``seed``).
+        run_dir: Hydra's run folder (a pointer to the expert folder is written there).
+
+    Returns:
+        ``{"out_dir", "frames", "updates", "eval"}`` with the latest evaluation.
+    """
+    from tqdm.auto import tqdm
+
+    from mope.logging import make_logger
+
+    ex = cfg.expert
+    check_expert_config(ex)
+    out_dir = Path(ex.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    identity = expert_identity(cfg)
+    ident_hash = config_hash(identity)
+    seed = int(cfg.seed)
+
+    obs_dim, action_spec = env_specs(cfg)
+    actor = make_actor(obs_dim, action_spec, list(ex.hidden), ex.activation)
+    qvalue = make_qvalue(obs_dim, int(action_spec.shape[-1]), list(ex.hidden), ex.activation)
+    loss, target_updater = make_loss(actor, qvalue, action_spec, ex)
+    optimizer = make_optimizer(loss, ex)
+    updater = SACUpdater(loss, actor, target_updater, optimizer, ex["update"])
+    rb = make_replay_buffer(ex)
+
+    counters = dict(frames=0, updates=0, episodes=0, utd_carry=0.0, pending_updates=0,
+                    next_eval=int(ex.eval.every_frames), next_checkpoint=int(ex.checkpoint_every_frames),
+                    next_log=int(ex.log_every_frames))
+    window: deque = deque(maxlen=int(ex.train_window))
+    eval_history: list[dict] = []
+    rng_state = None
+    ckpt_dir = out_dir / "checkpoint"
+    recover_published(ckpt_dir)
+    if (ckpt_dir / STATE_FILE).is_file():
+        state = torch.load(ckpt_dir / STATE_FILE, map_location="cpu", weights_only=True)
+        if state["identity_hash"] != ident_hash:
+            changed = [_config_key(k, cfg) for k in changed_keys(json.loads(state["identity"]), identity)]
+            raise ConfigError(
+                f"config key `expert.out_dir`: {out_dir} holds a checkpoint of a different expert "
+                f"(changed: {', '.join(changed)}); set expert.out_dir to a new folder, restore those values, "
+                f"or delete {ckpt_dir} to start over")
+        loss.load_state_dict(state["loss"])
+        optimizer.load_state_dict(state["optimizer"])
+        rb.loads(str(ckpt_dir / "buffer"))
+        counters.update({k: state["counters"][k] for k in counters})
+        window.extend(tuple(r) for r in state["window"])
+        eval_history = json.loads(state["eval_history"])
+        rng_state = state["torch_rng"]
+        print(f"resuming the {cfg.scenario} expert from {ckpt_dir} at {counters['frames']} frames")
+
+    logger = make_logger(cfg, out_dir, exp_name="logs")
+    demo_episodes = int(ex.demonstrations.episodes)
+    if demo_episodes > 0 and rng_state is None:
+        demos, demo_stats = scripted_demonstrations(cfg, demo_episodes, seed + 10_000_019)
+        rb.extend(demos)
+        print(f"replay buffer seeded with {demo_stats['frames']} scripted frames "
+              f"({demo_episodes} episodes, success {demo_stats['success']:.2f})")
+
+    def log(values: dict[str, float], step: int) -> None:
+        if logger is not None:
+            for k, v in values.items():
+                logger.log_scalar(k, v, step=step)
+
+    def save_checkpoint(pending: int) -> None:
+        tmp = out_dir / "checkpoint.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        rb.dumps(str(tmp / "buffer"))
+        atomic_torch_save({
+            "identity_hash": ident_hash, "identity": json.dumps(identity, sort_keys=True),
+            "loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
+            "counters": {**counters, "pending_updates": int(pending)}, "window": [list(r) for r in window],
+            "eval_history": json.dumps(eval_history), "torch_rng": torch.get_rng_state(),
+        }, tmp / STATE_FILE)
+        publish_dir(tmp, ckpt_dir)
+        write_policy()
+
+    def write_policy() -> None:
+        save_policy(out_dir / "policy.pt", actor, obs_dim=obs_dim, action_low=action_spec.space.low,
+                    action_high=action_spec.space.high, hidden=list(ex.hidden), activation=ex.activation,
+                    config=identity, frames=counters["frames"], eval_metrics=eval_history[-1] if eval_history else None)
+
+    means = _Means()
+
+    def run_updates(n: int) -> None:
+        for _ in range(n):
+            means.add(updater.update(rb.sample()))
+            counters["updates"] += 1
+
+    total = int(ex.frames)
+    eval_env = None
+    cap = episode_cap(cfg)
+
+    def run_eval() -> None:
+        if eval_env is None:
+            return
+        metrics = evaluate(actor, eval_env, int(ex.eval.episodes), seed, cap)
+        eval_history.append({"frames": counters["frames"], **metrics})
+        log(metrics, counters["frames"])
+        tqdm.write(f"[{cfg.scenario}] frames {counters['frames']}: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
+
+    start_frames = counters["frames"]
+    if start_frames < total:
+        eval_env = make_isolated_env(cfg, "eval", seed) if int(ex.eval.episodes) > 0 else None
+        collector = make_collector(cfg, actor, total - start_frames,
+                                   max(0, int(ex.warmup_frames) - start_frames), seed + start_frames)
+        if rng_state is not None:
+            torch.set_rng_state(rng_state)
+        run_updates(counters["pending_updates"])
+        counters["pending_updates"] = 0
+        t0 = time.perf_counter()
+        bar = tqdm(total=total, initial=start_frames, desc=f"expert {cfg.scenario}", unit="frame",
+                   disable=not ex.progress_bar, dynamic_ncols=True,
+                   mininterval=0.1 if sys.stderr.isatty() else 30.0)  # a log file gets a line every 30 s
+        try:
+            for batch in collector:
+                n = batch.numel()
+                counters["frames"] += n
+                rb.extend(select_batch(batch))
+                nxt = batch.get("next").reshape(-1)
+                done = nxt.get("done").reshape(-1)
+                for i in done.nonzero().flatten().tolist():
+                    window.append((float(nxt.get("episode_reward")[i].reshape(-1)[0]), float(nxt.get("success")[i])))
+                    counters["episodes"] += 1
+                n_updates = 0
+                if counters["frames"] >= int(ex.warmup_frames) and len(rb) >= int(ex.batch_size):
+                    counters["utd_carry"] += float(ex.utd_ratio) * n
+                    n_updates = int(counters["utd_carry"])
+                    counters["utd_carry"] -= n_updates
+                if counters["frames"] >= counters["next_checkpoint"]:
+                    counters["next_checkpoint"] += int(ex.checkpoint_every_frames)
+                    save_checkpoint(pending=n_updates)
+                run_updates(n_updates)
+                collector.update_policy_weights_()
+                bar.update(n)
+                if counters["frames"] >= counters["next_log"]:
+                    counters["next_log"] += int(ex.log_every_frames)
+                    stats = {f"train/{k}": v for k, v in means.pop().items()}
+                    if window:
+                        stats["train/return"] = sum(r for r, _ in window) / len(window)
+                        stats["train/success"] = sum(s for _, s in window) / len(window)
+                    stats["train/fps"] = (counters["frames"] - start_frames) / (time.perf_counter() - t0)
+                    stats["train/episodes"] = counters["episodes"]
+                    log(stats, counters["frames"])
+                    bar.set_postfix({k.split("/")[1]: round(v, 3) for k, v in stats.items()
+                                     if k in ("train/return", "train/success", "train/alpha", "train/fps")})
+                if counters["frames"] >= counters["next_eval"]:
+                    counters["next_eval"] += int(ex.eval.every_frames)
+                    run_eval()
+                if counters["frames"] >= total:
+                    break
+            if not eval_history or eval_history[-1]["frames"] != counters["frames"]:
+                run_eval()
+            save_checkpoint(pending=0)
+        finally:
+            bar.close()
+            collector.shutdown()
+            if eval_env is not None and not eval_env.is_closed:
+                eval_env.close()
+    elif not (out_dir / "policy.pt").is_file():
+        write_policy()
+    result = {"out_dir": str(out_dir), "frames": counters["frames"], "updates": counters["updates"],
+              "eval": eval_history[-1] if eval_history else {}}
+    atomic_write_text(Path(run_dir) / "expert.json", json.dumps(result, indent=2))
+    return result

@@ -1,0 +1,121 @@
+"""The continual loop end to end on MetaDrive (tiny budgets), its results, resume and the actor."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from torchrl.data import Bounded
+
+from mope.config import ConfigError, compose
+from mope.continual import PolicyActor, cl_metrics, format_matrix, run_continual
+from mope.eval import EpisodeResult
+
+TASKS = ["intersection", "circular", "roundabout"]
+
+
+@pytest.fixture(scope="module")
+def random_experts(tmp_path_factory):
+    """Untrained SAC actors saved as this scenario's expert policy.pt (the loop only needs their data)."""
+    from mope.experts.checkpoint import save_policy
+    from mope.experts.sac import make_actor
+
+    root = tmp_path_factory.mktemp("experts")
+    spec = Bounded(-1.0, 1.0, shape=(2,))
+    for k, name in enumerate(TASKS):
+        torch.manual_seed(k)
+        actor = make_actor(259, spec, [32])
+        save_policy(root / name / "policy.pt", actor, obs_dim=259, action_low=spec.space.low,
+                    action_high=spec.space.high, hidden=[32], activation="relu", config={}, frames=0)
+    return root
+
+
+def tiny(tmp_path, experts, *overrides):
+    return compose([
+        "stage=continual", "~logger", f"continual.out_dir={tmp_path / 'run'}", f"dataset.root={tmp_path / 'data'}",
+        f"dataset.expert={experts}/${{scenario}}/policy.pt", "dataset.transitions=150", "dataset.only_success=false",
+        "continual.steps_per_task=30", "continual.batch_size=64", "continual.eval.episodes=2",
+        "continual.eval.num_workers=0", "continual.progress=false", "continual.log_every=10",
+        "policy.hidden_sizes=[32,32]", "replay.history_size=100", *overrides])
+
+
+def test_mope_stream_writes_matrices_gates_and_checkpoints(tmp_path, random_experts):
+    cfg = tiny(tmp_path, random_experts)
+    res = run_continual(cfg, tmp_path / "hydra")
+    R = np.array(res["matrices"]["success"], dtype=float)
+    assert R.shape == (3, 3) and res["complete"]
+    assert np.all((R >= 0) & (R <= 1))
+    crash = np.array(res["matrices"]["crash"], dtype=float)
+    assert np.all((crash >= 0) & (crash <= 1))
+    # MoPE grew one expert per task: the gate of the evaluation after task t has t + 1 weights.
+    for name in TASKS:
+        sizes = [len(g["weights"]) for g in res["gates"][name]]
+        assert sizes == [1, 2, 3]
+        assert all(abs(sum(g["weights"]) - 1) < 1e-6 for g in res["gates"][name])
+    out = tmp_path / "run"
+    assert json.loads((out / "results.json").read_text())["complete"]
+    assert (out / "success_matrix.csv").read_text().splitlines()[0] == "after_task,intersection,circular,roundabout"
+    assert all((out / "checkpoints" / f"task_{t}.pt").is_file() for t in range(3))
+    assert [s["task"] for s in res["task_stats"]] == TASKS
+    assert res["initial"] is not None and len(res["initial"]["success"]) == 3
+
+
+def test_rerun_after_a_kill_resumes_at_the_first_unfinished_task(tmp_path, random_experts, capsys):
+    cfg = tiny(tmp_path, random_experts, "method=ewc", "tasks.order=[intersection,circular]",
+               "continual.eval.initial=false")
+    full = run_continual(cfg, tmp_path / "hydra")
+    (tmp_path / "run" / "checkpoints" / "task_1.pt").unlink()  # as if killed during the last task
+    resumed = run_continual(cfg, tmp_path / "hydra")
+    assert "resuming" in capsys.readouterr().out
+    assert resumed["matrices"] == full["matrices"]
+    assert [s["loss_bc"] for s in resumed["task_stats"]] == [s["loss_bc"] for s in full["task_stats"]]
+
+
+def test_a_changed_config_does_not_resume_into_an_old_folder(tmp_path, random_experts):
+    run_continual(tiny(tmp_path, random_experts, "tasks.order=[circular]"), tmp_path / "hydra")
+    with pytest.raises(ConfigError, match="different config"):
+        run_continual(tiny(tmp_path, random_experts, "tasks.order=[circular]", "continual.lr=0.5"), tmp_path / "hydra")
+
+
+@pytest.mark.parametrize("override,key", [
+    ("tasks.order=[intersection,highway]", "tasks.order"),
+    ("tasks.order=[circular,circular]", "tasks.order"),
+    ("continual.steps_per_task=0", "continual.steps_per_task"),
+    ("continual.eval.scenarios=[nowhere]", "continual.eval.scenarios"),
+])
+def test_bad_continual_config_names_the_key(tmp_path, random_experts, override, key):
+    with pytest.raises(ConfigError, match=f"`{key}`"):
+        run_continual(tiny(tmp_path, random_experts, override), tmp_path / "hydra")
+
+
+def test_policy_actor_records_gates_and_feeds_the_method():
+    from mope.cl_baselines import make_method
+    from mope.modules import make_policy
+
+    policy = make_policy("mope", 8, 2, hidden_sizes=[4])
+    policy.module.add_expert()
+    seen = []
+
+    class Spy(type(make_method("mope"))):
+        def observe_episode(self, return_, slot=0):
+            seen.append((return_, slot))
+
+    actor = PolicyActor(policy, Spy())
+    actor.begin_episode(3)
+    a = actor.act(np.random.rand(1, 8).astype(np.float32), [3])
+    assert a.shape == (1, 2) and np.all(np.abs(a) <= 1)
+    result = EpisodeResult("x", 0, True, False, False, False, 1.5, 1, 1.0)
+    actor.end_episode(3, result)
+    assert seen == [(1.5, 3)]
+    assert len(result.extra["gate_weights"]) == 2 and abs(sum(result.extra["gate_weights"]) - 1) < 1e-6
+
+
+def test_cl_metrics_of_a_hand_matrix():
+    R = np.array([[0.9, 0.1, 0.0], [0.7, 0.8, 0.2], [0.5, 0.6, 0.9]])
+    m = cl_metrics(R, ["a", "b", "c"], ["a", "b", "c"], np.array([0.0, 0.1, 0.1]))
+    assert m["cl/final_success"] == pytest.approx((0.5 + 0.6 + 0.9) / 3)
+    assert m["cl/forgetting"] == pytest.approx(((0.9 - 0.5) + (0.8 - 0.6)) / 2)
+    assert m["cl/bwt"] == pytest.approx(-m["cl/forgetting"])
+    assert m["cl/fwt"] == pytest.approx(((0.1 - 0.1) + (0.2 - 0.1)) / 2)
+    text = format_matrix(["a", "b", "c"], ["a", "b", "c"], R)
+    assert "0: a" in text and "0.900" in text

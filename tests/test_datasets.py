@@ -1,0 +1,148 @@
+"""Expert datasets on the toy task: collect, reuse, exact round trip, clear errors on damage."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+
+from mope.config import compose
+from mope.experts.checkpoint import save_policy
+from mope.experts.datasets import DatasetError, dataset_for, dataset_path, load_dataset, write_dataset
+from mope.experts.sac import make_actor
+
+
+@pytest.fixture
+def toy_expert(tmp_path):
+    """A hand-set toy "expert": action = tanh(-2 d), so it drives to the target (no training)."""
+    spec = Bounded(-1.0, 1.0, shape=(1,))
+    actor = make_actor(4, spec, [2])
+    mlp = actor.module[0].module[0]
+    with torch.no_grad():
+        for p in mlp.parameters():
+            p.zero_()
+        mlp[0].weight[0, 0], mlp[0].weight[1, 0] = 1.0, -1.0  # relu(d), relu(-d)
+        mlp[2].weight[0, 0], mlp[2].weight[0, 1] = -2.0, 2.0  # loc = -2 d
+        mlp[2].bias[1] = -5.0  # small scale
+    path = tmp_path / "expert" / "policy.pt"
+    save_policy(path, actor, obs_dim=4, action_low=spec.space.low, action_high=spec.space.high, hidden=[2],
+                activation="relu", config={}, frames=0)
+    return path
+
+
+def toy_cfg(tmp_path, expert, *overrides):
+    return compose(["stage=collect", "env=toy", "~logger", f"dataset.root={tmp_path / 'datasets'}",
+                    f"dataset.expert={expert}", "dataset.transitions=120", *overrides])
+
+
+def test_collect_then_reuse(tmp_path, toy_expert, monkeypatch):
+    cfg = toy_cfg(tmp_path, toy_expert)
+    path = dataset_for(cfg)
+    data = load_dataset(path, obs_dim=4, action_dim=1)
+    meta = json.loads((path / "meta.json").read_text())
+    assert data.shape == (120,) and meta["sizes"]["transitions"] == 120
+    assert bool(data["success"].all())  # only successful episodes are kept by default
+    assert meta["expert"]["sha256"] and 0 < meta["success_rate"] <= 1
+    torch.testing.assert_close(data["action"], torch.tanh(-2 * data["observation"][:, :1]))
+    assert torch.all(data["episode"][1:] >= data["episode"][:-1])
+
+    import mope.experts.datasets as datasets
+
+    monkeypatch.setattr(datasets, "collect", lambda *a, **k: pytest.fail("an unchanged dataset was collected again"))
+    assert dataset_for(cfg) == path
+    changed = toy_cfg(tmp_path, toy_expert, "dataset.noise_std=0.1")
+    assert dataset_path(changed) != path
+
+
+def test_dataset_round_trips_exactly(tmp_path):
+    n = 37
+    data = TensorDict(
+        observation=torch.randn(n, 6), action=torch.rand(n, 2) * 2 - 1, action_loc=torch.randn(n, 2),
+        action_scale=torch.rand(n, 2), reward=torch.randn(n, 1), done=torch.rand(n, 1) < 0.2,
+        success=torch.rand(n) < 0.5, episode=torch.arange(n) // 10, scenario=torch.full((n,), 2), batch_size=[n])
+    write_dataset(data, {"scenario": "roundabout"}, tmp_path / "ds")
+    back = load_dataset(tmp_path / "ds")
+    assert set(back.keys()) == set(data.keys())
+    for key in data.keys():
+        assert back[key].dtype == data[key].dtype
+        assert torch.equal(back[key], data[key]), key
+
+
+@pytest.fixture
+def written(tmp_path):
+    n = 20
+    data = TensorDict(
+        observation=torch.randn(n, 4), action=torch.rand(n, 1), action_loc=torch.randn(n, 1),
+        action_scale=torch.rand(n, 1), reward=torch.randn(n, 1), done=torch.zeros(n, 1, dtype=torch.bool),
+        success=torch.ones(n, dtype=torch.bool), episode=torch.zeros(n, dtype=torch.int64),
+        scenario=torch.zeros(n, dtype=torch.int64), batch_size=[n])
+    path = tmp_path / "ds"
+    write_dataset(data, {}, path)
+    return path
+
+
+def test_truncated_file_is_named(written):
+    file = written / "data" / "observation.memmap"
+    with open(file, "r+b") as f:
+        f.truncate(file.stat().st_size // 2)
+    with pytest.raises(DatasetError, match=r"observation\.memmap is truncated"):
+        load_dataset(written)
+
+
+def test_wrong_observation_size_is_refused(written):
+    with pytest.raises(DatasetError, match="obs_dim=4 but 259 is needed"):
+        load_dataset(written, obs_dim=259)
+
+
+def test_missing_key_is_named(written):
+    meta_path = written / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["keys"]["action_loc"]
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match="'action_loc' is missing"):
+        load_dataset(written)
+
+
+def test_missing_data_file_is_named(written):
+    (written / "data" / "action.memmap").unlink()
+    with pytest.raises(DatasetError, match=r"action\.memmap is missing"):
+        load_dataset(written)
+
+
+def test_missing_dataset_is_named(tmp_path):
+    with pytest.raises(DatasetError, match="meta.json is missing"):
+        load_dataset(tmp_path / "nothing")
+
+
+def test_bad_dataset_config_names_the_key(tmp_path, toy_expert):
+    from mope.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"dataset\.transitions"):
+        dataset_for(toy_cfg(tmp_path, toy_expert, "dataset.transitions=0"))
+
+
+def test_missing_expert_says_how_to_train_it(tmp_path):
+    with pytest.raises(FileNotFoundError, match="stage=expert"):
+        dataset_for(toy_cfg(tmp_path, tmp_path / "no_expert.pt"))
+
+
+@pytest.mark.slow
+def test_smoke_metadrive_expert_then_dataset(tmp_path):
+    """Smoke test (slow, ~2 min): a tiny MetaDrive expert run, its resume, and a dataset from it."""
+    from mope.run import run
+
+    common = ["env=metadrive", "scenario=intersection", "~logger", f"expert.out_dir={tmp_path / 'expert'}",
+              f"+run_dir={tmp_path}", "expert.progress_bar=false", "expert.warmup_frames=100",
+              "expert.frames_per_batch=100", "expert.eval.every_frames=200", "expert.eval.episodes=1",
+              "expert.checkpoint_every_frames=200", "expert.batch_size=32", "expert.demonstrations.episodes=1"]
+    first = run(compose(["stage=expert", "expert.frames=200", *common]))
+    assert first["frames"] == 200
+    resumed = run(compose(["stage=expert", "expert.frames=300", *common]))
+    assert resumed["frames"] == 300
+    out = run(compose(["stage=collect", *common, f"dataset.root={tmp_path / 'datasets'}", "dataset.transitions=50",
+                       "dataset.only_success=false"]))
+    data = load_dataset(out["path"], obs_dim=259, action_dim=2)
+    assert data.shape == (50,)

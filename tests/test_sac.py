@@ -1,0 +1,129 @@
+"""SAC experts on the toy task: learning, the fused update, checkpoint/resume, config errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+from torchrl.envs.utils import check_env_specs
+
+from mope.config import ConfigError, compose
+from mope.envs.toy import ToyEnvFactory, ToyParams, expected_optimal_return
+from mope.experts import trainer
+from mope.experts.checkpoint import load_policy
+from mope.experts.sac import FusedSACUpdate, SACUpdater, make_actor, make_loss, make_qvalue
+from mope.run import run
+
+
+def toy_cfg(tmp_path, *overrides):
+    return compose(["stage=expert", "env=toy", "~logger", f"expert.out_dir={tmp_path / 'expert'}", f"+run_dir={tmp_path}",
+                    "expert.progress_bar=false", "expert.hidden=[64,64]",
+                    "expert.frames_per_batch=50", "expert.warmup_frames=500", "expert.log_every_frames=500",
+                    *overrides])
+
+
+def test_toy_env_specs():
+    env = ToyEnvFactory({"obs_dim": 6}, seed=3)()
+    check_env_specs(env)
+    assert env.observation_spec["observation"].shape == (6,)
+
+
+def test_fused_losses_equal_sacloss():
+    cfg = compose(["expert.hidden=[32,32]"]).expert
+    spec = Bounded(-1.0, 1.0, shape=(2,))
+    torch.manual_seed(0)
+    actor = make_actor(5, spec, [32, 32])
+    loss, _ = make_loss(actor, make_qvalue(5, 2, [32, 32]), spec, cfg)
+    with torch.no_grad():
+        loss.log_alpha.fill_(-0.7)
+    b = 64
+    batch = TensorDict(observation=torch.rand(b, 5), action=torch.rand(b, 2) * 2 - 1,
+                       next=TensorDict(observation=torch.rand(b, 5), reward=torch.randn(b, 1),
+                                       terminated=torch.rand(b, 1) < 0.2, batch_size=[b]), batch_size=[b])
+    batch["next", "done"] = batch["next", "terminated"].clone()
+    torch.manual_seed(1)
+    ref = loss(batch.clone())
+    torch.manual_seed(1)
+    fused = FusedSACUpdate(loss, actor).losses(batch["observation"], batch["action"], batch["next", "reward"],
+                                               batch["next", "observation"], batch["next", "terminated"])
+    for key in ("loss_actor", "loss_qvalue", "loss_alpha", "entropy", "alpha"):
+        torch.testing.assert_close(fused[key], ref[key], rtol=1e-5, atol=1e-5)
+
+
+def test_sac_learns_toy_task(tmp_path):
+    """Optimal expected return is ~0.87; a random policy scores about -5 and succeeds ~1/3 of the time."""
+    cfg = toy_cfg(tmp_path, "expert.frames=3000", "expert.eval.every_frames=3000", "expert.eval.episodes=30",
+                  "expert.checkpoint_every_frames=3000")
+    result = run(cfg)
+    optimum = expected_optimal_return(ToyParams(**{k: v for k, v in cfg.env.items() if k != "backend"}), n=2001)
+    assert result["eval"]["eval/success"] >= 0.9
+    assert result["eval"]["eval/return"] >= optimum - 0.35, (result["eval"], optimum)
+    # the small policy file rebuilds the same deterministic policy
+    actor, info = load_policy(tmp_path / "expert" / "policy.pt")
+    assert info["obs_dim"] == 4 and info["frames"] == 3000
+    state = torch.load(tmp_path / "expert" / "checkpoint" / "state.pt", weights_only=True)
+    assert state["counters"]["frames"] == 3000
+
+
+def test_resume_after_kill_gives_identical_losses(tmp_path, monkeypatch):
+    common = ["expert.frames=1500", "expert.checkpoint_every_frames=1000", "expert.eval.episodes=0",
+              "expert.hidden=[32,32]", "expert.batch_size=64"]
+    recorded: list[float] = []
+    original_update = SACUpdater.update
+
+    def recording_update(self, batch):
+        out = original_update(self, batch)
+        recorded.append(float(out["loss_qvalue"]) + float(out["loss_actor"]))
+        return out
+
+    monkeypatch.setattr(SACUpdater, "update", recording_update)
+    run(toy_cfg(tmp_path / "a", *common))
+    uninterrupted = list(recorded)
+
+    original_publish = trainer.publish_dir
+
+    def publish_then_die(tmp, final):
+        original_publish(tmp, final)
+        raise KeyboardInterrupt  # the process is killed right after its first checkpoint
+
+    recorded.clear()
+    monkeypatch.setattr(trainer, "publish_dir", publish_then_die)
+    cfg_b = toy_cfg(tmp_path / "b", *common)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg_b)
+    state = torch.load(tmp_path / "b" / "expert" / "checkpoint" / "state.pt", weights_only=True)
+    done, pending = state["counters"]["updates"], state["counters"]["pending_updates"]
+    assert state["counters"]["frames"] == 1000 and pending > 0
+    assert recorded == uninterrupted[:done]
+
+    recorded.clear()
+    monkeypatch.setattr(trainer, "publish_dir", original_publish)
+    result = run(cfg_b)
+    assert result["frames"] == 1500
+    assert recorded[:pending] == uninterrupted[done:done + pending]
+
+    # a resume with changed learning settings is refused, naming the key to change
+    with pytest.raises(ConfigError, match=r"expert\.out_dir.*changed: expert\.gamma"):
+        run(toy_cfg(tmp_path / "b", *common, "expert.gamma=0.9"))
+
+
+@pytest.mark.parametrize("override, key", [
+    ("expert.batch_size=0", "expert.batch_size"),
+    ("expert.frames=100", "expert.frames"),  # fewer than the 500 warm-up frames
+    ("expert.update=magic", "expert.update"),
+    ("expert.hidden=[]", "expert.hidden"),
+    ("expert.lr.critic=-1", "expert.lr.critic"),
+])
+def test_bad_expert_config_names_the_key(tmp_path, override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        trainer.check_expert_config(toy_cfg(tmp_path, override).expert)
+
+
+@pytest.mark.slow
+def test_smoke_two_collector_workers(tmp_path):
+    """Smoke test (slow: two spawned worker processes): the MultiSyncCollector path trains and evaluates."""
+    cfg = toy_cfg(tmp_path, "expert.frames=1000", "expert.num_workers=2", "expert.frames_per_batch=100",
+                  "expert.hidden=[32,32]", "expert.eval.every_frames=1000", "expert.checkpoint_every_frames=1000")
+    result = run(cfg)
+    assert result["frames"] == 1000 and result["eval"]["eval/success"] > 0.5
