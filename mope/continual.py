@@ -58,8 +58,8 @@ def make_policy(cfg: DictConfig, obs_dim: int, action_dim: int):
 
 
 def make_method(cfg: DictConfig):
-    """The continual method of ``cfg.method``."""
-    return instantiate(cfg.method)
+    """The continual method of ``cfg.method`` (told which network ``cfg.policy`` builds)."""
+    return instantiate(cfg.method, policy=cfg.policy.name)
 
 
 def make_replay(cfg: DictConfig):

@@ -119,3 +119,13 @@ def test_cl_metrics_of_a_hand_matrix():
     assert m["cl/fwt"] == pytest.approx(((0.1 - 0.1) + (0.2 - 0.1)) / 2)
     text = format_matrix(["a", "b", "c"], ["a", "b", "c"], R)
     assert "0: a" in text and "0.900" in text
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["finetune", "joint", "er", "ewc", "owl", "pen", "mope"])
+def test_smoke_every_method_end_to_end_on_metadrive(tmp_path, random_experts, method):
+    """Smoke run: each method through the whole stream with tiny budgets (checks it runs, not how well)."""
+    res = run_continual(tiny(tmp_path, random_experts, f"method={method}", "continual.eval.initial=false"),
+                        tmp_path / "hydra")
+    assert res["complete"] and res["method"] == method
+    assert np.array(res["matrices"]["success"], dtype=float).shape == (3, 3)

@@ -279,10 +279,12 @@ def test_registry_and_method_configs():
     with pytest.raises(ConfigError, match="method.loss"):
         make_method("mope", loss="l1")
     for name in METHODS:
-        cfg = compose([f"+method={name}"])
+        cfg = compose([f"method={name}"])
         method = instantiate(cfg.method)
         assert isinstance(method, METHODS[name]) and isinstance(method, Method)
-        policy = instantiate(compose([f"+policy={method.policy_name}"]).policy)(obs_dim=OBS, action_dim=ACT)
+        # the method's config picks its network through the defaults list
+        assert cfg.policy.name == method.policy_name == METHODS[name].default_policy
+        policy = instantiate(cfg.policy)(obs_dim=OBS, action_dim=ACT)
         method.before_task(0, policy)
 
 

@@ -212,7 +212,7 @@ def test_batch1_action_latency_three_experts_width256():
 
 @pytest.mark.parametrize("name", ["mlp", "pen", "mope", "owl"])
 def test_policy_configs_compose_and_instantiate(name):
-    cfg = compose([f"+policy={name}"])
+    cfg = compose([f"policy={name}"])
     policy = instantiate(cfg.policy)(obs_dim=OBS, action_dim=ACT)
     out = policy(TensorDict({"observation": torch.rand(3, OBS)}, [3]))
     assert out["action"].shape == (3, ACT)

@@ -146,7 +146,7 @@ def test_continual_replay_history_is_a_subset_of_earlier_tasks_and_inputs_untouc
 
 
 def test_replay_config_instantiates():
-    replay = instantiate(compose(["+replay=default", "seed=4"]).replay)
+    replay = instantiate(compose(["replay=default", "seed=4"]).replay)
     assert isinstance(replay, ContinualReplay) and replay.seed == 4
 
 
