@@ -30,6 +30,7 @@ from mope import metrics
 from mope.config import ConfigError, check_choice, require, to_container
 from mope.envs.scenarios import ScenarioSpec, scenario_from_config
 from mope.eval import EpisodeResult, EpisodeRunner, eval_jobs, summarize
+from mope.io import atomic_write, atomic_write_text
 
 RESULTS = "results.json"
 #: Outcome matrices kept per run (rows: after task t; columns: evaluation scenario j).
@@ -129,12 +130,6 @@ def evaluate(policy, method, runner: EpisodeRunner, specs: Sequence[ScenarioSpec
 
 
 # ------------------------------------------------------------------------------ results on disk
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
 def _matrix_csv(names: Sequence[str], tasks: Sequence[str], R: np.ndarray) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -294,19 +289,18 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
                         gates.setdefault(name, []).append(
                             {"after_task": t, "weights": ev[name]["gate_weights"], "entropy": ev[name]["gate_entropy"]})
                 _log_eval(logger, t, ev, eval_names, mats["success"], tasks)
-                _atomic_write(out / f"episodes_task_{t}.json", json.dumps({n: ev[n]["episodes_detail"] for n in eval_names}))
+                atomic_write_text(out / f"episodes_task_{t}.json", json.dumps({n: ev[n]["episodes_detail"] for n in eval_names}))
             # Checkpoint first, then results: a results.json row always has its checkpoint.
-            tmp = ckpt_dir / f"task_{t}.pt.tmp"
-            torch.save({"policy": policy, "method": method.state_dict(), "task": t}, tmp)
-            tmp.replace(ckpt_dir / f"task_{t}.pt")
-            _atomic_write(out / RESULTS, json.dumps(results(complete=t == T - 1), indent=1))
-            _atomic_write(out / "success_matrix.csv", _matrix_csv(eval_names, tasks, mats["success"]))
+            state = {"policy": policy, "method": method.state_dict(), "task": t}
+            atomic_write(ckpt_dir / f"task_{t}.pt", lambda tmp: torch.save(state, tmp))
+            atomic_write_text(out / RESULTS, json.dumps(results(complete=t == T - 1), indent=1))
+            atomic_write_text(out / "success_matrix.csv", _matrix_csv(eval_names, tasks, mats["success"]))
             print(f"task {t} ({tasks[t]}) trained: {stats['steps']:.0f} steps, loss_bc {stats.get('loss_bc', float('nan')):.4f}; "
                   + ", ".join(f"{n} {mats['success'][t, j]:.2f}" for j, n in enumerate(eval_names)))
 
     final = results(complete=True)
-    _atomic_write(out / RESULTS, json.dumps(final, indent=1))
-    _atomic_write(out / "success_matrix.csv", _matrix_csv(eval_names, tasks, mats["success"]))
+    atomic_write_text(out / RESULTS, json.dumps(final, indent=1))
+    atomic_write_text(out / "success_matrix.csv", _matrix_csv(eval_names, tasks, mats["success"]))
     print(f"\n{cfg.method.name} on {backend}, seed {cfg.seed}: success matrix R[t, j] ({c.eval.episodes} held-out episodes each)")
     print(format_matrix(eval_names, tasks, mats["success"]))
     print("  ".join(f"{k} {v:.3f}" for k, v in final["metrics"].items() if v is not None))

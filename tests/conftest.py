@@ -38,3 +38,26 @@ def md_env():
     yield make
     for env in made:
         env.close()
+
+
+#: The scenarios that get a stand-in expert (the paper's task stream).
+_EXPERT_SCENARIOS = ["intersection", "circular", "roundabout"]
+
+
+@pytest.fixture(scope="session")
+def random_experts(tmp_path_factory):
+    """Untrained SAC actors saved as this scenario's expert policy.pt (the loop only needs their data)."""
+    import torch
+    from torchrl.data import Bounded
+
+    from mope.experts.checkpoint import save_policy
+    from mope.experts.sac import make_actor
+
+    root = tmp_path_factory.mktemp("experts")
+    spec = Bounded(-1.0, 1.0, shape=(2,))
+    for k, name in enumerate(_EXPERT_SCENARIOS):
+        torch.manual_seed(k)
+        actor = make_actor(259, spec, [32])
+        save_policy(root / name / "policy.pt", actor, obs_dim=259, action_low=spec.space.low,
+                    action_high=spec.space.high, hidden=[32], activation="relu", config={}, frames=0)
+    return root

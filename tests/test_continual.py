@@ -5,29 +5,12 @@ import json
 import numpy as np
 import pytest
 import torch
-from torchrl.data import Bounded
 
 from mope.config import ConfigError, compose
 from mope.continual import PolicyActor, cl_metrics, format_matrix, run_continual
 from mope.eval import EpisodeResult
 
 TASKS = ["intersection", "circular", "roundabout"]
-
-
-@pytest.fixture(scope="module")
-def random_experts(tmp_path_factory):
-    """Untrained SAC actors saved as this scenario's expert policy.pt (the loop only needs their data)."""
-    from mope.experts.checkpoint import save_policy
-    from mope.experts.sac import make_actor
-
-    root = tmp_path_factory.mktemp("experts")
-    spec = Bounded(-1.0, 1.0, shape=(2,))
-    for k, name in enumerate(TASKS):
-        torch.manual_seed(k)
-        actor = make_actor(259, spec, [32])
-        save_policy(root / name / "policy.pt", actor, obs_dim=259, action_low=spec.space.low,
-                    action_high=spec.space.high, hidden=[32], activation="relu", config={}, frames=0)
-    return root
 
 
 def tiny(tmp_path, experts, *overrides):

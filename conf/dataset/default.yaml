@@ -10,5 +10,8 @@ transitions: 50000
 only_success: true
 # Std of Gaussian noise added to the executed action (the stored label is the expert's mean action).
 noise_std: 0.0
+# Seed of the collecting episodes. Not the run's `seed`: the seeds of a sweep share one dataset
+# per scenario, so they vary the learner, not its data.
+seed: 0
 # Give up after this many episodes even if `transitions` is not reached.
 max_episodes: 2000

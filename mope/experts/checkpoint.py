@@ -16,6 +16,8 @@ from typing import Any
 
 import torch
 
+from mope.io import atomic_write
+
 POLICY_FORMAT = "mope-sac-policy-v1"
 
 
@@ -34,21 +36,8 @@ def file_sha256(path: str | Path) -> str:
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
-    """``torch.save`` to ``path`` through a temporary file and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Writes ``text`` to ``path`` through a temporary file and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    """``torch.save`` to ``path`` through a temporary file and a rename."""
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
 def publish_dir(tmp_dir: Path, final_dir: Path) -> None:

@@ -74,7 +74,7 @@ def _identity(cfg: DictConfig, expert_sha: str) -> dict:
 
     ds = {k: v for k, v in to_container(cfg.dataset).items() if k not in ("root", "expert")}
     return {"dataset": ds, "scenario": cfg.scenario, "task": task_identity(cfg), "expert_sha256": expert_sha,
-            "seed": int(cfg.seed)}
+            "seed": int(cfg.dataset.seed)}
 
 
 def dataset_path(cfg: DictConfig, scenario: str | None = None) -> Path:
@@ -126,12 +126,12 @@ def collect(cfg: DictConfig, out_dir: Path) -> dict:
                               out_keys=["action", "expert_action", "action_loc", "action_scale"])
     scenarios = list(cfg.scenarios.keys())
     scenario_index = scenarios.index(cfg.scenario) if cfg.scenario in scenarios else -1
-    env = make_isolated_env(cfg, split="train", seed=int(cfg.seed))
+    env = make_isolated_env(cfg, split="train", seed=int(cfg.dataset.seed))
     cap = episode_cap(cfg)
     target = int(ds.transitions)
     parts, kept, successes, episodes = [], 0, 0, 0
     try:
-        env.set_seed(int(cfg.seed))
+        env.set_seed(int(cfg.dataset.seed))
         while kept < target and episodes < int(ds.max_episodes):
             td = env.rollout(max_steps=cap, policy=policy, break_when_any_done=True).reshape(-1)
             episodes += 1

@@ -30,7 +30,8 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
 from mope.config import ConfigError, check_choice, require, to_container
-from mope.experts.checkpoint import (atomic_torch_save, atomic_write_text, changed_keys, config_hash, publish_dir,
+from mope.io import atomic_write_text
+from mope.experts.checkpoint import (atomic_torch_save, changed_keys, config_hash, publish_dir,
                                     recover_published, save_policy)
 from mope.experts.demos import scripted_demonstrations
 from mope.experts.sac import ACTIVATIONS, BATCH_KEYS, UPDATES, SACUpdater, make_actor, make_loss, make_optimizer, make_qvalue

@@ -1,0 +1,252 @@
+"""The report (Table 1, figures, unfinished runs) on a hand-written sweep, the experiment configs and
+their sweeps, the launcher configs, and (slow) every experiment end to end with tiny budgets."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from mope.config import compose
+from mope.report import PAPER_TABLE1, main, make_report
+
+TASKS = ["intersection", "circular", "roundabout"]
+METHODS = {"er": 0.0, "mope": 0.1}  # method -> offset of its success matrix
+SEEDS = [0, 1, 2]
+BASE = np.array([[0.6, 0.3, 0.1], [0.5, 0.7, 0.2], [0.4, 0.6, 0.5]])
+SEED_SHIFT = {0: -0.05, 1: 0.0, 2: 0.1}
+INITIAL = [0.0, 0.1, 0.05]
+
+
+def success_matrix(method: str, seed: int) -> np.ndarray:
+    return np.clip(BASE + METHODS[method] + SEED_SHIFT[seed] * np.array([1.0, 0.5, 2.0]), 0, 1)
+
+
+def results(method: str, seed: int, R: np.ndarray, complete: bool = True, done: int | None = None,
+            experiment: str = "scenario_adaptation", with_metrics: bool = True) -> dict:
+    """A results.json of the loop's format (mope/continual.py: results())."""
+    T = len(TASKS)
+    done = T if done is None else done
+    rows = [R[t].tolist() if t < done else [None] * T for t in range(T)]
+    out = {"format": "mope-continual-v1", "complete": complete, "method": method, "policy": method,
+           "seed": seed, "backend": "metadrive", "tasks": TASKS, "task_order": "paper", "experiment": experiment,
+           "eval_scenarios": TASKS, "eval_episodes": 20,
+           "matrices": {"success": rows, "crash": [[None] * T] * T},
+           "initial": {"success": INITIAL}, "gates": {}, "task_stats": [], "identity": {}}
+    if with_metrics:
+        f = [R[j, j] - R[-1, j] for j in range(T - 1)]
+        out["metrics"] = {"cl/final_success": float(R[-1].mean()), "cl/avg_success": float(R[-1].mean()),
+                          "cl/forgetting": float(np.mean(f)), "cl/bwt": -float(np.mean(f)),
+                          "cl/fwt": float(np.mean([R[i - 1, i] - INITIAL[i] for i in range(1, T)]))}
+    if method == "mope":
+        out["gates"] = {s: [{"after_task": t, "weights": list(np.full(t + 1, 1.0 / (t + 1))), "entropy": float(np.log(t + 1))}
+                            for t in range(done)] for s in TASKS}
+    return out
+
+
+def write(path, data) -> None:
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "results.json").write_text(json.dumps(data, indent=1))
+
+
+@pytest.fixture
+def sweep(tmp_path):
+    """runs/continual/scenario_adaptation/...: er and mope (mope without stored metrics), 3 seeds, plus
+    a pen seed, plus a half-finished mope seed."""
+    root = tmp_path / "continual" / "scenario_adaptation"
+    for method in METHODS:
+        for seed in SEEDS:
+            write(root / "metadrive" / "paper" / method / f"seed={seed}",
+                  results(method, seed, success_matrix(method, seed), with_metrics=method == "er"))
+    write(root / "metadrive" / "paper" / "pen" / "seed=0", results("pen", 0, success_matrix("er", 1)))
+    write(root / "metadrive" / "paper" / "mope" / "seed=3",
+          results("mope", 3, success_matrix("mope", 1), complete=False, done=1))
+    (root / "metadrive" / "paper" / "ewc" / "seed=0" / "checkpoints").mkdir(parents=True)  # started, no task done
+    return root
+
+
+def t_interval(values):
+    x = np.asarray(values, dtype=float)
+    half = stats.t.ppf(0.975, df=len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
+    return x.mean(), half
+
+
+def test_table_matches_a_hand_computation_and_lists_the_paper_numbers(sweep, tmp_path):
+    rep = make_report(sweep, tmp_path / "out")
+    rows = {r.method: r for r in rep.tables[("scenario_adaptation", "metadrive", "paper")]}
+    assert list(rows) == ["er", "pen", "mope"]  # the paper's order, not the folders'
+    md = (tmp_path / "out" / "table1.md").read_text()
+    records = {r["method"]: r for r in csv.DictReader((tmp_path / "out" / "table1.csv").open())}
+    for method in METHODS:
+        assert rows[method].seeds == SEEDS
+        for j, s in enumerate(TASKS):
+            mean, half = t_interval([100 * success_matrix(method, k)[-1, j] for k in SEEDS])
+            st = rows[method].success[s]
+            assert st.n == 3 and st.mean == pytest.approx(mean) and st.half == pytest.approx(half)
+            assert f"{mean:.2f} ± {half:.2f}" in md
+            assert float(records[method][f"{s}_mean"]) == pytest.approx(mean, abs=1e-4)
+            assert float(records[method][f"{s}_ci_high"]) == pytest.approx(mean + half, abs=1e-4)
+            assert float(records[method][f"{s}_paper"]) == PAPER_TABLE1[method][s]
+            assert f"{PAPER_TABLE1[method][s]:.2f}" in md
+        # forgetting and FWT: stored for er, recomputed from the matrices for mope; the same numbers.
+        Rs = [success_matrix(method, k) for k in SEEDS]
+        mean, half = t_interval([100 * np.mean([R[j, j] - R[-1, j] for j in range(2)]) for R in Rs])
+        assert rows[method].cl["cl/forgetting"].mean == pytest.approx(mean)
+        assert rows[method].cl["cl/forgetting"].half == pytest.approx(half)
+        assert rows[method].cl["cl/bwt"].mean == pytest.approx(-mean)
+        fwt = [100 * np.mean([R[i - 1, i] - INITIAL[i] for i in range(1, 3)]) for R in Rs]
+        assert rows[method].cl["cl/fwt"].mean == pytest.approx(np.mean(fwt))
+    # One seed: the value and n=1, no interval; a method the paper lacks gets a dash.
+    assert rows["pen"].success["roundabout"].n == 1
+    pen_line = next(line for line in md.splitlines() if line.startswith("| pen |"))
+    assert f"{100 * success_matrix('er', 1)[-1, 2]:.2f} (n=1)" in pen_line and "| — |" in pen_line
+
+
+def test_unfinished_run_is_listed_and_figures_are_valid_pngs(sweep, tmp_path, capsys):
+    assert main([str(sweep), "--out", str(tmp_path / "out")]) == 0
+    printed = capsys.readouterr().out
+    unfinished = sweep / "metadrive" / "paper" / "mope" / "seed=3" / "results.json"
+    assert f"{unfinished}: mope, seed 3: 1/3 tasks done" in printed
+    report_md = (tmp_path / "out" / "report.md").read_text()
+    assert str(unfinished) in report_md and "1/3 tasks done" in report_md
+    started = sweep / "metadrive" / "paper" / "ewc" / "seed=0"
+    assert f"{started}: started, 0 tasks done" in printed and f"`{started}`: started" in report_md
+    assert "Fig. 4 skipped" in printed
+    name = "scenario_adaptation_metadrive_paper"
+    for fname in [f"fig3_{name}.png", f"success_matrices_{name}.png", f"fig5_{name}.png", f"fig6_{name}.png"]:
+        path = tmp_path / "out" / fname
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5000, fname
+        assert f"]({fname})" in report_md and str(path) in printed
+    assert not list((tmp_path / "out").glob(".*tmp*"))  # no temporary file left behind
+
+
+def test_the_report_never_modifies_run_results_and_defaults_to_folder_report(sweep):
+    before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in sweep.rglob("results.json")}
+    first = make_report(sweep)
+    second = make_report(sweep)
+    assert first.out == sweep / "report" and set(first.files) == set(second.files)
+    assert {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in sweep.rglob("results.json")} == before
+    assert all(f.parent == sweep / "report" for f in second.files)
+    # Its own output folder is not read as runs.
+    assert len(second.collection.finished) == 7 and len(second.collection.unfinished) == 1
+
+
+def test_broken_and_empty_folders_do_not_crash(tmp_path):
+    write(tmp_path / "a", {"format": "something-else"})
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "results.json").write_text('{"format": "mope-cont')  # cut off mid-write
+    rep = make_report(tmp_path)
+    assert len(rep.collection.skipped) == 2 and not rep.tables
+    assert (tmp_path / "report" / "table1.csv").is_file()
+    with pytest.raises(FileNotFoundError, match="not a folder"):
+        make_report(tmp_path / "nowhere")
+
+
+def test_fig4_from_iterations(tmp_path):
+    for seed in SEEDS:
+        data = {"format": "mope-casegen-v1", "method": "mope", "seed": seed, "backend": "metadrive",
+                "experiment": "case_generalization",
+                "iterations": [{"iteration": k, "success": 0.5 + 0.1 * k + 0.01 * seed} for k in range(3)]}
+        write(tmp_path / f"seed={seed}", data)
+    rep = make_report(tmp_path)
+    fig = tmp_path / "report" / "fig4_case_generalization_metadrive.png"
+    assert fig in rep.files and fig.stat().st_size > 5000
+    assert not any("Fig. 4 skipped" in n for n in rep.notes)
+
+
+# ------------------------------------------------------------------------------- the configs
+def sweep_jobs(*args: str) -> list[list[str]]:
+    """The jobs `python train.py -m <args>` launches, expanded as Hydra's basic sweeper does (nothing runs)."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    cfg = compose([a for a in args if a.startswith("+experiment=")])
+    params = [f"{k}={v}" for k, v in (cfg.hydra.sweeper.params or {}).items()] + list(args)
+    return BasicSweeper.split_arguments(OverridesParser.create().parse_overrides(params), None)[0]
+
+
+ALL_METHODS = {"mope", "pen", "finetune", "joint", "er", "ewc", "owl"}
+
+
+@pytest.mark.parametrize("experiment,methods,compose_every_job", [
+    ("scenario_adaptation", ALL_METHODS, True),
+    ("scenario_adaptation_quick", ALL_METHODS, False),  # the same sweep as above: first and last job only
+    ("ablation", {"mope", "pen"}, True),
+])
+def test_experiment_sweeps_expand_to_methods_times_seeds(experiment, methods, compose_every_job):
+    name = experiment
+    cfg = compose([f"+experiment={experiment}"])
+    assert cfg.stage == "continual" and cfg.experiment_name == name
+    assert cfg.hydra.sweep.dir.startswith(f"runs/multirun/{name}/")
+    jobs = sweep_jobs(f"+experiment={experiment}", "seed=0,1,2")
+    assert len(jobs) == len(methods) * 3
+    assert {o.split("=")[1] for job in jobs for o in job if o.startswith("method=")} == methods
+    if not compose_every_job:
+        jobs = [jobs[0], jobs[-1]]
+    cfgs = [compose(job) for job in jobs]
+    assert {c.method.name for c in cfgs} == (methods if compose_every_job else {"mope", "owl"})
+    assert len({c.continual.out_dir for c in cfgs}) == len(jobs)
+    assert all(c.continual.out_dir.startswith(f"runs/continual/{name}/metadrive/paper/") for c in cfgs)
+    # Each method brings its own policy network.
+    assert all(c.policy.name == {"mope": "mope", "pen": "pen", "owl": "owl"}.get(c.method.name, "mlp") for c in cfgs)
+
+
+def test_experiment_budgets_and_task_order_sweep():
+    full = compose(["+experiment=scenario_adaptation"])
+    assert full.continual.steps_per_task == 5000 and full.continual.eval.episodes == 20
+    assert full.dataset.transitions == 50000 and list(full.tasks.order) == TASKS
+    quick = compose(["+experiment=scenario_adaptation_quick"])
+    assert quick.continual.steps_per_task < full.continual.steps_per_task
+    assert quick.continual.eval.episodes < full.continual.eval.episodes
+    assert quick.dataset.transitions < full.dataset.transitions and quick.continual.eval.num_workers == 1
+    assert len(sweep_jobs("+experiment=scenario_adaptation", "seed=0,1,2", "tasks=paper,reverse")) == 42
+    # A method list on the command line replaces the experiment's.
+    assert len(sweep_jobs("+experiment=scenario_adaptation", "seed=0", "method=mope,pen")) == 2
+
+
+def test_launcher_configs_compose():
+    from hydra.utils import get_class
+
+    joblib = compose(["+experiment=scenario_adaptation", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"])
+    assert joblib.hydra.launcher.n_jobs == 2
+    get_class(joblib.hydra.launcher._target_)
+    slurm = compose(["+experiment=scenario_adaptation", "hydra/launcher=slurm", "hydra.launcher.partition=gpu"])
+    launcher = slurm.hydra.launcher
+    assert launcher._target_.endswith("SlurmLauncher") and launcher.partition == "gpu"
+    assert launcher.timeout_min > 0 and launcher.cpus_per_task == 1 + compose().continual.eval.num_workers
+    assert launcher.max_num_timeout > 0
+    get_class(launcher._target_)
+
+
+# ------------------------------------------------------------------------------ end to end (slow)
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    """One dataset root for every smoke run (same experts, sizes and seed: collected once)."""
+    return tmp_path_factory.mktemp("data")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("experiment,method,initial", [("scenario_adaptation", "er", "false"),
+                                                       ("scenario_adaptation_quick", "owl", "false"),
+                                                       ("ablation", "mope", "true")])
+def test_smoke_every_experiment_end_to_end_then_report(tmp_path, random_experts, datasets, experiment, method, initial):
+    """Smoke run: one method of each experiment through the stream with tiny budgets, then the report."""
+    from mope.run import run
+
+    runs = tmp_path / "runs"
+    cfg = compose([
+        f"+experiment={experiment}", f"method={method}", "~logger", f"+run_dir={tmp_path / 'hydra'}",
+        f"continual.out_dir='{runs}/continual/${{experiment_name}}/${{env.backend}}/${{tasks.name}}/${{method.name}}/seed=${{seed}}'",
+        f"dataset.root={datasets}", f"continual.eval.initial={initial}", f"dataset.expert={random_experts}/${{scenario}}/policy.pt",
+        "dataset.transitions=150", "dataset.only_success=false", "continual.steps_per_task=30",
+        "continual.batch_size=64", "continual.eval.episodes=2", "continual.eval.num_workers=0",
+        "continual.progress=false", "policy.hidden_sizes=[32,32]", "replay.history_size=100"])
+    assert cfg.continual.out_dir == f"{runs}/continual/{experiment}/metadrive/paper/{method}/seed=0"
+    res = run(cfg)
+    assert res["complete"] and res["method"] == method and res["experiment"] == experiment
+    rep = make_report(runs)
+    rows = rep.tables[(experiment, "metadrive", "paper")]
+    assert [r.method for r in rows] == [method] and rows[0].success["roundabout"].n == 1
+    assert not rep.collection.unfinished and (runs / "report" / "report.md").is_file()
+    assert np.isfinite(rows[0].cl["cl/fwt"].mean) == (initial == "true")
