@@ -93,7 +93,7 @@ import numpy as np
 
 from mope.config import ConfigError
 from mope.envs.layout import ACTION_DIM, LIDAR_BEAMS, LIDAR_RANGE_M, OBS_DIM, make_info, terminal_reward
-from mope.envs.scenarios import ScenarioSpec
+from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
 
 _ENV_KEYS = {"simulation_frequency", "policy_frequency"}
 #: MetaDrive's lateral normaliser: (MAX_LANE_NUM + 1) * MAX_LANE_WIDTH.
@@ -295,17 +295,7 @@ class HighwayDrivingEnv(gym.Env):
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        options = options or {}
-        if "scenario_seed" in options:
-            scenario_seed = int(options["scenario_seed"])
-            if scenario_seed not in self.seed_range:
-                raise ValueError(
-                    f"scenario_seed {scenario_seed} is outside scenarios.{self.spec_.name}.{self.split}_seeds "
-                    f"[{self.seed_range.start}, {self.seed_range.stop})"
-                )
-        else:
-            scenario_seed = self.seed_range.start + int(self.np_random.integers(self.seed_range.num))
-        self.scenario_seed = scenario_seed
+        self.scenario_seed = scenario_seed = choose_scenario_seed(self.spec_, self.split, self.np_random, options)
         if self._core is None:
             self._core = self._make_core()
         self._core.reset(seed=scenario_seed)

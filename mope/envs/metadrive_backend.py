@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 from mope.envs.layout import ACTION_DIM, LIDAR, LIDAR_BEAMS, OBS_DIM, make_info, terminal_reward
-from mope.envs.scenarios import ScenarioSpec
+from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
 
 #: MetaDrive 0.4.3 numbers its LiDAR beams counter-clockwise seen from above (beam k at heading
 #: + k·1.5°); the paper's layout is clockwise. Beam k of ours is MetaDrive's beam (240 − k) mod 240.
@@ -209,17 +209,7 @@ class MetaDriveDrivingEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        options = options or {}
-        if "scenario_seed" in options:
-            scenario_seed = int(options["scenario_seed"])
-            if scenario_seed not in self.seed_range:
-                raise ValueError(
-                    f"scenario_seed {scenario_seed} is outside scenarios.{self.spec_.name}.{self.split}_seeds "
-                    f"[{self.seed_range.start}, {self.seed_range.stop})"
-                )
-        else:
-            scenario_seed = self.seed_range.start + int(self.np_random.integers(self.seed_range.num))
-        self.scenario_seed = scenario_seed
+        self.scenario_seed = scenario_seed = choose_scenario_seed(self.spec_, self.split, self.np_random, options)
         self._driver = None
         obs, info = self._env.reset(seed=scenario_seed)
         return self._obs(obs), self._info(info, reset=True)

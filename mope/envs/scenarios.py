@@ -152,6 +152,25 @@ class ScenarioSpec:
         )
 
 
+def choose_scenario_seed(spec: ScenarioSpec, split: str, np_random, options: Mapping[str, Any] | None) -> int:
+    """The scenario seed of the next episode, the same rule on every backend.
+
+    ``options["scenario_seed"]`` picks one exactly (it must lie in the split's range); otherwise it
+    is drawn from the split's range with the env's ``np_random`` (seeded by ``reset(seed=...)``).
+
+    Raises:
+        ValueError: for a scenario seed outside ``scenarios.<name>.<split>_seeds``.
+    """
+    seeds = spec.seeds(split)
+    if options and "scenario_seed" in options:
+        scenario_seed = int(options["scenario_seed"])
+        if scenario_seed not in seeds:
+            raise ValueError(
+                f"scenario_seed {scenario_seed} is outside scenarios.{spec.name}.{split}_seeds [{seeds.start}, {seeds.stop})")
+        return scenario_seed
+    return seeds.start + int(np_random.integers(seeds.num))
+
+
 def scenario_from_config(cfg: Any, name: str | None = None) -> ScenarioSpec:
     """Picks scenario ``name`` (default: ``cfg.scenario``) from a composed top-level config."""
     name = cfg.scenario if name is None else name
