@@ -4,15 +4,22 @@ The stage (``cfg.stage``) picks what runs; see ``mope/run.py``. Hydra writes eac
 outputs to ``runs/...``.
 """
 
+import sys
+
 import hydra
 from omegaconf import DictConfig
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig):
+    from mope.config import ConfigError
     from mope.run import run
 
-    return run(cfg)
+    try:
+        return run(cfg)
+    except ConfigError as err:  # a wrong value: say which and what to do, no traceback
+        print(f"mope: {err}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

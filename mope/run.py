@@ -46,6 +46,22 @@ def run_dir_of(cfg: DictConfig) -> Path:
         return Path(cfg.hydra.run.dir) if "hydra" in cfg else Path("runs") / str(cfg.stage)
 
 
+def validate(cfg: DictConfig) -> None:
+    """Start-up checks every stage shares: the stage, the backend, the scenario name and every
+    scenario spec, so that a wrong value fails before any simulator starts.
+
+    Raises:
+        ConfigError: naming the key, what is wrong and the valid choices.
+    """
+    from mope.envs.scenarios import BACKENDS, ScenarioSpec
+
+    check_choice(cfg.stage, STAGES, "stage")
+    check_choice(cfg.env.backend, (*BACKENDS, "toy"), "env.backend")
+    check_choice(cfg.scenario, list(cfg.scenarios.keys()), "scenario")
+    for name, node in cfg.scenarios.items():
+        ScenarioSpec.from_config(name, node)
+
+
 def run(cfg: DictConfig) -> dict:
     """Validates the config and runs ``cfg.stage``.
 
@@ -54,7 +70,8 @@ def run(cfg: DictConfig) -> dict:
     """
     import torch
 
-    stage = check_choice(cfg.stage, STAGES, "stage")
+    validate(cfg)
+    stage = cfg.stage
     torch.set_num_threads(int(cfg.get("num_threads", 1)))
     torch.manual_seed(int(cfg.seed))
     run_dir = run_dir_of(cfg)

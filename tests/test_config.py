@@ -55,11 +55,18 @@ def test_unknown_backend_names_the_key():
         make_env_factory(cfg)
 
 
-def test_unknown_stage_names_the_key():
-    from mope.run import run
+@pytest.mark.parametrize("override,pattern", [
+    ("stage=nope", r"`stage`.*continual, demo"),
+    ("env.backend=carla", r"`env.backend`.*highway, metadrive, toy"),
+    ("scenario=motorway", r"`scenario`.*circular, intersection, roundabout, urban"),
+    ("scenarios.urban.horizon=0", r"`scenarios.urban.horizon`"),
+])
+def test_run_refuses_bad_values_before_any_stage_starts(override, pattern, monkeypatch):
+    import mope.run
 
-    with pytest.raises(ConfigError, match=r"`stage`.*demo"):
-        run(compose(["stage=nope"]))
+    monkeypatch.setattr(mope.run, "_resolve", lambda target: pytest.fail("a stage started"))
+    with pytest.raises(ConfigError, match=pattern):
+        mope.run.run(compose([override]))
 
 
 @pytest.mark.parametrize("override,key", [
