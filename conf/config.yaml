@@ -33,6 +33,13 @@ demo:
   # Cap on steps per demo episode (the scenario horizon applies too).
   max_steps: 400
 
+# stage=expert_eval: an expert's held-out success (mope/experts/evaluate.py).
+expert_eval:
+  # The policy file (null: this scenario's expert, ${expert.out_dir}/policy.pt).
+  policy: null
+  episodes: 100
+  num_workers: 2
+
 # Names result folders of sweeps; experiment configs set it.
 experiment_name: default
 

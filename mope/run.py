@@ -20,6 +20,7 @@ STAGES: dict[str, str] = {
     "demo": "mope.demo:run_demo",
     "expert": "mope.experts.trainer:train_expert",
     "collect": "mope.experts.datasets:run_collect",
+    "expert_eval": "mope.experts.evaluate:run_expert_eval",
     "continual": "mope.continual:run_continual",
 }
 

@@ -1,0 +1,70 @@
+"""``stage=expert_eval``: an expert's held-out success on many episodes, in parallel workers.
+
+    python train.py stage=expert_eval scenario=intersection expert_eval.episodes=200
+
+Plays ``expert_eval.episodes`` episodes on the scenario's first held-out seeds with the expert's
+deterministic action and writes ``eval.json`` next to its ``policy.pt`` (success, crash,
+out-of-road and time-out rates, mean return, the frames it was trained on, its sha256): the
+figures a shipped expert is quoted with.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from mope.config import require, to_container
+from mope.envs.scenarios import scenario_from_config
+from mope.eval import EpisodeResult, EpisodeRunner, eval_jobs, summarize
+from mope.experts.checkpoint import file_sha256, load_policy
+from mope.io import atomic_write_text
+
+
+class ExpertActor:
+    """The expert's deterministic (mean) action for a batch of observations."""
+
+    def __init__(self, actor):
+        from mope.experts.datasets import ExpertPolicy
+
+        self.net = ExpertPolicy(actor, noise_std=0.0).eval()
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, slots) -> np.ndarray:
+        _, mean, _, _ = self.net(torch.as_tensor(obs))
+        return mean.numpy()
+
+    def begin_episode(self, slot: int) -> None:
+        pass
+
+    def end_episode(self, slot: int, result: EpisodeResult) -> None:
+        pass
+
+
+def run_expert_eval(cfg: DictConfig, run_dir: Path) -> dict:
+    """Evaluates ``expert_eval.policy`` (default: this scenario's ``policy.pt``) on held-out seeds."""
+    ev = cfg.expert_eval
+    require(isinstance(ev.episodes, int) and ev.episodes > 0, "expert_eval.episodes",
+            f"got {ev.episodes!r}; it must be a positive integer")
+    path = Path(ev.policy) if ev.get("policy") else Path(cfg.expert.out_dir) / "policy.pt"
+    actor, info = load_policy(path)
+    spec = scenario_from_config(cfg)
+    env_cfg = to_container(cfg.env)
+    backend = env_cfg.pop("backend")
+    with EpisodeRunner(backend, env_cfg, int(ev.num_workers)) as runner:
+        results = runner.run(ExpertActor(actor), eval_jobs([spec], int(ev.episodes)), desc=f"expert {spec.name}")
+    row = summarize(results)[spec.name]
+    out = {
+        "policy": str(path), "policy_sha256": file_sha256(path), "frames": int(info.get("frames", 0)),
+        "scenario": spec.name, "backend": backend,
+        "eval_seeds": [spec.eval_seeds.start, spec.eval_seeds.start + int(ev.episodes)], **row,
+    }
+    atomic_write_text(path.with_name("eval.json"), json.dumps(out, indent=2))
+    atomic_write_text(Path(run_dir) / "expert_eval.json", json.dumps(out, indent=2))
+    print(f"expert {path} ({out['frames']} frames) on {spec.name} / {backend}, {row['episodes']} held-out episodes: "
+          f"success {row['success']:.3f}, crash {row['crash']:.3f}, out of road {row['out_of_road']:.3f}, "
+          f"timeout {row['timeout']:.3f}, return {row['return_']:.1f}")
+    return out
