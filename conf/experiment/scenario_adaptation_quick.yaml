@@ -11,9 +11,9 @@
 #   to the 1000-step horizon; 21 runs ≈ 28–70 core-min, plus env rebuilds (3 per evaluation,
 #   a few s each, ≈ 10 core-min).
 # - total ≈ 45–90 core-min ≈ 25–45 min wall on 2 cores; within 60 min.
-# Not included: collecting the datasets. `dataset.transitions` is part of a dataset's key (and so
-# is the seed), so these are 9 datasets of their own (3 scenarios × 3 seeds, ≈ 30 s each at 10k
-# steps); collect them once beforehand (docs/experiments.md), or the first jobs collect them.
+# Not included: collecting the datasets. `dataset.transitions` is part of a dataset's key (the run's
+# seed is not), so these are 3 datasets of their own (≈ 30 s each at 10k steps, an estimate);
+# collect them once beforehand (docs/experiments.md), or the first jobs collect them.
 defaults:
   - scenario_adaptation
   - _self_
