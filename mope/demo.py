@@ -39,7 +39,9 @@ def run_demo(cfg: DictConfig, run_dir: Path) -> dict:
     env_cfg = to_container(cfg.env)
     backend = env_cfg.pop("backend")
     results = {}
-    print(f"mope demo on {backend}: scripted driver, {cfg.demo.episodes} episode(s) per scenario")
+    print(f"mope demo on {backend}: {cfg.demo.episodes} episode(s) per scenario, driven by the backend's scripted "
+          "driver (privileged lane following that does not yield, so it crashes in traffic: the outcomes show "
+          "live scenarios, not a learned policy)")
     print(f"{'scenario':<14}{'seed':>8}  {'outcome':<12}{'steps':>6}{'return':>9}{'route':>7}{'steps/s':>9}")
     for name in cfg.demo.scenarios:
         spec = scenario_from_config(cfg, name)
