@@ -3,7 +3,8 @@
     python benchmarks/env_speed.py                      # all scenarios, both backends
     python benchmarks/env_speed.py --backends metadrive --steps 3000 --repeats 3
 
-Each measurement drives the same seeded random actions (steering ±0.3, throttle in [0, 1]) for
+Speeds are steps per CPU-second of the benchmark process (a shared machine's other load then
+does not tilt the ratio). Each measurement drives the same seeded random actions (steering ±0.3, throttle in [0, 1]) for
 ``--steps`` steps, resets included, and alternates raw / ours ``--repeats`` times so that drift of a
 shared machine hits both alike; the table shows medians and the ratio ours / raw.
 
@@ -29,18 +30,22 @@ SCENARIOS = ("intersection", "circular", "roundabout", "urban")
 
 
 def drive(env, steps: int, seed: int = 0) -> float:
-    """Steps/s of ``env`` under seeded random actions; resets count in the time."""
+    """Steps per CPU-second of ``env`` under seeded random actions; resets count in the time.
+
+    CPU time of this process (``time.process_time``), not wall time: on a shared machine other
+    processes' load then slows neither side of the ratio.
+    """
     rng = np.random.default_rng(seed)
     actions = np.stack([rng.uniform(-0.3, 0.3, steps), rng.uniform(0.0, 1.0, steps)], 1).astype(np.float32)
     episode = 0
     env.reset(seed=seed)
-    start = time.perf_counter()
+    start = time.process_time()
     for a in actions:
         _, _, term, trunc, _ = env.step(a)
         if term or trunc:
             episode += 1
             env.reset(seed=seed + episode)
-    return steps / (time.perf_counter() - start)
+    return steps / (time.process_time() - start)
 
 
 def raw_metadrive(spec):
@@ -141,7 +146,7 @@ def main() -> None:
             rows.append((backend, name, raw, ours, ours / raw))
             print(f"{backend:<10}{name:<14}raw {raw:8.1f}  ours {ours:8.1f}  ratio {ours / raw:5.2f}", flush=True)
 
-    print("\n| backend | scenario | raw steps/s | mope steps/s | mope / raw |")
+    print("\n| backend | scenario | raw steps per CPU-s | mope steps per CPU-s | mope / raw |")
     print("|---|---|---:|---:|---:|")
     for backend, name, raw, ours, ratio in rows:
         print(f"| {backend} | {name} | {raw:.1f} | {ours:.1f} | {ratio:.3f} |")
