@@ -129,6 +129,69 @@ def evaluate(policy, method, runner: EpisodeRunner, specs: Sequence[ScenarioSpec
     return out
 
 
+def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy, method, replay, log_fn=None):
+    """One task of Algorithm 1: W̃_t from ``data`` and the reservoir, the method's hooks, training.
+
+    Each task draws from its own seed (``seed * 1000 + t``), so a resumed run trains exactly as an
+    unbroken one.
+
+    Args:
+        cfg: the composed config (``seed`` and the ``continual`` training budget).
+        t: the task index (its replay buffer and the method's hooks are keyed by it).
+        data: the task's dataset W_t (``observation``, ``action``, ``action_loc``, ``action_scale``).
+        policy, method, replay: the run's state; ``method.before_task`` may return a grown policy.
+        log_fn: ``fn(step, values)`` for the training losses (``None``: no logging).
+
+    Returns:
+        ``(policy, stats)``: the trained policy and :func:`~mope.cl_baselines.fit_task`'s statistics.
+    """
+    from mope.cl_baselines import fit_task
+
+    c = cfg.continual
+    torch.manual_seed(int(cfg.seed) * 1000 + t)
+    current = replay.task_buffer(t, data)
+    policy = method.before_task(t, policy)
+    source = method.train_data(t, current, replay.history if len(replay.history) else None)
+    stats = fit_task(policy, method, source, steps=int(c.steps_per_task), batch_size=int(c.batch_size),
+                     lr=float(c.lr), weight_decay=float(c.weight_decay),
+                     grad_clip=None if c.grad_clip is None else float(c.grad_clip),
+                     log_every=int(c.log_every), log_fn=log_fn)
+    method.after_task(t, policy, current)
+    replay.add_to_history(t)
+    return policy, stats
+
+
+def replay_state(replay) -> dict:
+    """What a checkpoint keeps of the replay: the reservoir itself and each task buffer's generator.
+
+    Training draws from the reservoir and the task buffers with their own generators, which moves
+    them; rebuilding from the datasets alone would give another reservoir and other batches.
+    """
+    return {"history": replay.history,
+            "task_rng": {t: b._rng.get_state() for t, b in replay.tasks.items() if b._rng is not None}}
+
+
+def restore_data_state(method, replay, finished: Sequence[tuple[int, TensorDict]], saved: dict | None = None) -> None:
+    """Rebuilds the data state of finished tasks on resume: their task buffers, the method's data
+    sources (Joint's union) and the reservoir, as the unbroken run left them.
+
+    Args:
+        method, replay: a freshly built method (its checkpointed state loaded) and replay.
+        finished: ``(task index, dataset)`` of every finished task, in stream order.
+        saved: :func:`replay_state` from the checkpoint (``None``: refill the reservoir from the
+            datasets, which matches the unbroken run only if nothing sampled from it).
+    """
+    for t, data in finished:
+        current = replay.task_buffer(t, data)
+        method.train_data(t, current, replay.history if len(replay.history) else None)
+        if saved is None:
+            replay.add_to_history(t)
+    if saved is not None:
+        replay.history = saved["history"]
+        for t, rng_state in saved["task_rng"].items():
+            replay.tasks[t]._rng.set_state(rng_state)
+
+
 # ------------------------------------------------------------------------------ results on disk
 def _matrix_csv(names: Sequence[str], tasks: Sequence[str], R: np.ndarray) -> str:
     buf = io.StringIO()
@@ -190,7 +253,6 @@ def output_dir(cfg: DictConfig, run_dir: Path) -> Path:
 
 def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
     """Runs the task stream for ``cfg.method``; returns the results dict written to ``results.json``."""
-    from mope.cl_baselines import fit_task
     from mope.logging import make_logger
 
     check_continual_config(cfg)
@@ -233,12 +295,7 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
             mats[k][:start] = np.asarray(prev["matrices"][k], dtype=float)[:start]
         gates, task_stats = prev.get("gates", {}), prev.get("task_stats", [])[:start]
         R_init = None if prev.get("initial") is None else np.asarray(prev["initial"]["success"], dtype=float)
-        # Rebuild the data state deterministically (seeded buffers): task buffers, the methods'
-        # data sources and the reservoir of the finished tasks.
-        for t in range(start):
-            current = replay.task_buffer(t, datasets[t])
-            method.train_data(t, current, replay.history if len(replay.history) else None)
-            replay.add_to_history(t)
+        restore_data_state(method, replay, list(enumerate(datasets[:start])), state.get("replay"))
         print(f"resuming {out} at task {start} ({tasks[start] if start < T else 'done'})")
 
     def results(complete: bool) -> dict:
@@ -259,24 +316,13 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
             init = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress)
             R_init = np.array([init[n]["success"] for n in eval_names])
         for t in range(start, T):
-            # Each task draws from its own seed, so a resumed run trains exactly as an unbroken one.
-            torch.manual_seed(int(cfg.seed) * 1000 + t)
-            current = replay.task_buffer(t, datasets[t])
-            policy = method.before_task(t, policy)
-            source = method.train_data(t, current, replay.history if len(replay.history) else None)
-
             def log_fn(step: int, values: dict, _t=t) -> None:
                 if logger is not None:
                     for k, v in values.items():
                         logger.log_scalar(k, v, step=step0 + step)
 
-            stats = fit_task(policy, method, source, steps=int(c.steps_per_task), batch_size=int(c.batch_size),
-                             lr=float(c.lr), weight_decay=float(c.weight_decay),
-                             grad_clip=None if c.grad_clip is None else float(c.grad_clip),
-                             log_every=int(c.log_every), log_fn=log_fn)
+            policy, stats = learn_task(cfg, t, datasets[t], policy, method, replay, log_fn)
             step0 += stats.get("steps", 0) + stats.get("extra_steps", 0)
-            method.after_task(t, policy, current)
-            replay.add_to_history(t)
             stats = {"task": tasks[t], **{k: float(v) for k, v in stats.items()}}
             task_stats.append(stats)
 
@@ -291,7 +337,7 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
                 _log_eval(logger, t, ev, eval_names, mats["success"], tasks)
                 atomic_write_text(out / f"episodes_task_{t}.json", json.dumps({n: ev[n]["episodes_detail"] for n in eval_names}))
             # Checkpoint first, then results: a results.json row always has its checkpoint.
-            state = {"policy": policy, "method": method.state_dict(), "task": t}
+            state = {"policy": policy, "method": method.state_dict(), "replay": replay_state(replay), "task": t}
             atomic_write(ckpt_dir / f"task_{t}.pt", lambda tmp: torch.save(state, tmp))
             atomic_write_text(out / RESULTS, json.dumps(results(complete=t == T - 1), indent=1))
             atomic_write_text(out / "success_matrix.csv", _matrix_csv(eval_names, tasks, mats["success"]))

@@ -58,13 +58,13 @@ class _EnvHolder:
         self.backend, self.env_cfg = backend, env_cfg
         self.key, self.env = None, None
 
-    def reset(self, spec: dict, scenario_seed: int):
+    def reset(self, spec: dict, scenario_seed: int, split: str = "eval"):
         from mope.envs.factory import make_gym_env
 
-        key = repr(sorted(spec.items()))
+        key = repr((split, sorted(spec.items())))
         if key != self.key:
             self.close()
-            self.env = make_gym_env(spec, backend=self.backend, split="eval", env_cfg=self.env_cfg)
+            self.env = make_gym_env(spec, backend=self.backend, split=split, env_cfg=self.env_cfg)
             self.key = key
         obs, _ = self.env.reset(options={"scenario_seed": int(scenario_seed)})
         return obs
@@ -178,16 +178,19 @@ class EpisodeRunner:
         max_steps: int | None = None,
         progress: bool = True,
         desc: str = "eval episodes",
+        split: str = "eval",
     ) -> list[EpisodeResult]:
         """Plays one episode per ``(spec, scenario_seed)`` job and returns their results in job order.
 
         Args:
             actor: the policy under evaluation.
-            jobs: episodes to play; seeds must lie in each spec's ``eval_seeds``.
+            jobs: episodes to play; seeds must lie in each spec's ``split`` seed range.
             record_observations: keep each episode's observations (for data aggregation).
             max_steps: cap on steps per episode (the scenario horizon applies anyway).
             progress: show a tqdm bar over episodes.
             desc: the bar's label.
+            split: the seed range the episodes come from: ``eval`` (held-out, the default) or
+                ``train`` (data aggregation probes its failure cases on training seeds).
         """
         from tqdm.auto import tqdm
 
@@ -206,7 +209,7 @@ class EpisodeRunner:
             held = getattr(workers[slot], "scenario", None)
             pick = next((k for k, job in enumerate(pending) if job[2] == held), 0)
             index, spec, name, seed = pending.pop(pick)
-            workers[slot].send(("reset", (spec, seed)))
+            workers[slot].send(("reset", (spec, seed, split)))
             workers[slot].scenario = name
             state[slot] = dict(index=index, name=name, seed=seed, obs=None, ret=0.0, steps=0, seen=[])
             actor.begin_episode(slot)

@@ -22,6 +22,7 @@ STAGES: dict[str, str] = {
     "collect": "mope.experts.datasets:run_collect",
     "expert_eval": "mope.experts.evaluate:run_expert_eval",
     "continual": "mope.continual:run_continual",
+    "case_generalization": "mope.case_generalization:run_case_generalization",
 }
 
 

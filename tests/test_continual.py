@@ -43,8 +43,10 @@ def test_mope_stream_writes_matrices_gates_and_checkpoints(tmp_path, random_expe
     assert res["initial"] is not None and len(res["initial"]["success"]) == 3
 
 
-def test_rerun_after_a_kill_resumes_at_the_first_unfinished_task(tmp_path, random_experts, capsys):
-    cfg = tiny(tmp_path, random_experts, "method=ewc", "tasks.order=[intersection,circular]",
+@pytest.mark.parametrize("method", ["er", "joint", "ewc"])
+def test_rerun_after_a_kill_resumes_at_the_first_unfinished_task(tmp_path, random_experts, capsys, method):
+    """ER and joint sample earlier tasks' data during later tasks: their replay state must resume too."""
+    cfg = tiny(tmp_path, random_experts, f"method={method}", "tasks.order=[intersection,circular]",
                "continual.eval.initial=false")
     full = run_continual(cfg, tmp_path / "hydra")
     (tmp_path / "run" / "checkpoints" / "task_1.pt").unlink()  # as if killed during the last task

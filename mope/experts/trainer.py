@@ -6,7 +6,8 @@ config-determined ``expert.out_dir`` (``runs/experts/<backend>/<scenario>/``):
 
 - ``checkpoint/``: ``state.pt`` (networks, optimiser, α, RNG, counters; ``weights_only``-loadable)
   and ``buffer/`` (the replay buffer), written as ``checkpoint.tmp/`` and renamed into place.
-- ``policy.pt``: the small actor file (:func:`mope.experts.checkpoint.save_policy`).
+- ``policy.pt``: the small actor file (:func:`mope.experts.checkpoint.save_policy`), the latest one;
+  ``policy_best.pt`` the one of the best held-out evaluation so far.
 - ``logs/``: TensorBoard curves (``eval/*``, ``train/*``), continued across resumes.
 
 A checkpoint is taken after a collected batch is in the replay buffer and before the updates
@@ -299,10 +300,12 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
         publish_dir(tmp, ckpt_dir)
         write_policy()
 
-    def write_policy() -> None:
-        save_policy(out_dir / "policy.pt", actor, obs_dim=obs_dim, action_low=action_spec.space.low,
+    def write_policy(name: str = "policy.pt", metrics: dict | None = None) -> None:
+        if metrics is None and eval_history:
+            metrics = eval_history[-1]
+        save_policy(out_dir / name, actor, obs_dim=obs_dim, action_low=action_spec.space.low,
                     action_high=action_spec.space.high, hidden=list(ex.hidden), activation=ex.activation,
-                    config=identity, frames=counters["frames"], eval_metrics=eval_history[-1] if eval_history else None)
+                    config=identity, frames=counters["frames"], eval_metrics=metrics)
 
     means = _Means()
 
@@ -321,6 +324,11 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
         metrics = evaluate(actor, eval_env, int(ex.eval.episodes), seed, cap)
         eval_history.append({"frames": counters["frames"], **metrics})
         log(metrics, counters["frames"])
+        # SAC's held-out success swings between evaluations: keep the best actor so far as well
+        # (policy_best.pt; ties go to the higher return, then to the later one).
+        key = lambda h: (h.get("eval/success", 0.0), h.get("eval/return", 0.0))  # noqa: E731
+        if all(key(eval_history[-1]) >= key(h) for h in eval_history):
+            write_policy("policy_best.pt", eval_history[-1])
         tqdm.write(f"[{cfg.scenario}] frames {counters['frames']}: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
 
     start_frames = counters["frames"]

@@ -1,0 +1,39 @@
+# @package _global_
+# Case generalization (paper §IV-C, Fig. 4, Fig. 7): the dynamic progressive optimization loop on `urban`.
+# Each method first learns the scenario-adaptation stream (tasks.order), then runs `iterations` rounds of
+# evaluate on urban's held-out seeds → collect failure cases on urban train seeds → the labeler labels
+# them and drives those seeds (DAgger-style aggregation) → the method learns them as a new task.
+#   python train.py stage=expert scenario=urban                    # the labeler, once
+#   python train.py +experiment=case_generalization -m seed=0,1,2   # 4 methods × 3 seeds
+#   python -m mope.report runs/continual/case_generalization
+# Results: runs/continual/case_generalization/<backend>/<task order>/<method>/seed=<seed>/results.json
+# (continual.out_dir, with the stream's own run in its stream/ folder); rerunning the command resumes
+# each job at its first unfinished stream task or iteration.
+stage: case_generalization
+experiment_name: case_generalization
+
+case_generalization:
+  # The scenario whose failure cases are aggregated (new to the stream).
+  scenario: urban
+  # Rounds of probe → aggregate → learn (Fig. 4 shows iterations 0 … N; the paper uses 3).
+  iterations: 3
+  # Held-out episodes per evaluation (the first eval seeds of the scenario, the same for every method).
+  eval_episodes: 50
+  # Probe episodes per iteration, drawn from the scenario's train seeds (never its eval seeds).
+  probe_episodes: 50
+  # Keep only the last `failure_window` states of each failure episode (null: every visited state).
+  failure_window: null
+  # SAC policy.pt that labels the failure states and drives the failure seeds: one expert for all of urban.
+  labeler: runs/experts/${env.backend}/urban/policy.pt
+  # Fig. 7: iteration-0 failure cases rendered top-down before (π_0) and after (π_N); 0 disables.
+  renders: 2
+  # Simulator worker processes for evaluation, probes and the labeler's rollouts (0: in this process).
+  num_workers: 2
+
+hydra:
+  sweep:
+    dir: runs/multirun/${experiment_name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweeper:
+    params:
+      # A method on the command line (`-m method=mope,pen`) replaces this list.
+      method: mope,er,ewc,finetune

@@ -1,0 +1,348 @@
+"""``stage=case_generalization``: the dynamic progressive optimization loop on ``urban`` (paper §IV-C).
+
+    python train.py +experiment=case_generalization -m seed=0,1,2        # mope, er, ewc, finetune
+    python -m mope.report runs/continual/case_generalization             # Fig. 4
+
+The recipe, in order:
+
+1. **Stream.** Train the method on the scenario-adaptation stream ``tasks.order`` with
+   :func:`mope.continual.run_continual` (results in ``<out>/stream``; it resumes by itself).
+2. **Iteration k = 0 … N** (``case_generalization.iterations`` = N): evaluate π_k closed-loop on
+   ``urban``'s held-out eval seeds (Fig. 4's success at iteration k; iteration 0 is before any
+   urban data). For k < N, play π_k on ``probe_episodes`` seeds drawn from urban's *train* seeds
+   (never the eval seeds) and keep the failure cases: episodes that crashed, left the road or timed
+   out, with the states π_k visited in them.
+3. **Data aggregation (DAgger-style).** The labeler labels the failure states with its mean action
+   and its pre-tanh Gaussian (``action_loc`` / ``action_scale``), and also drives the failure seeds
+   itself; both sets of labelled states form the new task dataset W_{k+1}.
+4. **Learning.** The method learns W_{k+1} as the continual loop learns a task
+   (:func:`mope.continual.learn_task`: ``before_task`` — MoPE adds an expert —, W̃ with the
+   reservoir of earlier data, ``fit_task``, ``after_task``, the reservoir update) → π_{k+1}.
+
+The labeler is one SAC expert for all of urban (``case_generalization.labeler``, by default
+``runs/experts/<backend>/urban/policy.pt`` from ``python train.py stage=expert scenario=urban``):
+urban mixes intersections, curves and roundabouts on every seed, so no per-block expert applies,
+and the paper's framework labels with RL experts trained on the scenario itself.
+
+Files in the run folder (``continual.out_dir``, ``experiment_name: case_generalization``):
+``results.json`` (``mope-continual-v1``: the tasks are the urban iterations, the evaluation scenario
+is ``urban``, ``initial`` is iteration 0; plus the ``iterations`` list of Fig. 4),
+``checkpoints/iter_<k>.pt`` (π_k, the method's state and the reservoir; a rerun resumes at the
+first missing one), ``datasets/W_<k>.pt`` (each aggregated dataset, with the ``seed`` and ``source`` of every
+row: 0 = a state π visited, 1 = a state the labeler visited), ``episodes_iter_<k>.json`` and, for
+Fig. 7, ``fig7/`` with top-down renders of iteration-0 failure cases under π_0 and π_N.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+
+from mope.config import ConfigError, require, to_container
+from mope.continual import (PolicyActor, _check_same_run, evaluate, learn_task, make_datasets, make_method,
+                            make_replay, output_dir, replay_state, restore_data_state, run_continual)
+from mope.envs.scenarios import ScenarioSpec, scenario_from_config
+from mope.eval import EpisodeResult, EpisodeRunner
+from mope.experts.checkpoint import file_sha256, load_policy
+from mope.io import atomic_write, atomic_write_text
+
+RESULTS = "results.json"
+#: What a case-generalization iteration records of its evaluation (the report's Fig. 4 reads ``success``).
+OUTCOMES = ("success", "crash", "out_of_road", "timeout", "route_completion", "return_")
+#: ``source`` values of W_k's rows.
+POLICY_STATE, LABELER_STATE = 0, 1
+
+
+# ------------------------------------------------------------------------------ the loop's parts
+def check_config(cfg: DictConfig) -> None:
+    """Validates ``case_generalization``; raises :class:`ConfigError` naming the key."""
+    cg = cfg.get("case_generalization")
+    if cg is None:
+        raise ConfigError("config key `case_generalization` is missing: run this stage through its experiment, "
+                          "`python train.py +experiment=case_generalization` (or case_generalization_quick)")
+    require(cg.scenario in cfg.scenarios, "case_generalization.scenario",
+            f"{cg.scenario!r} is not one of {list(cfg.scenarios.keys())}")
+    require(cg.scenario not in cfg.tasks.order, "case_generalization.scenario",
+            f"{cg.scenario!r} is also in tasks.order; the case scenario must be new to the stream")
+    for key in ("iterations", "eval_episodes", "probe_episodes"):
+        v = cg[key]
+        require(isinstance(v, int) and not isinstance(v, bool) and v > 0, f"case_generalization.{key}",
+                f"got {v!r}; it must be a positive integer")
+    require(isinstance(cg.renders, int) and cg.renders >= 0, "case_generalization.renders",
+            f"got {cg.renders!r}; it must be an integer >= 0 (0: no renders)")
+    w = cg.failure_window
+    require(w is None or (isinstance(w, int) and w > 0), "case_generalization.failure_window",
+            f"got {w!r}; use null (every visited state) or a positive number of final steps")
+    spec = scenario_from_config(cfg, cg.scenario)
+    require(cg.probe_episodes <= spec.train_seeds.num, "case_generalization.probe_episodes",
+            f"{cg.probe_episodes} probes asked but scenarios.{spec.name}.train_seeds holds {spec.train_seeds.num}")
+    if not Path(cg.labeler).is_file():
+        raise ConfigError(f"config key `case_generalization.labeler`: {cg.labeler} does not exist; train the "
+                          f"{cg.scenario} expert with `python train.py stage=expert scenario={cg.scenario} "
+                          f"env={cfg.env.backend}` or point the key at another SAC policy.pt")
+
+
+def probe_seeds(spec: ScenarioSpec, n: int, seed: int, iteration: int) -> list[int]:
+    """``n`` distinct seeds of ``spec``'s *train* range for the probes of ``iteration`` (run seed
+    and iteration seed the draw; the held-out eval seeds are never drawn)."""
+    rng = np.random.default_rng([int(seed), int(iteration)])
+    picks = rng.choice(spec.train_seeds.num, size=n, replace=False)
+    return sorted(int(spec.train_seeds.start + p) for p in picks)
+
+
+def is_failure(result: EpisodeResult) -> bool:
+    """A failure case: the episode crashed, left the road or timed out."""
+    return bool(result.crash or result.out_of_road or result.timeout)
+
+
+class Labeler:
+    """The expert that labels failure states (mean action and its pre-tanh Gaussian) and drives
+    failure seeds itself (as an :class:`~mope.eval.Actor`: its mean action)."""
+
+    def __init__(self, path: str | Path):
+        from mope.experts.datasets import ExpertPolicy
+
+        actor, _ = load_policy(path)
+        self.net = ExpertPolicy(actor, noise_std=0.0).eval()
+
+    @torch.no_grad()
+    def label(self, observations: torch.Tensor) -> TensorDict:
+        """The dataset rows of ``observations`` ``[n, obs_dim]``: the labeler's mean ``action`` and
+        ``action_loc`` / ``action_scale``, the keys of an expert dataset."""
+        obs = torch.as_tensor(observations, dtype=torch.float32)
+        _, mean, loc, scale = self.net(obs)
+        return TensorDict(observation=obs, action=mean, action_loc=loc, action_scale=scale, batch_size=[len(obs)])
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, slots) -> np.ndarray:
+        return self.net(torch.as_tensor(obs))[1].numpy()
+
+    def begin_episode(self, slot: int) -> None:
+        pass
+
+    def end_episode(self, slot: int, result: EpisodeResult) -> None:
+        pass
+
+
+def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeResult], labeler: Labeler,
+              window: int | None = None) -> TensorDict:
+    """W_k: the labelled states of the policy's failure episodes and of the labeler's own episodes on
+    the same seeds, with each row's ``seed`` and ``source`` (:data:`POLICY_STATE` / :data:`LABELER_STATE`).
+
+    Args:
+        failures: the policy's failure episodes (``record_observations=True``).
+        labeler_runs: the labeler's episodes on the failure seeds (``record_observations=True``).
+        labeler: labels every state.
+        window: keep only the last ``window`` states of each failure episode (``None``: all).
+    """
+    parts = []
+    for source, runs in ((POLICY_STATE, failures), (LABELER_STATE, labeler_runs)):
+        for r in runs:
+            obs = r.observations if (window is None or source == LABELER_STATE) else r.observations[-window:]
+            td = labeler.label(torch.as_tensor(np.asarray(obs)))
+            td.set("seed", torch.full((len(td),), r.scenario_seed, dtype=torch.int64))
+            td.set("source", torch.full((len(td),), source, dtype=torch.int64))
+            parts.append(td)
+    return torch.cat(parts) if parts else TensorDict({}, batch_size=[0])
+
+
+# ----------------------------------------------------------------------------------------- renders
+def render_case(policy, method, spec: ScenarioSpec, seed: int, step: int, backend: str, env_cfg: dict,
+                split: str = "train") -> tuple[np.ndarray, dict]:
+    """Replays ``seed`` with the policy in this process up to ``step`` (or the episode's end) and
+    returns the top-down RGB frame there and the episode's outcome at that point."""
+    from mope.envs.factory import make_gym_env
+
+    env = make_gym_env(spec, backend=backend, split=split, env_cfg=env_cfg)
+    try:
+        policy.eval()
+        method.begin_eval(policy)
+        actor = PolicyActor(policy, method)
+        actor.begin_episode(0)
+        obs, _ = env.reset(options={"scenario_seed": int(seed)})
+        info, t = {}, 0
+        while t < step:
+            action = actor.act(np.asarray(obs, dtype=np.float32)[None], [0])[0]
+            obs, _, terminated, truncated, info = env.step(action)
+            t += 1
+            if terminated or truncated:
+                break
+        frame = np.asarray(env.render())
+    finally:
+        env.close()
+        policy.train()
+    outcome = {k: bool(info.get(k, False)) for k in ("success", "crash", "out_of_road", "timeout")}
+    return frame, {"seed": int(seed), "step": t, **outcome}
+
+
+def write_png(path: Path, frame: np.ndarray) -> Path:
+    """Writes an RGB frame as a PNG, atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return atomic_write(path, lambda tmp: plt.imsave(tmp, frame, format="png"))
+
+
+def write_renders(out: Path, cases: Sequence[dict], before, after, method_before, method_after,
+                  spec: ScenarioSpec, backend: str, env_cfg: dict) -> list[dict]:
+    """Fig. 7: each iteration-0 failure case under π_0 (at its failure step) and under π_N (at the
+    same step), as ``fig7/seed=<s>_before.png`` / ``_after.png`` and ``fig7/cases.json``."""
+    rows = []
+    for case in cases:
+        row = {"seed": case["seed"], "failure_step": case["length"]}
+        for when, policy, method in (("before", before, method_before), ("after", after, method_after)):
+            frame, outcome = render_case(policy, method, spec, case["seed"], case["length"], backend, env_cfg)
+            write_png(out / "fig7" / f"seed={case['seed']}_{when}.png", frame)
+            row[when] = outcome
+        rows.append(row)
+    atomic_write_text(out / "fig7" / "cases.json", json.dumps(rows, indent=1))
+    return rows
+
+
+# -------------------------------------------------------------------------------------- the loop
+def _iteration_row(k: int, ev: dict, data_info: dict | None) -> dict:
+    row = {"iteration": k, **{key: ev[key] for key in OUTCOMES}, "episodes": ev["episodes"]}
+    if "gate_weights" in ev:
+        row["gate_weights"], row["gate_entropy"] = ev["gate_weights"], ev["gate_entropy"]
+    row.update(data_info or {"trained": False, "failure_cases": None, "dataset_size": None})
+    return row
+
+
+def _last_done(ckpt_dir: Path, n: int) -> int:
+    done = -1
+    for k in range(n + 1):
+        if not (ckpt_dir / f"iter_{k}.pt").is_file():
+            break
+        done = k
+    return done
+
+
+def run_case_generalization(cfg: DictConfig, run_dir: Path) -> dict:
+    """Runs the stream, then the urban iterations for ``cfg.method``; returns what ``results.json`` holds."""
+    check_config(cfg)
+    cg, c = cfg.case_generalization, cfg.continual
+    N = int(cg.iterations)
+    out = output_dir(cfg, run_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_dir, data_dir = out / "checkpoints", out / "datasets"
+    ckpt_dir.mkdir(exist_ok=True)
+    spec = scenario_from_config(cfg, cg.scenario)
+    env_cfg = to_container(cfg.env)
+    backend = env_cfg.pop("backend")
+    stream_tasks = list(cfg.tasks.order)
+    T = len(stream_tasks)
+    tasks = [f"{spec.name}_{k}" for k in range(1, N + 1)]
+    identity = {"stream": stream_tasks, "scenario": spec.to_dict(), "method": to_container(cfg.method),
+                "policy": to_container(cfg.policy), "replay": to_container(cfg.replay),
+                "continual": {k: v for k, v in to_container(c).items() if k not in ("out_dir", "progress")},
+                "case_generalization": {k: v for k, v in to_container(cg).items() if k not in ("renders",)},
+                "labeler_sha256": file_sha256(cg.labeler), "env": to_container(cfg.env), "seed": int(cfg.seed)}
+    _check_same_run(out, identity)
+
+    # 1. The stream (its own folder; run_continual resumes it or returns at once when it is done).
+    stream_cfg = cfg.copy()
+    OmegaConf.update(stream_cfg, "continual.out_dir", str(out / "stream"))
+    OmegaConf.update(stream_cfg, "experiment_name", f"{cfg.get('experiment_name', 'default')}_stream")
+    stream = run_continual(stream_cfg, run_dir)
+    datasets = make_datasets(cfg, stream_tasks)
+    labeler = Labeler(cg.labeler)
+
+    method, replay = make_method(cfg), make_replay(cfg)
+    start = _last_done(ckpt_dir, N) + 1
+    if start == 0:
+        state = torch.load(out / "stream" / "checkpoints" / f"task_{T - 1}.pt", weights_only=False)
+        iterations: list[dict] = []
+    else:
+        state = torch.load(ckpt_dir / f"iter_{start - 1}.pt", weights_only=False)
+        iterations = json.loads((out / RESULTS).read_text())["iterations"][:start]
+        print(f"resuming {out} at iteration {start}")
+    policy = state["policy"]
+    method.load_state_dict(state["method"])
+    finished = list(enumerate(datasets))
+    for row in iterations:
+        if row.get("trained"):
+            w = torch.load(data_dir / f"W_{row['iteration']}.pt", weights_only=False)
+            finished.append((T + row["iteration"] - 1, w.select(*_TRAIN_KEYS)))
+    restore_data_state(method, replay, finished, state.get("replay"))
+
+    def results(complete: bool) -> dict:
+        succ = [it["success"] for it in iterations]
+        mats = {k: [[iterations[k_ + 1][k]] if k_ + 1 < len(iterations) else [None] for k_ in range(N)]
+                for k in OUTCOMES}
+        gates = {spec.name: [{"after_task": it["iteration"] - 1, "weights": it["gate_weights"],
+                              "entropy": it["gate_entropy"]} for it in iterations[1:] if "gate_weights" in it]}
+        return {
+            "format": "mope-continual-v1", "complete": complete, "method": cfg.method.name,
+            "policy": cfg.policy.name, "seed": int(cfg.seed), "backend": backend, "tasks": tasks,
+            "task_order": cfg.tasks.get("name", "custom"), "experiment": cfg.get("experiment_name", "default"),
+            "eval_scenarios": [spec.name], "eval_episodes": int(cg.eval_episodes), "matrices": mats,
+            "initial": {"success": succ[:1]} if succ else None, "metrics": {}, "gates": gates if gates[spec.name] else {},
+            "task_stats": [it["train_stats"] for it in iterations[1:] if it.get("train_stats")],
+            "iterations": iterations, "stream": {"results": str(out / "stream" / RESULTS), "tasks": stream_tasks,
+                                                 "final_success": (stream.get("matrices") or {}).get("success", [[]])[-1]},
+            "identity": identity,
+        }
+
+    with EpisodeRunner(backend, env_cfg, int(cg.num_workers)) as runner:
+        for k in range(start, N + 1):
+            data_info = None
+            if k > 0:
+                # π_{k-1}'s failure cases on train seeds → W_k → π_k.
+                seeds = probe_seeds(spec, int(cg.probe_episodes), int(cfg.seed), k)
+                method.begin_eval(policy)
+                policy.eval()
+                probes = runner.run(PolicyActor(policy, method), [(spec, s) for s in seeds], record_observations=True,
+                                    split="train", progress=c.progress, desc=f"probe {spec.name} {k}")
+                policy.train()
+                failures = [r for r in probes if is_failure(r)]
+                driven = runner.run(labeler, [(spec, r.scenario_seed) for r in failures], record_observations=True,
+                                    split="train", progress=c.progress, desc=f"labeler {spec.name} {k}")
+                w = aggregate(failures, driven, labeler, cg.failure_window)
+                data_info = {"trained": len(w) > 0, "probe_seeds": seeds, "probe_success": float(np.mean([r.success for r in probes])),
+                             "failure_cases": len(failures),
+                             "failure_seeds": [r.scenario_seed for r in failures],
+                             "failures": [dict(seed=r.scenario_seed, length=r.length, crash=r.crash,
+                                               out_of_road=r.out_of_road, timeout=r.timeout) for r in failures],
+                             "dataset_size": len(w), "policy_states": int((w["source"] == POLICY_STATE).sum()) if len(w) else 0,
+                             "labeler_states": int((w["source"] == LABELER_STATE).sum()) if len(w) else 0,
+                             "labeler_success": float(np.mean([r.success for r in driven])) if driven else None}
+                if len(w):
+                    atomic_write(data_dir / f"W_{k}.pt", lambda tmp: torch.save(w, tmp))
+                    policy, stats = learn_task(cfg, T + k - 1, w.select(*_TRAIN_KEYS), policy, method, replay)
+                    data_info["train_stats"] = {"task": tasks[k - 1], **{s: float(v) for s, v in stats.items()}}
+            ev = evaluate(policy, method, runner, [spec], int(cg.eval_episodes), progress=c.progress)[spec.name]
+            atomic_write_text(out / f"episodes_iter_{k}.json", json.dumps(ev["episodes_detail"]))
+            iterations.append(_iteration_row(k, ev, data_info))
+            # Checkpoint first, then results: an iterations entry always has its checkpoint.
+            snapshot = {"policy": policy, "method": method.state_dict(), "replay": replay_state(replay), "iteration": k}
+            atomic_write(ckpt_dir / f"iter_{k}.pt", lambda tmp: torch.save(snapshot, tmp))
+            atomic_write_text(out / RESULTS, json.dumps(results(complete=False), indent=1))
+            print(f"iteration {k}: {spec.name} success {ev['success']:.2f} over {ev['episodes']} held-out episodes"
+                  + ("" if data_info is None else f"; trained on {data_info['dataset_size']} states from "
+                     f"{data_info['failure_cases']}/{cg.probe_episodes} failure cases"))
+
+    final = results(complete=True)
+    if int(cg.renders) > 0 and N > 0 and iterations[1].get("failures"):
+        first = torch.load(ckpt_dir / "iter_0.pt", weights_only=False)
+        before_method = make_method(cfg)
+        before_method.load_state_dict(first["method"])
+        final["renders"] = write_renders(out, iterations[1]["failures"][: int(cg.renders)], first["policy"], policy,
+                                         before_method, method, spec, backend, env_cfg)
+    atomic_write_text(out / RESULTS, json.dumps(final, indent=1))
+    print(f"\n{cfg.method.name} on {backend}, seed {cfg.seed}: {spec.name} success per iteration "
+          + ", ".join(f"{it['iteration']}: {it['success']:.2f}" for it in iterations))
+    print(f"results: {out / RESULTS}")
+    return final
+
+
+#: The keys of W_k that training reads (those of every expert dataset).
+_TRAIN_KEYS = ("observation", "action", "action_loc", "action_scale")

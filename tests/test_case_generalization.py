@@ -1,0 +1,159 @@
+"""Case generalization (stage=case_generalization): failure probes on train seeds, labelling, the
+iteration loop end to end on MetaDrive (tiny budgets, random experts), its results and resume."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mope.case_generalization import (LABELER_STATE, POLICY_STATE, Labeler, aggregate, check_config, is_failure,
+                                      probe_seeds, run_case_generalization)
+from mope.config import ConfigError, compose
+from mope.envs.scenarios import scenario_from_config
+from mope.eval import EpisodeResult, EpisodeRunner
+
+
+@pytest.fixture(scope="session")
+def urban_labeler(tmp_path_factory):
+    """An untrained SAC actor saved as the urban labeler's policy.pt (the loop only needs its labels)."""
+    from torchrl.data import Bounded
+
+    from mope.experts.checkpoint import save_policy
+    from mope.experts.sac import make_actor
+
+    path = tmp_path_factory.mktemp("labeler") / "urban" / "policy.pt"
+    spec = Bounded(-1.0, 1.0, shape=(2,))
+    torch.manual_seed(7)
+    save_policy(path, make_actor(259, spec, [32]), obs_dim=259, action_low=spec.space.low,
+                action_high=spec.space.high, hidden=[32], activation="relu", config={}, frames=0)
+    return path
+
+
+def tiny(tmp_path, experts, labeler, *overrides):
+    return compose([
+        "+experiment=case_generalization", "~logger", f"continual.out_dir={tmp_path / 'run'}",
+        f"dataset.root={tmp_path / 'data'}", f"dataset.expert={experts}/${{scenario}}/policy.pt",
+        "dataset.transitions=150", "dataset.only_success=false", "tasks.order=[intersection]",
+        "continual.steps_per_task=20", "continual.batch_size=32", "continual.eval.episodes=1",
+        "continual.eval.num_workers=0", "continual.eval.initial=false", "continual.progress=false",
+        "continual.log_every=10", "policy.hidden_sizes=[32,32]", "replay.history_size=100",
+        f"case_generalization.labeler={labeler}", "case_generalization.iterations=2",
+        "case_generalization.eval_episodes=2", "case_generalization.probe_episodes=2",
+        "case_generalization.num_workers=0", "case_generalization.renders=0", "scenarios.urban.horizon=60",
+        *overrides])
+
+
+# ------------------------------------------------------------------------------------ fast tests
+def test_labels_are_the_labelers_mean_action_and_rows_are_the_visited_states(urban_labeler):
+    from mope.experts.checkpoint import load_policy
+    from mope.experts.datasets import ExpertPolicy
+
+    labeler = Labeler(urban_labeler)
+    rng = np.random.default_rng(0)
+    fail = EpisodeResult("urban", 3, False, True, False, False, -5.0, 6, 0.1,
+                         observations=rng.random((6, 259), dtype=np.float32))
+    drive = EpisodeResult("urban", 3, True, False, False, False, 9.0, 4, 1.0,
+                          observations=rng.random((4, 259), dtype=np.float32))
+    w = aggregate([fail], [drive], labeler)
+    assert len(w) == 10
+    assert torch.equal(w["observation"][w["source"] == POLICY_STATE], torch.as_tensor(fail.observations))
+    assert torch.equal(w["observation"][w["source"] == LABELER_STATE], torch.as_tensor(drive.observations))
+    assert torch.equal(w["seed"], torch.full((10,), 3))
+    # Exactly the labeler's deterministic action and its pre-tanh Gaussian on those states.
+    with torch.no_grad():
+        _, mean, loc, scale = ExpertPolicy(load_policy(urban_labeler)[0], 0.0)(w["observation"])
+    assert torch.equal(w["action"], mean) and torch.equal(w["action_loc"], loc) and torch.equal(w["action_scale"], scale)
+    assert torch.all(w["action"].abs() <= 1)
+    # A window keeps the last states of a failure episode only.
+    w3 = aggregate([fail], [drive], labeler, window=3)
+    assert torch.equal(w3["observation"][w3["source"] == POLICY_STATE], torch.as_tensor(fail.observations[-3:]))
+    assert len(aggregate([], [], labeler)) == 0
+
+
+def test_probe_seeds_come_from_urbans_train_range_never_its_eval_range():
+    cfg = compose(["+experiment=case_generalization"])
+    spec = scenario_from_config(cfg, "urban")
+    for seed in range(3):
+        for k in range(1, 4):
+            seeds = probe_seeds(spec, 50, seed, k)
+            assert len(set(seeds)) == 50
+            assert all(s in spec.train_seeds and s not in spec.eval_seeds for s in seeds)
+            assert seeds == probe_seeds(spec, 50, seed, k)
+    assert probe_seeds(spec, 50, 0, 1) != probe_seeds(spec, 50, 0, 2)
+    assert is_failure(EpisodeResult("urban", 0, False, False, False, True, 0.0, 1, 0.0))
+    assert not is_failure(EpisodeResult("urban", 0, True, False, False, False, 0.0, 1, 1.0))
+
+
+@pytest.mark.parametrize("override,key", [
+    ("case_generalization.iterations=0", "case_generalization.iterations"),
+    ("case_generalization.scenario=intersection", "case_generalization.scenario"),
+    ("case_generalization.labeler=/nowhere/policy.pt", "case_generalization.labeler"),
+    ("case_generalization.probe_episodes=6000", "case_generalization.probe_episodes"),
+])
+def test_bad_case_generalization_config_names_the_key(override, key, urban_labeler):
+    cfg = compose(["+experiment=case_generalization", f"case_generalization.labeler={urban_labeler}", override])
+    with pytest.raises(ConfigError, match=f"`{key}`"):
+        check_config(cfg)
+    with pytest.raises(ConfigError, match="experiment=case_generalization"):
+        check_config(compose(["stage=case_generalization"]))
+
+
+# ------------------------------------------------------------------------------------ end to end
+@pytest.mark.slow
+def test_mope_iterations_grow_an_expert_each_and_aggregate_visited_failure_states(
+        tmp_path, random_experts, urban_labeler):
+    cfg = tiny(tmp_path, random_experts, urban_labeler, "case_generalization.renders=1")
+    res = run_case_generalization(cfg, tmp_path / "hydra")
+    its = res["iterations"]
+    assert res["complete"] and res["format"] == "mope-continual-v1" and [it["iteration"] for it in its] == [0, 1, 2]
+    assert all(0 <= it[k] <= 1 for it in its for k in ("success", "crash", "out_of_road"))
+    # One stream task, then one new expert per trained iteration.
+    assert all(it["trained"] for it in its[1:])
+    assert [len(it["gate_weights"]) for it in its] == [1, 2, 3]
+    assert res["initial"]["success"] == [its[0]["success"]]
+    assert [row[0] for row in res["matrices"]["success"]] == [its[1]["success"], its[2]["success"]]
+    spec = scenario_from_config(cfg, "urban")
+    out = tmp_path / "run"
+    labeler = Labeler(urban_labeler)
+    for k in (1, 2):
+        it = its[k]
+        assert all(s in spec.train_seeds and s not in spec.eval_seeds for s in it["probe_seeds"])
+        assert it["failure_cases"] > 0 and set(it["failure_seeds"]) <= set(it["probe_seeds"])
+        w = torch.load(out / "datasets" / f"W_{k}.pt", weights_only=False)
+        assert len(w) == it["dataset_size"] == it["policy_states"] + it["labeler_states"]
+        assert torch.equal(w["action"], labeler.label(w["observation"])["action"])
+        # The policy rows are the states π_{k-1} visited on its failure seeds: replay them.
+        prev = torch.load(out / "checkpoints" / f"iter_{k - 1}.pt", weights_only=False)
+        from mope.continual import PolicyActor, make_method
+
+        method = make_method(cfg)
+        method.load_state_dict(prev["method"])
+        prev["policy"].eval()
+        with EpisodeRunner("metadrive", num_workers=0) as runner:
+            seen = runner.run(PolicyActor(prev["policy"], method), [(spec, s) for s in it["failure_seeds"]],
+                              record_observations=True, split="train", progress=False)
+        visited = torch.as_tensor(np.concatenate([r.observations for r in seen]))
+        assert torch.equal(w["observation"][w["source"] == POLICY_STATE], visited)
+    assert (out / "fig7" / f"seed={its[1]['failure_seeds'][0]}_before.png").is_file()
+    assert (out / "fig7" / f"seed={its[1]['failure_seeds'][0]}_after.png").is_file()
+    assert json.loads((out / "results.json").read_text())["iterations"] == its
+
+
+@pytest.mark.slow
+def test_rerun_after_deleting_the_last_iteration_checkpoint_gives_identical_results(
+        tmp_path, random_experts, urban_labeler, capsys):
+    cfg = tiny(tmp_path, random_experts, urban_labeler, "method=er", "policy=mlp")
+    full = run_case_generalization(cfg, tmp_path / "hydra")
+    (tmp_path / "run" / "checkpoints" / "iter_2.pt").unlink()  # as if killed during the last iteration
+    resumed = run_case_generalization(cfg, tmp_path / "hydra")
+    assert "resuming" in capsys.readouterr().out
+    for a, b in zip(untimed(resumed["iterations"]), untimed(full["iterations"]), strict=True):
+        assert a == b, {k: (a.get(k), b.get(k)) for k in a | b if a.get(k) != b.get(k)}
+    assert resumed["matrices"] == full["matrices"]
+
+
+def untimed(iterations):
+    """The iterations without wall-clock figures (training time differs between two runs)."""
+    return [{**it, "train_stats": {k: v for k, v in it.get("train_stats", {}).items()
+                                   if k not in ("seconds", "samples_per_s")}} for it in iterations]
