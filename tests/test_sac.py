@@ -62,6 +62,9 @@ def test_sac_learns_toy_task(tmp_path):
     # the small policy file rebuilds the same deterministic policy
     actor, info = load_policy(tmp_path / "expert" / "policy.pt")
     assert info["obs_dim"] == 4 and info["frames"] == 3000
+    # its only evaluation is also the best one so far
+    _, best = load_policy(tmp_path / "expert" / "policy_best.pt")
+    assert best["frames"] == 3000 and best["eval"] == result["eval"]
     state = torch.load(tmp_path / "expert" / "checkpoint" / "state.pt", weights_only=True)
     assert state["counters"]["frames"] == 3000
 

@@ -326,9 +326,11 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
         log(metrics, counters["frames"])
         # SAC's held-out success swings between evaluations: keep the best actor so far as well
         # (policy_best.pt; ties go to the higher return, then to the later one).
+        # A run resumed from before this file existed starts it at its next evaluation.
         key = lambda h: (h.get("eval/success", 0.0), h.get("eval/return", 0.0))  # noqa: E731
-        if all(key(eval_history[-1]) >= key(h) for h in eval_history):
-            write_policy("policy_best.pt", eval_history[-1])
+        best = out_dir / "policy_best.pt"
+        if not best.is_file() or all(key(eval_history[-1]) >= key(h) for h in eval_history):
+            write_policy(best.name, eval_history[-1])
         tqdm.write(f"[{cfg.scenario}] frames {counters['frames']}: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
 
     start_frames = counters["frames"]
