@@ -50,6 +50,7 @@ from mope.continual import (PolicyActor, _check_same_run, evaluate, learn_task, 
                             make_replay, output_dir, replay_state, restore_data_state, run_continual)
 from mope.envs.scenarios import ScenarioSpec, scenario_from_config
 from mope.eval import EpisodeResult, EpisodeRunner
+from mope.experts.evaluate import ExpertActor
 from mope.experts.checkpoint import file_sha256, load_policy
 from mope.io import atomic_write, atomic_write_text
 
@@ -102,15 +103,12 @@ def is_failure(result: EpisodeResult) -> bool:
     return bool(result.crash or result.out_of_road or result.timeout)
 
 
-class Labeler:
+class Labeler(ExpertActor):
     """The expert that labels failure states (mean action and its pre-tanh Gaussian) and drives
     failure seeds itself (as an :class:`~mope.eval.Actor`: its mean action)."""
 
     def __init__(self, path: str | Path):
-        from mope.experts.datasets import ExpertPolicy
-
-        actor, _ = load_policy(path)
-        self.net = ExpertPolicy(actor, noise_std=0.0).eval()
+        super().__init__(load_policy(path)[0])
 
     @torch.no_grad()
     def label(self, observations: torch.Tensor) -> TensorDict:
@@ -119,16 +117,6 @@ class Labeler:
         obs = torch.as_tensor(observations, dtype=torch.float32)
         _, mean, loc, scale = self.net(obs)
         return TensorDict(observation=obs, action=mean, action_loc=loc, action_scale=scale, batch_size=[len(obs)])
-
-    @torch.no_grad()
-    def act(self, obs: np.ndarray, slots) -> np.ndarray:
-        return self.net(torch.as_tensor(obs))[1].numpy()
-
-    def begin_episode(self, slot: int) -> None:
-        pass
-
-    def end_episode(self, slot: int, result: EpisodeResult) -> None:
-        pass
 
 
 def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeResult], labeler: Labeler,

@@ -14,8 +14,8 @@ import torch
 from torch import nn
 
 from mope.config import check_choice, require
-from mope.modules.progressive import ProgressiveColumns
-from mope.modules.squash import get_squash, squash_derivative
+from mope.modules.progressive import PEN
+from mope.modules.squash import squash_derivative
 
 GATE_INPUTS = ("state", "actions", "both")
 
@@ -91,8 +91,9 @@ class Gate(nn.Module):
         return torch.softmax(self.linear(x), -1)
 
 
-class MoPE(nn.Module):
-    """Progressive columns whose squashed actions are mixed by a softmax gate (eq. 12).
+class MoPE(PEN):
+    """Progressive columns whose squashed actions are mixed by a softmax gate (eq. 12): PEN's
+    columns plus the gate (PEN's ``freeze`` leaves the gate trainable).
 
     ``forward`` returns ``(action, gate_weights, expert_actions)``; as a policy it writes them
     to ``action``, ``gate_weights`` and ``expert_actions`` (the per-expert actions eq. 13 needs).
@@ -120,24 +121,13 @@ class MoPE(nn.Module):
         squash: str = "tanh",
         new_expert_prior: float | None = None,
     ) -> None:
-        super().__init__()
-        self.columns = ProgressiveColumns(obs_dim, action_dim, hidden_sizes, num_experts)
+        super().__init__(obs_dim, action_dim, hidden_sizes, num_experts, squash)
         self.gate = Gate(obs_dim, action_dim, num_experts, gate_input, new_expert_prior)
-        self.squash_name = squash
-        self._squash = get_squash(squash)
-
-    @property
-    def num_experts(self) -> int:
-        return self.columns.num_experts
 
     def add_expert(self) -> int:
         """Adds a column (zero output) and a gate output; returns the new expert's index."""
         self.gate.add_expert()
-        return self.columns.add_expert()
-
-    def freeze(self) -> None:
-        """Freezes every existing column; the gate stays trainable."""
-        self.columns.freeze()
+        return super().add_expert()
 
     def forward(self, observation: torch.Tensor):
         expert_actions = self._squash(self.columns(observation))
