@@ -19,8 +19,11 @@ defaults:
   - hydra: default
   - _self_
 
-# What `python train.py` does: demo (build every scenario and drive it with the scripted driver).
-stage: demo
+# What `python train.py` does: continual = the task stream (tasks.order) with `method` (MoPE) on the
+# experts' datasets (the shipped experts', collected on first use), evaluated after every task.
+# Other stages: demo (drive every scenario with the scripted driver), expert, expert_eval, collect,
+# case_generalization.
+stage: continual
 scenario: intersection
 seed: 0
 # Torch CPU threads per process (1 is fastest for the small networks used here).
@@ -38,7 +41,22 @@ expert_eval:
   # The policy file (null: this scenario's expert, ${expert.out_dir}/policy.pt).
   policy: null
   episodes: 100
+  # Skip the first `offset` held-out seeds (pick a snapshot on one block, quote it on the next).
+  offset: 0
   num_workers: 2
+  # Write eval.json next to the policy (false: only the run folder's expert_eval.json).
+  write_eval_json: true
+
+# stage=expert_select: rank a training run's snapshots on many held-out episodes, quote the chosen
+# one on the next block of held-out seeds, ship it to experts/<backend>/<scenario>/ (mope/experts/select.py).
+expert_select:
+  # How many actors (best training-time evaluations first) to play.
+  candidates: 4
+  select_episodes: 100
+  report_episodes: 100
+  num_workers: 2
+  # Copy the chosen policy.pt and its eval.json into experts/<backend>/<scenario>/.
+  ship: true
 
 # Names result folders of sweeps; experiment configs set it.
 experiment_name: default

@@ -311,16 +311,18 @@ def summarize(results: Iterable[EpisodeResult]) -> dict[str, dict[str, float]]:
     return out
 
 
-def eval_jobs(specs: Sequence[ScenarioSpec], episodes: int) -> list[tuple[ScenarioSpec, int]]:
-    """The first ``episodes`` held-out seeds of every spec: the same episodes for every method."""
+def eval_jobs(specs: Sequence[ScenarioSpec], episodes: int, offset: int = 0) -> list[tuple[ScenarioSpec, int]]:
+    """The held-out seeds ``offset … offset + episodes - 1`` of every spec (by default the first
+    ``episodes``): the same episodes for every method."""
     jobs = []
     for spec in specs:
-        if episodes > spec.eval_seeds.num:
+        if offset + episodes > spec.eval_seeds.num:
             from mope.config import ConfigError
 
             raise ConfigError(
-                f"config key `eval.episodes`: {episodes} episodes asked but scenarios.{spec.name}.eval_seeds "
-                f"holds {spec.eval_seeds.num}; lower eval.episodes or raise eval_seeds.num"
+                f"config key `eval.episodes`: {episodes} episodes from held-out seed {offset} asked but "
+                f"scenarios.{spec.name}.eval_seeds holds {spec.eval_seeds.num}; lower eval.episodes (or the offset) "
+                f"or raise eval_seeds.num"
             )
-        jobs += [(spec, spec.eval_seeds.start + i) for i in range(episodes)]
+        jobs += [(spec, spec.eval_seeds.start + offset + i) for i in range(episodes)]
     return jobs

@@ -21,6 +21,7 @@ STAGES: dict[str, str] = {
     "expert": "mope.experts.trainer:train_expert",
     "collect": "mope.experts.datasets:run_collect",
     "expert_eval": "mope.experts.evaluate:run_expert_eval",
+    "expert_select": "mope.experts.select:run_expert_select",
     "continual": "mope.continual:run_continual",
     "case_generalization": "mope.case_generalization:run_case_generalization",
 }

@@ -14,7 +14,7 @@ GROUPS = {group: sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml")) for g
 
 def test_default_config_composes_with_every_scenario():
     cfg = compose()
-    assert cfg.stage == "demo" and cfg.env.backend == "metadrive"
+    assert cfg.stage == "continual" and cfg.method.name == "mope" and cfg.env.backend == "metadrive"
     assert set(cfg.scenarios) == {"intersection", "circular", "roundabout", "urban"}
     for name in cfg.scenarios:
         spec = scenario_from_config(cfg, name)

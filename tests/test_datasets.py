@@ -143,6 +143,51 @@ def test_smoke_metadrive_expert_then_dataset(tmp_path):
     resumed = run(compose(["stage=expert", "expert.frames=300", *common]))
     assert resumed["frames"] == 300
     out = run(compose(["stage=collect", *common, f"dataset.root={tmp_path / 'datasets'}", "dataset.transitions=50",
-                       "dataset.only_success=false"]))
+                       "dataset.only_success=false", "dataset.expert=trained"]))
     data = load_dataset(out["path"], obs_dim=259, action_dim=2)
     assert data.shape == (50,)
+
+
+def test_expert_auto_prefers_shipped_then_trained_and_errors_name_the_key(tmp_path, toy_expert, monkeypatch):
+    """``dataset.expert``: auto = shipped if the repo has one, else the trained one; a missing one
+    raises an error naming the key and the command that trains it."""
+    import shutil
+
+    from mope.experts import datasets
+
+    shipped_root = tmp_path / "shipped"
+    monkeypatch.setattr(datasets, "SHIPPED_EXPERTS", shipped_root)
+    trained_dir = tmp_path / "trained"
+    base = ["stage=collect", "env=toy", "~logger", f"expert.out_dir={trained_dir}"]
+    with pytest.raises(FileNotFoundError, match=r"dataset\.expert.*stage=expert"):
+        datasets.expert_policy_path(compose([*base, "dataset.expert=auto"]))
+    trained_dir.mkdir()
+    shutil.copy(toy_expert, trained_dir / "policy.pt")
+    assert datasets.expert_policy_path(compose([*base, "dataset.expert=auto"])) == trained_dir / "policy.pt"
+    shipped = datasets.shipped_expert("toy", "intersection")
+    shipped.parent.mkdir(parents=True)
+    shutil.copy(toy_expert, shipped)
+    assert datasets.expert_policy_path(compose([*base, "dataset.expert=auto"])) == shipped
+    assert datasets.expert_policy_path(compose([*base, "dataset.expert=trained"])) == trained_dir / "policy.pt"
+    assert datasets.expert_policy_path(compose([*base, "dataset.expert=shipped"])) == shipped
+    assert datasets.expert_policy_path(compose([*base, f"dataset.expert={toy_expert}"])) == toy_expert
+    with pytest.raises(FileNotFoundError, match=r"dataset\.expert"):
+        datasets.expert_policy_path(compose([*base, f"dataset.expert={tmp_path / 'nope.pt'}"]))
+
+
+def test_shipped_experts_load_and_match_their_eval_json():
+    """Every shipped expert loads safely, and its eval.json names its own sha256 and >= 100 episodes."""
+    from mope.experts.checkpoint import file_sha256, load_policy
+    from mope.experts.datasets import SHIPPED_EXPERTS
+
+    policies = sorted(SHIPPED_EXPERTS.glob("*/*/policy.pt"))
+    if not policies:
+        pytest.skip("no shipped experts in this checkout")
+    for path in policies:
+        actor, info = load_policy(path)
+        meta = json.loads((path.parent / "eval.json").read_text())
+        assert meta["policy_sha256"] == file_sha256(path), path
+        assert meta["episodes"] >= 100 and meta["scenario"] == path.parent.name and meta["backend"] == path.parent.parent.name
+        obs = torch.rand(4, 259)
+        td = actor(TensorDict({"observation": obs}, batch_size=[4]))
+        assert td["action"].shape == (4, 2) and td["action"].abs().max() <= 1.0

@@ -26,3 +26,20 @@ def test_expert_eval_refuses_a_bad_episode_count(tmp_path, random_experts):
     cfg = compose(["stage=expert_eval", "expert_eval.episodes=0", f"+run_dir={tmp_path}"])
     with pytest.raises(ConfigError, match="`expert_eval.episodes`"):
         run(cfg)
+
+
+def test_expert_eval_offset_plays_the_next_block_of_seeds(tmp_path, random_experts):
+    """offset=k plays held-out seeds k…k+n-1; write_eval_json=false leaves the policy's eval.json alone."""
+    policy = random_experts / "circular" / "policy.pt"
+    cfg = compose(["stage=expert_eval", "scenario=circular", f"expert_eval.policy={policy}", "expert_eval.episodes=2",
+                   "expert_eval.offset=5", "expert_eval.write_eval_json=false", "expert_eval.num_workers=0",
+                   f"+run_dir={tmp_path}"])
+    before = (policy.parent / "eval.json").read_text() if (policy.parent / "eval.json").exists() else None
+    out = run(cfg)
+    assert out["eval_seeds"] == [100005, 100007] and out["episodes"] == 2
+    after = (policy.parent / "eval.json").read_text() if (policy.parent / "eval.json").exists() else None
+    assert after == before
+    too_far = compose(["stage=expert_eval", "scenario=circular", f"expert_eval.policy={policy}", "expert_eval.episodes=2",
+                       "expert_eval.offset=499", "expert_eval.num_workers=0", f"+run_dir={tmp_path}"])
+    with pytest.raises(ConfigError, match="eval_seeds"):
+        run(too_far)

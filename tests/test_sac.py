@@ -65,6 +65,10 @@ def test_sac_learns_toy_task(tmp_path):
     # its only evaluation is also the best one so far
     _, best = load_policy(tmp_path / "expert" / "policy_best.pt")
     assert best["frames"] == 3000 and best["eval"] == result["eval"]
+    # and every evaluated actor is kept as a snapshot
+    snaps = sorted((tmp_path / "expert" / "snapshots").glob("policy_*.pt"))
+    assert [p.name for p in snaps] == ["policy_00003000.pt"]
+    assert load_policy(snaps[0])[1]["eval"] == result["eval"]
     state = torch.load(tmp_path / "expert" / "checkpoint" / "state.pt", weights_only=True)
     assert state["counters"]["frames"] == 3000
 

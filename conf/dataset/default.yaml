@@ -2,8 +2,10 @@
 # Datasets land in `root/<backend>/<scenario>/<hash>/`; the hash covers this node, the scenario,
 # the env and the expert's sha256, so an unchanged config reuses the dataset.
 root: runs/datasets
-# The expert to roll out (its policy.pt); defaults to the SAC expert of this scenario.
-expert: ${expert.out_dir}/policy.pt
+# The expert to roll out: `auto` = the shipped expert experts/<backend>/<scenario>/policy.pt where the
+# repository has one, else the one `stage=expert` trained (${expert.out_dir}/policy.pt);
+# `shipped` or `trained` = only that one; or a path to a policy.pt.
+expert: auto
 # Transitions to store (collection stops after the episode that reaches it).
 transitions: 50000
 # Keep only episodes that reach the destination.

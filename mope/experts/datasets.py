@@ -77,14 +77,53 @@ def _identity(cfg: DictConfig, expert_sha: str) -> dict:
             "seed": int(cfg.dataset.seed)}
 
 
+#: The experts this repository ships: ``experts/<backend>/<scenario>/policy.pt`` (see experts/README.md).
+SHIPPED_EXPERTS = Path(__file__).resolve().parents[2] / "experts"
+EXPERT_CHOICES = ("auto", "shipped", "trained")
+
+
+def shipped_expert(backend: str, scenario: str) -> Path:
+    """The path of the expert the repository ships for ``backend`` / ``scenario`` (it may not exist)."""
+    return SHIPPED_EXPERTS / str(backend) / str(scenario) / "policy.pt"
+
+
+def expert_policy_path(cfg: DictConfig, scenario: str | None = None) -> Path:
+    """The expert policy a dataset of ``scenario`` is rolled out with, from ``dataset.expert``:
+
+    - ``auto`` (default): the shipped expert ``experts/<backend>/<scenario>/policy.pt`` where the
+      repository has one, else the one trained here (``${expert.out_dir}/policy.pt``);
+    - ``shipped`` / ``trained``: only that one;
+    - anything else: a path to a ``policy.pt`` (``${scenario}`` in it follows the scenario).
+
+    Raises:
+        FileNotFoundError: naming ``dataset.expert`` and the command that trains the missing expert.
+    """
+    cfg = for_scenario(cfg, scenario)
+    choice = str(cfg.dataset.expert)
+    shipped = shipped_expert(cfg.env.backend, cfg.scenario)
+    trained = Path(str(cfg.expert.out_dir)) / "policy.pt"
+    if choice == "auto":
+        candidates = [shipped, trained]
+    elif choice == "shipped":
+        candidates = [shipped]
+    elif choice == "trained":
+        candidates = [trained]
+    else:
+        candidates = [Path(choice)]
+    for path in candidates:
+        if path.is_file():
+            return path
+    tried = " nor ".join(str(p) for p in candidates)
+    raise FileNotFoundError(
+        f"config key `dataset.expert` ({choice}): no expert policy for {cfg.env.backend}/{cfg.scenario}: "
+        f"{tried} does not exist; train one with `python train.py stage=expert scenario={cfg.scenario} "
+        f"env={cfg.env.backend}`, or set dataset.expert to one of {', '.join(EXPERT_CHOICES)} or a policy.pt path")
+
+
 def dataset_path(cfg: DictConfig, scenario: str | None = None) -> Path:
     """Where the dataset of this config and expert lives (whether or not it exists yet)."""
     cfg = for_scenario(cfg, scenario)
-    expert = Path(cfg.dataset.expert)
-    if not expert.is_file():
-        raise FileNotFoundError(
-            f"expert policy {expert} (config key `dataset.expert`) does not exist; train it first with "
-            f"`python train.py stage=expert scenario={cfg.scenario} env={cfg.env.backend}`")
+    expert = expert_policy_path(cfg)
     key = config_hash(_identity(cfg, file_sha256(expert)))[:16]
     return Path(cfg.dataset.root) / str(cfg.env.backend) / str(cfg.scenario) / key
 
@@ -119,7 +158,7 @@ def collect(cfg: DictConfig, out_dir: Path) -> dict:
 
     ds = cfg.dataset
     check_dataset_config(ds)
-    expert_path = Path(ds.expert)
+    expert_path = expert_policy_path(cfg)
     expert_sha = file_sha256(expert_path)
     actor, info = load_policy(expert_path)
     policy = TensorDictModule(ExpertPolicy(actor, ds.noise_std), in_keys=["observation"],

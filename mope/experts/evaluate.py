@@ -2,8 +2,9 @@
 
     python train.py stage=expert_eval scenario=intersection expert_eval.episodes=200
 
-Plays ``expert_eval.episodes`` episodes on the scenario's first held-out seeds with the expert's
-deterministic action and writes ``eval.json`` next to its ``policy.pt`` (success, crash,
+Plays ``expert_eval.episodes`` episodes on the scenario's held-out seeds (from the
+``expert_eval.offset``-th on: select among snapshots on one block of seeds, report on another) with
+the expert's deterministic action and writes ``eval.json`` next to its ``policy.pt`` (success, crash,
 out-of-road and time-out rates, mean return, the frames it was trained on, its sha256): the
 figures a shipped expert is quoted with.
 """
@@ -49,20 +50,23 @@ def run_expert_eval(cfg: DictConfig, run_dir: Path) -> dict:
     ev = cfg.expert_eval
     require(isinstance(ev.episodes, int) and ev.episodes > 0, "expert_eval.episodes",
             f"got {ev.episodes!r}; it must be a positive integer")
+    offset = ev.get("offset", 0)
+    require(isinstance(offset, int) and offset >= 0, "expert_eval.offset", f"got {offset!r}; it must be an integer >= 0")
     path = Path(ev.policy) if ev.get("policy") else Path(cfg.expert.out_dir) / "policy.pt"
     actor, info = load_policy(path)
     spec = scenario_from_config(cfg)
     env_cfg = to_container(cfg.env)
     backend = env_cfg.pop("backend")
     with EpisodeRunner(backend, env_cfg, int(ev.num_workers)) as runner:
-        results = runner.run(ExpertActor(actor), eval_jobs([spec], int(ev.episodes)), desc=f"expert {spec.name}")
+        results = runner.run(ExpertActor(actor), eval_jobs([spec], int(ev.episodes), offset), desc=f"expert {spec.name}")
     row = summarize(results)[spec.name]
     out = {
         "policy": str(path), "policy_sha256": file_sha256(path), "frames": int(info.get("frames", 0)),
         "scenario": spec.name, "backend": backend,
-        "eval_seeds": [spec.eval_seeds.start, spec.eval_seeds.start + int(ev.episodes)], **row,
+        "eval_seeds": [spec.eval_seeds.start + offset, spec.eval_seeds.start + offset + int(ev.episodes)], **row,
     }
-    atomic_write_text(path.with_name("eval.json"), json.dumps(out, indent=2))
+    if ev.get("write_eval_json", True):
+        atomic_write_text(path.with_name("eval.json"), json.dumps(out, indent=2))
     atomic_write_text(Path(run_dir) / "expert_eval.json", json.dumps(out, indent=2))
     print(f"expert {path} ({out['frames']} frames) on {spec.name} / {backend}, {row['episodes']} held-out episodes: "
           f"success {row['success']:.3f}, crash {row['crash']:.3f}, out of road {row['out_of_road']:.3f}, "

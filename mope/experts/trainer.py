@@ -7,7 +7,8 @@ config-determined ``expert.out_dir`` (``runs/experts/<backend>/<scenario>/``):
 - ``checkpoint/``: ``state.pt`` (networks, optimiser, α, RNG, counters; ``weights_only``-loadable)
   and ``buffer/`` (the replay buffer), written as ``checkpoint.tmp/`` and renamed into place.
 - ``policy.pt``: the small actor file (:func:`mope.experts.checkpoint.save_policy`), the latest one;
-  ``policy_best.pt`` the one of the best held-out evaluation so far.
+  ``policy_best.pt`` the one of the best held-out evaluation so far; ``snapshots/policy_<frames>.pt``
+  every evaluated actor (``expert.eval.keep_snapshots``), to rank later on many more episodes.
 - ``logs/``: TensorBoard curves (``eval/*``, ``train/*``), continued across resumes.
 
 A checkpoint is taken after a collected batch is in the replay buffer and before the updates
@@ -331,6 +332,10 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
         best = out_dir / "policy_best.pt"
         if not best.is_file() or all(key(eval_history[-1]) >= key(h) for h in eval_history):
             write_policy(best.name, eval_history[-1])
+        if ex.eval.get("keep_snapshots", True):
+            # A few evaluation episodes cannot rank actors reliably: every evaluated actor is kept
+            # (~0.5 MB each) so that `stage=expert_eval` on many episodes can pick the one to ship.
+            write_policy(f"snapshots/policy_{counters['frames']:08d}.pt", eval_history[-1])
         tqdm.write(f"[{cfg.scenario}] frames {counters['frames']}: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
 
     start_frames = counters["frames"]
