@@ -302,8 +302,8 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
         write_policy()
 
     def write_policy(name: str = "policy.pt", metrics: dict | None = None) -> None:
-        if metrics is None and eval_history:
-            metrics = eval_history[-1]
+        if metrics is None and eval_history and eval_history[-1]["frames"] == counters["frames"]:
+            metrics = eval_history[-1]  # only an evaluation of this very actor
         save_policy(out_dir / name, actor, obs_dim=obs_dim, action_low=action_spec.space.low,
                     action_high=action_spec.space.high, hidden=list(ex.hidden), activation=ex.activation,
                     config=identity, frames=counters["frames"], eval_metrics=metrics)
