@@ -52,6 +52,8 @@ expert_eval:
 expert_select:
   # How many actors (best training-time evaluations first) to play.
   candidates: 4
+  # Or the candidate files themselves, relative to expert.out_dir (e.g. [snapshots/policy_00170000.pt]).
+  files: null
   select_episodes: 100
   report_episodes: 100
   num_workers: 2

@@ -134,3 +134,49 @@ def test_smoke_two_collector_workers(tmp_path):
                   "expert.hidden=[32,32]", "expert.eval.every_frames=1000", "expert.checkpoint_every_frames=1000")
     result = run(cfg)
     assert result["frames"] == 1000 and result["eval"]["eval/success"] > 0.5
+
+
+def test_bc_term_pulls_the_mean_action_to_the_demonstrations_and_resumes_exactly():
+    """loss_bc = w ||mean(s) - a_demo||^2 is added to every update; with a large weight the policy's
+    mean action goes to the demonstrated one, and the demo sampler's state restores exactly."""
+    from torchrl.objectives import SoftUpdate
+
+    from mope.experts.sac import make_optimizer
+
+    cfg = compose(["expert.hidden=[32,32]"]).expert
+    spec = Bounded(-1.0, 1.0, shape=(2,))
+    torch.manual_seed(0)
+    actor = make_actor(5, spec, [32, 32])
+    loss, target = make_loss(actor, make_qvalue(5, 2, [32, 32]), spec, cfg)
+    upd = SACUpdater(loss, actor, target, make_optimizer(loss, cfg), "fused")
+    demo_obs = torch.rand(200, 5)
+    demo_act = torch.tensor([0.5, -0.8]).expand(200, 2).clone()
+    upd.set_demonstrations(demo_obs, demo_act, weight=50.0, batch_size=64, seed=3)
+    b = 64
+    batch = TensorDict(observation=torch.rand(b, 5), action=torch.rand(b, 2) * 2 - 1,
+                       next=TensorDict(observation=torch.rand(b, 5), reward=torch.zeros(b, 1),
+                                       terminated=torch.zeros(b, 1, dtype=torch.bool), batch_size=[b]), batch_size=[b])
+    net, prob = actor.module[0].module, actor.module[-1]
+
+    def mean_error():
+        with torch.no_grad():
+            loc, scale = net(demo_obs)
+            mean = prob.distribution_class(loc, scale, **prob.distribution_kwargs).deterministic_sample
+        return float((mean - demo_act).abs().mean())
+
+    before = mean_error()
+    first = upd.update(batch)["loss_bc"]
+    for _ in range(300):
+        last = upd.update(batch)["loss_bc"]
+    assert float(last) < 0.1 * float(first)
+    assert before > 0.4 and mean_error() < 0.2 * before
+    state = upd.bc_state()
+    a = upd._bc_loss().detach()
+    upd.load_bc_state(state)
+    assert torch.equal(upd._bc_loss().detach(), a)
+    assert isinstance(target, SoftUpdate)
+
+
+def test_bc_weight_needs_demonstrations(tmp_path):
+    with pytest.raises(ConfigError, match="`expert.demonstrations.bc_weight`"):
+        run(toy_cfg(tmp_path, "expert.demonstrations.bc_weight=1.0"))

@@ -32,6 +32,9 @@ eval:
 # Episodes of the backend's scripted driver put in the replay buffer before training (0: none).
 demonstrations:
   episodes: 0
+  # Weight of a behaviour-cloning term on the demonstrations added to every actor loss
+  # (loss_bc = w * ||mean action - demo action||^2; 0: off, the demonstrations are only replay data).
+  bc_weight: 0.0
 checkpoint_every_frames: 10000
 log_every_frames: 1000
 # Episodes in the rolling train/success and train/return.

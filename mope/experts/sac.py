@@ -205,6 +205,32 @@ class SACUpdater:
                  optimizer: torch.optim.Optimizer, mode: str = "fused"):
         self.loss, self.target_updater, self.optimizer, self.mode = loss, target_updater, optimizer, mode
         self.fused = FusedSACUpdate(loss, actor) if mode == "fused" else None
+        self.actor = actor
+        self.bc: dict | None = None
+
+    def set_demonstrations(self, observation: torch.Tensor, action: torch.Tensor, weight: float,
+                           batch_size: int, seed: int) -> None:
+        """Adds ``weight * ||mean action(s) - a_demo||^2`` on a batch of demonstration pairs to
+        every actor loss (``loss_bc``; Nair et al. 2018's behaviour-cloning term), so that what the
+        demonstrations show (e.g. braking before a sharp curve) is not lost before the critic
+        has learned its value. Its sampler is a ``torch.Generator`` seeded here (:meth:`bc_state`)."""
+        gen = torch.Generator().manual_seed(int(seed))
+        self.bc = {"obs": observation, "act": action, "weight": float(weight), "batch": int(batch_size), "gen": gen}
+
+    def bc_state(self) -> torch.Tensor | None:
+        return None if self.bc is None else self.bc["gen"].get_state()
+
+    def load_bc_state(self, state: torch.Tensor | None) -> None:
+        if self.bc is not None and state is not None:
+            self.bc["gen"].set_state(state)
+
+    def _bc_loss(self) -> torch.Tensor:
+        bc = self.bc
+        idx = torch.randint(bc["obs"].shape[0], (bc["batch"],), generator=bc["gen"])
+        net, prob = self.actor.module[0].module, self.actor.module[-1]
+        loc, scale = net(bc["obs"][idx])
+        mean = prob.distribution_class(loc, scale, **prob.distribution_kwargs).deterministic_sample
+        return bc["weight"] * (mean - bc["act"][idx]).pow(2).sum(-1).mean()
 
     def compute(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """The losses of ``batch`` (keys ``loss_*``, ``alpha``, ``entropy``)."""
@@ -221,6 +247,8 @@ class SACUpdater:
             The detached losses, ``alpha`` and ``entropy``.
         """
         out = self.compute(batch)
+        if self.bc is not None and self.bc["weight"] > 0:
+            out["loss_bc"] = self._bc_loss()
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()

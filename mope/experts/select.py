@@ -6,7 +6,8 @@ on episodes the choice never saw.
 SAC's held-out success swings from one evaluation to the next, and the trainer's evaluations are
 short (``expert.eval.episodes``, 10 by default), so its ``policy_best.pt`` is picked on noise. This
 stage takes the ``expert_select.candidates`` actors with the best training-time evaluation among
-``${expert.out_dir}/snapshots/``, ``policy_best.pt`` and ``policy.pt`` (the same file counted once),
+``${expert.out_dir}/snapshots/``, ``policy_best.pt`` and ``policy.pt`` (the same actor counted once;
+``expert_select.files`` names the candidates instead),
 plays each on the held-out seeds ``[0, select_episodes)``, keeps the best (success, then return),
 and plays that one again on the next ``report_episodes`` held-out seeds, which the choice did not
 see: those are the figures ``eval.json`` quotes. With ``expert_select.ship=true`` the chosen
@@ -30,20 +31,39 @@ from mope.experts.evaluate import ExpertActor
 from mope.io import atomic_write, atomic_write_text
 
 
-def candidate_policies(out_dir: Path) -> list[tuple[Path, dict]]:
-    """Every distinct actor file of a training run with its ``(frames, eval)`` info, newest first."""
-    files = sorted((out_dir / "snapshots").glob("policy_*.pt"), reverse=True)
-    files += [out_dir / "policy_best.pt", out_dir / "policy.pt"]
+def actor_digest(actor_state: dict) -> str:
+    """A hash of an actor's weights (two files of the same actor differ in their metadata)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k in sorted(actor_state):
+        h.update(k.encode())
+        h.update(actor_state[k].detach().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def candidate_policies(out_dir: Path, files: list[str] | None = None) -> list[tuple[Path, dict]]:
+    """Every distinct actor of a training run (``files``: only these, relative to ``out_dir``) with
+    its ``frames``, the training-time ``eval`` stored with it and its file's ``sha256``; newest first."""
+    if files:
+        paths = [out_dir / f for f in files]
+        for path in paths:
+            if not path.is_file():
+                raise ConfigError(f"config key `expert_select.files`: {path} does not exist")
+    else:
+        paths = sorted((out_dir / "snapshots").glob("policy_*.pt"), reverse=True)
+        paths += [out_dir / "policy_best.pt", out_dir / "policy.pt"]
     seen, out = set(), []
-    for path in files:
+    for path in paths:
         if not path.is_file():
             continue
-        sha = file_sha256(path)
-        if sha in seen:
-            continue
-        seen.add(sha)
         _, info = load_policy(path)
-        out.append((path, {"frames": int(info.get("frames", 0)), "eval": info.get("eval") or {}, "sha256": sha}))
+        digest = actor_digest(info["actor"])
+        if digest in seen:
+            continue
+        seen.add(digest)
+        out.append((path, {"frames": int(info.get("frames", 0)), "eval": info.get("eval") or {},
+                           "sha256": file_sha256(path)}))
     return out
 
 
@@ -60,12 +80,13 @@ def run_expert_select(cfg: DictConfig, run_dir: Path) -> dict:
         require(isinstance(v, int) and not isinstance(v, bool) and v > 0, f"expert_select.{key}",
                 f"got {v!r}; it must be an integer > 0")
     out_dir = Path(str(cfg.expert.out_dir))
-    found = candidate_policies(out_dir)
+    files = list(sel.files) if sel.get("files") else None
+    found = candidate_policies(out_dir, files)
     if not found:
         raise ConfigError(f"config key `expert.out_dir`: {out_dir} holds no policy.pt, policy_best.pt or "
                           f"snapshots/policy_*.pt; train the expert first with `python train.py stage=expert "
                           f"scenario={cfg.scenario} env={cfg.env.backend}`")
-    chosen = sorted(found, key=lambda c: rank_key(c[1]), reverse=True)[: int(sel.candidates)]
+    chosen = found if files else sorted(found, key=lambda c: rank_key(c[1]), reverse=True)[: int(sel.candidates)]
     spec = scenario_from_config(cfg)
     env_cfg = to_container(cfg.env)
     backend = env_cfg.pop("backend")

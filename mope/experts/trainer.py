@@ -60,6 +60,11 @@ def check_expert_config(ex: Any) -> None:
     positive_int("warmup_frames", allow_zero=True)
     positive_int("eval.episodes", allow_zero=True)
     positive_int("demonstrations.episodes", allow_zero=True)
+    bc = ex.demonstrations.get("bc_weight", 0.0)
+    require(isinstance(bc, (int, float)) and not isinstance(bc, bool) and bc >= 0, "expert.demonstrations.bc_weight",
+            f"got {bc!r}; it must be a number >= 0")
+    require(not bc or ex.demonstrations.episodes > 0, "expert.demonstrations.bc_weight",
+            "a behaviour-cloning weight needs demonstrations: set expert.demonstrations.episodes > 0")
     require(ex.frames >= ex.warmup_frames, "expert.frames",
             f"{ex.frames} is less than expert.warmup_frames={ex.warmup_frames}; training would never start")
     require(ex.buffer_size >= ex.batch_size, "expert.buffer_size", f"{ex.buffer_size} < expert.batch_size={ex.batch_size}")
@@ -124,6 +129,9 @@ def task_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
 def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
     """What determines an expert: task, env, seed and SAC settings (not the schedule keys)."""
     sac = {k: v for k, v in to_container(cfg.expert).items() if k not in SCHEDULE_KEYS}
+    demos = sac.get("demonstrations") or {}
+    if not demos.get("bc_weight"):
+        demos.pop("bc_weight", None)  # off: the identity of runs from before the key existed
     return {"scenario": scenario or cfg.scenario, "task": task_identity(cfg, scenario), "sac": sac, "seed": int(cfg.seed)}
 
 
@@ -276,11 +284,19 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
 
     logger = make_logger(cfg, out_dir, exp_name="logs")
     demo_episodes = int(ex.demonstrations.episodes)
-    if demo_episodes > 0 and rng_state is None:
+    bc_weight = float(ex.demonstrations.get("bc_weight", 0.0))
+    if demo_episodes > 0 and (rng_state is None or bc_weight > 0):
+        # The same seed drives the same episodes, so a resumed run rebuilds the BC pairs exactly.
         demos, demo_stats = scripted_demonstrations(cfg, demo_episodes, seed + 10_000_019)
-        rb.extend(demos)
-        print(f"replay buffer seeded with {demo_stats['frames']} scripted frames "
-              f"({demo_episodes} episodes, success {demo_stats['success']:.2f})")
+        if rng_state is None:
+            rb.extend(demos)
+            print(f"replay buffer seeded with {demo_stats['frames']} scripted frames "
+                  f"({demo_episodes} episodes, success {demo_stats['success']:.2f})")
+        if bc_weight > 0:
+            updater.set_demonstrations(demos.get("observation"), demos.get("action"), bc_weight,
+                                       int(ex.batch_size), seed + 7)
+            if rng_state is not None:
+                updater.load_bc_state(state.get("bc_rng"))
 
     def log(values: dict[str, float], step: int) -> None:
         if logger is not None:
@@ -297,6 +313,7 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
             "loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
             "counters": {**counters, "pending_updates": int(pending)}, "window": [list(r) for r in window],
             "eval_history": json.dumps(eval_history), "torch_rng": torch.get_rng_state(),
+            **({"bc_rng": updater.bc_state()} if updater.bc is not None else {}),
         }, tmp / STATE_FILE)
         publish_dir(tmp, ckpt_dir)
         write_policy()
