@@ -11,9 +11,6 @@ defaults:
 
 experiment_name: case_generalization_quick
 
-dataset:
-  transitions: 10000
-
 continual:
   steps_per_task: 1000
   log_every: 50

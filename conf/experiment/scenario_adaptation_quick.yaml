@@ -11,17 +11,13 @@
 #   to the 1000-step horizon; 21 runs ≈ 28–70 core-min, plus env rebuilds (3 per evaluation,
 #   a few s each, ≈ 10 core-min).
 # - total ≈ 45–90 core-min ≈ 25–45 min wall on 2 cores; within 60 min.
-# Not included: collecting the datasets. `dataset.transitions` is part of a dataset's key (the run's
-# seed is not), so these are 3 datasets of their own (≈ 30 s each at 10k steps, an estimate);
-# collect them once beforehand (docs/experiments.md), or the first jobs collect them.
+# Not included: collecting the datasets. They are the default ones (the same dataset settings as
+# `python train.py` and the full grid), so once collected every variant reuses them.
 defaults:
   - scenario_adaptation
   - _self_
 
 experiment_name: scenario_adaptation_quick
-
-dataset:
-  transitions: 10000
 
 continual:
   steps_per_task: 1000
