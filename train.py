@@ -22,5 +22,21 @@ def main(cfg: DictConfig):
         sys.exit(2)
 
 
+#: Hydra's flags that take no value; they may come anywhere on the command line.
+_BARE_FLAGS = ("-m", "--multirun")
+
+
+def flags_first(argv: list[str]) -> list[str]:
+    """``argv`` with Hydra's value-less flags moved before the overrides.
+
+    Hydra parses its command line with argparse, which refuses overrides after a flag
+    (``python train.py +experiment=x -m seed=0,1,2`` fails with "unrecognized arguments");
+    moving ``-m`` to the front lets the flag go anywhere.
+    """
+    head, rest = argv[:1], argv[1:]
+    return head + [a for a in rest if a in _BARE_FLAGS] + [a for a in rest if a not in _BARE_FLAGS]
+
+
 if __name__ == "__main__":
+    sys.argv = flags_first(sys.argv)
     main()
