@@ -51,6 +51,19 @@ class Actor(Protocol):
         """The episode in ``slot`` ended; the actor may learn from its return and fill ``result.extra``."""
 
 
+def ensure_standard_start_method() -> None:
+    """Makes the process-wide start method one that child processes know.
+
+    A spawned child re-applies its parent's global start method. Inside a joblib (loky) worker,
+    which Hydra's joblib launcher runs sweep jobs in, that method is ``loky``: a plain
+    ``multiprocessing`` child cannot set it and dies at start-up ("cannot find context for
+    'loky'"). This sets ``spawn`` there and leaves a standard method alone.
+    """
+    current = mp.get_start_method(allow_none=True)
+    if current is not None and current not in mp.get_all_start_methods():
+        mp.set_start_method("spawn", force=True)
+
+
 class _EnvHolder:
     """Keeps one env, rebuilding it only when the scenario changes (one simulator at a time)."""
 
@@ -165,6 +178,7 @@ class EpisodeRunner:
             if not self._workers:
                 self._workers = [_LocalWorker(self.backend, self.env_cfg)]
             return self._workers
+        ensure_standard_start_method()
         ctx = mp.get_context("spawn")
         while len(self._workers) < min(self.num_workers, n):
             self._workers.append(_RemoteWorker(ctx, self.backend, self.env_cfg))

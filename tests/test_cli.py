@@ -30,3 +30,21 @@ def test_sweep_command_with_the_flag_after_an_override_launches_its_jobs(tmp_pat
     assert "unrecognized arguments" not in text
     assert "Launching 4 jobs" in text, text[-2000:]
     assert "config key `stage`" in text
+
+
+def test_a_non_standard_start_method_is_replaced_before_workers_start(monkeypatch):
+    """Inside a joblib (loky) worker the global start method is 'loky', which spawned children
+    cannot set: the evaluation workers would die at start-up."""
+    import multiprocessing as mp
+
+    from mope import eval as ev
+
+    calls = []
+    monkeypatch.setattr(mp, "get_start_method", lambda allow_none=False: "loky")
+    monkeypatch.setattr(mp, "set_start_method", lambda method, force=False: calls.append((method, force)))
+    ev.ensure_standard_start_method()
+    assert calls == [("spawn", True)]
+    calls.clear()
+    monkeypatch.setattr(mp, "get_start_method", lambda allow_none=False: "fork")
+    ev.ensure_standard_start_method()
+    assert calls == []

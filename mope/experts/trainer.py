@@ -115,6 +115,9 @@ def make_isolated_env(cfg: DictConfig, split: str, seed: int, scenario: str | No
     if cfg.env.backend == "metadrive":
         from torchrl.envs import ParallelEnv
 
+        from mope.eval import ensure_standard_start_method
+
+        ensure_standard_start_method()
         return ParallelEnv(1, factory, mp_start_method="spawn")
     return factory()
 
