@@ -397,6 +397,14 @@ def _figure(width: float, height: float):
     return Figure(figsize=(width, height), layout="constrained")
 
 
+def label_axes(ax, xlabel: str, ylabel: str, ylim: tuple[float, float]) -> None:
+    """The axis labels, limits and light grid every mope figure uses."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(*ylim)
+    ax.grid(alpha=0.3)
+
+
 def _colors(n: int) -> list:
     from matplotlib import colormaps
 
@@ -567,10 +575,7 @@ def plot_iterations(runs: Sequence[Run], title: str, confidence: float = 0.95):
         ks = list(its)
         ax.errorbar(ks, [its[k].mean for k in ks], yerr=_err([its[k] for k in ks]), marker="o", capsize=3,
                     color=color, label=method)
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("success (%)")
-    ax.set_ylim(-2, 102)
-    ax.grid(alpha=0.3)
+    label_axes(ax, "iteration", "success (%)", (-2, 102))
     fig.legend(fontsize=7, loc="outside right upper")
     ax.set_title(f"Fig. 4: success per case-generalization iteration\n{title}", fontsize=9)
     return fig

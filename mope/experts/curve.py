@@ -52,6 +52,8 @@ def write_curve(out_dir: Path, dest: Path, gap: float = 600.0) -> dict:
                 w.writerow([tag, s, f"{v:.6g}"])
     from matplotlib.figure import Figure
 
+    from mope.report import label_axes
+
     fig = Figure(figsize=(7, 3.6), dpi=110)
     ax = fig.add_subplot(1, 1, 1)
     styles = {"eval/success": ("C2", "-o"), "eval/crash": ("C3", "-"), "eval/out_of_road": ("C1", "-"),
@@ -60,10 +62,7 @@ def write_curve(out_dir: Path, dest: Path, gap: float = 600.0) -> dict:
         pts = scalars.get(tag, [])
         if pts:
             ax.plot([s / 1000 for s, _, _ in pts], [v for _, v, _ in pts], style, color=color, ms=3, lw=1.2, label=tag)
-    ax.set_xlabel("frames (thousands)")
-    ax.set_ylabel("rate")
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
+    label_axes(ax, "frames (thousands)", "rate", (-0.02, 1.02))
     ax.legend(fontsize=7, loc="upper left")
     ax.set_title(f"{Path(out_dir).name}: held-out evaluations during training (few episodes each)", fontsize=9)
     fig.tight_layout()
