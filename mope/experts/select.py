@@ -91,12 +91,12 @@ def run_expert_select(cfg: DictConfig, run_dir: Path) -> dict:
     env_cfg = to_container(cfg.env)
     backend = env_cfg.pop("backend")
     n_sel, n_rep = int(sel.select_episodes), int(sel.report_episodes)
+    select_jobs, report_jobs = eval_jobs([spec], n_sel, 0), eval_jobs([spec], n_rep, n_sel)  # both fit, or fail now
     rows = []
     with EpisodeRunner(backend, env_cfg, int(sel.num_workers)) as runner:
         for path, info in chosen:
             actor, _ = load_policy(path)
-            res = summarize(runner.run(ExpertActor(actor), eval_jobs([spec], n_sel, 0),
-                                       desc=f"select {path.name}"))[spec.name]
+            res = summarize(runner.run(ExpertActor(actor), select_jobs, desc=f"select {path.name}"))[spec.name]
             rows.append({"file": path.name, "frames": info["frames"], "sha256": info["sha256"],
                          "train_eval_success": info["eval"].get("eval/success"), **res})
             print(f"  {path.name} ({info['frames']} frames): success {res['success']:.3f} on held-out seeds "
@@ -104,8 +104,7 @@ def run_expert_select(cfg: DictConfig, run_dir: Path) -> dict:
         best = max(range(len(rows)), key=lambda i: (rows[i]["success"], rows[i]["return_"], rows[i]["frames"]))
         best_path, best_info = chosen[best]
         actor, _ = load_policy(best_path)
-        report = summarize(runner.run(ExpertActor(actor), eval_jobs([spec], n_rep, n_sel),
-                                      desc=f"report {best_path.name}"))[spec.name]
+        report = summarize(runner.run(ExpertActor(actor), report_jobs, desc=f"report {best_path.name}"))[spec.name]
     result = {
         "scenario": spec.name, "backend": backend, "frames": best_info["frames"],
         "policy_sha256": best_info["sha256"], "source": best_path.name,
