@@ -27,7 +27,7 @@ eval:
   every_frames: 10000
   episodes: 10
   # Keep every evaluated actor as snapshots/policy_<frames>.pt (10 episodes cannot rank actors;
-  # `stage=expert_eval expert_eval.policy=...` on 100+ episodes does).
+  # `stage=expert_select` on 100+ episodes does).
   keep_snapshots: true
 # Episodes of the backend's scripted driver put in the replay buffer before training (0: none).
 demonstrations:

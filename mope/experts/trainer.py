@@ -354,7 +354,7 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
             write_policy(best.name, eval_history[-1])
         if ex.eval.get("keep_snapshots", True):
             # A few evaluation episodes cannot rank actors reliably: every evaluated actor is kept
-            # (~0.5 MB each) so that `stage=expert_eval` on many episodes can pick the one to ship.
+            # (~0.5 MB each) so that `stage=expert_select` can rank them on many episodes.
             write_policy(f"snapshots/policy_{counters['frames']:08d}.pt", eval_history[-1])
         tqdm.write(f"[{cfg.scenario}] frames {counters['frames']}: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
 
