@@ -1,9 +1,11 @@
-"""Closed-loop evaluation: episodes on held-out seeds, run in worker processes, actions batched.
+"""Closed-loop evaluation: episodes on held-out seeds, run in worker processes.
 
 The parent process holds the policy. Each worker process holds one simulator (MetaDrive allows one
 per process) and plays the episodes it is handed; at every step the parent gathers the
-observations of all running episodes, asks the :class:`Actor` for all their actions in one batched
-forward pass, and sends them back, so the simulators step in parallel while the network runs once.
+observations of all running episodes, asks the :class:`Actor` for their actions and sends them
+back, so the simulators step in parallel. An episode's result depends only on its seed and the
+actor, not on ``num_workers`` or the order of the jobs: the simulator is rebuilt for every episode
+and the actor is asked one episode at a time (see :class:`EpisodeRunner`).
 
 No task label reaches the policy: an actor sees observations and an opaque episode slot only.
 """
@@ -65,17 +67,24 @@ def ensure_standard_start_method() -> None:
 
 
 class _EnvHolder:
-    """Keeps one env, rebuilding it only when the scenario changes (one simulator at a time)."""
+    """Keeps one env (one simulator at a time).
 
-    def __init__(self, backend: str, env_cfg: dict):
-        self.backend, self.env_cfg = backend, env_cfg
+    With ``fresh_env`` (the default) the env is rebuilt for every episode: MetaDrive carries physics
+    state from one episode into the next (a seed replayed after another episode drifts by ~1e-5
+    within 50 steps, which flips the odd outcome), so an episode's result would depend on which
+    episodes its worker played before, i.e. on the number of workers. A rebuild costs ~0.2 s.
+    Without it the env is rebuilt only when the scenario changes.
+    """
+
+    def __init__(self, backend: str, env_cfg: dict, fresh_env: bool = True):
+        self.backend, self.env_cfg, self.fresh_env = backend, env_cfg, bool(fresh_env)
         self.key, self.env = None, None
 
     def reset(self, spec: dict, scenario_seed: int, split: str = "eval"):
         from mope.envs.factory import make_gym_env
 
         key = repr((split, sorted(spec.items())))
-        if key != self.key:
+        if key != self.key or self.fresh_env:
             self.close()
             self.env = make_gym_env(spec, backend=self.backend, split=split, env_cfg=self.env_cfg)
             self.key = key
@@ -94,14 +103,14 @@ class _EnvHolder:
             self.env, self.key = None, None
 
 
-def _worker(conn, backend: str, env_cfg: dict) -> None:
+def _worker(conn, backend: str, env_cfg: dict, fresh_env: bool = True) -> None:
     import os
 
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     import torch
 
     torch.set_num_threads(1)
-    holder = _EnvHolder(backend, env_cfg)
+    holder = _EnvHolder(backend, env_cfg, fresh_env)
     try:
         while True:
             cmd, payload = conn.recv()
@@ -121,8 +130,8 @@ def _worker(conn, backend: str, env_cfg: dict) -> None:
 class _LocalWorker:
     """The in-process stand-in for a worker (``num_workers=0``)."""
 
-    def __init__(self, backend, env_cfg):
-        self.holder = _EnvHolder(backend, env_cfg)
+    def __init__(self, backend, env_cfg, fresh_env=True):
+        self.holder = _EnvHolder(backend, env_cfg, fresh_env)
         self._reply = None
 
     def send(self, msg):
@@ -139,9 +148,9 @@ class _LocalWorker:
 
 
 class _RemoteWorker:
-    def __init__(self, ctx, backend, env_cfg):
+    def __init__(self, ctx, backend, env_cfg, fresh_env=True):
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker, args=(child, backend, env_cfg), daemon=True)
+        self.proc = ctx.Process(target=_worker, args=(child, backend, env_cfg, fresh_env), daemon=True)
         self.proc.start()
         child.close()
 
@@ -165,9 +174,17 @@ class EpisodeRunner:
         backend: ``metadrive`` or ``highway``.
         env_cfg: backend options.
         num_workers: simulator processes (0: play in this process, one episode at a time).
+        fresh_env: rebuild the simulator for every episode (the default), so that an episode's
+            result depends only on its seed and the actor, not on the episodes a worker played
+            before it; False rebuilds only when the scenario changes (faster, order-dependent).
+        batch_actions: ask the actor for all running episodes' actions in one batch. Off by
+            default: a batched forward pass rounds differently with the batch size (~1e-5 in the
+            return), so results would depend on ``num_workers``; one call per episode does not.
     """
 
-    def __init__(self, backend: str, env_cfg: dict | None = None, num_workers: int = 2):
+    def __init__(self, backend: str, env_cfg: dict | None = None, num_workers: int = 2, fresh_env: bool = True,
+                 batch_actions: bool = False):
+        self.fresh_env, self.batch_actions = bool(fresh_env), bool(batch_actions)
         self.backend = backend
         self.env_cfg = {k: v for k, v in dict(env_cfg or {}).items() if k != "backend"}
         self.num_workers = int(num_workers)
@@ -176,12 +193,12 @@ class EpisodeRunner:
     def _ensure_workers(self, n: int) -> list:
         if self.num_workers <= 0:
             if not self._workers:
-                self._workers = [_LocalWorker(self.backend, self.env_cfg)]
+                self._workers = [_LocalWorker(self.backend, self.env_cfg, self.fresh_env)]
             return self._workers
         ensure_standard_start_method()
         ctx = mp.get_context("spawn")
         while len(self._workers) < min(self.num_workers, n):
-            self._workers.append(_RemoteWorker(ctx, self.backend, self.env_cfg))
+            self._workers.append(_RemoteWorker(ctx, self.backend, self.env_cfg, self.fresh_env))
         return self._workers[: min(self.num_workers, n)]
 
     def run(
@@ -236,7 +253,11 @@ class EpisodeRunner:
             while state:
                 slots = sorted(state)
                 obs = np.stack([state[s]["obs"] for s in slots]).astype(np.float32)
-                actions = np.asarray(actor.act(obs, slots), dtype=np.float32)
+                if self.batch_actions:
+                    actions = np.asarray(actor.act(obs, slots), dtype=np.float32)
+                else:  # one row per call: a batched matmul rounds differently with the batch size
+                    actions = np.concatenate([np.asarray(actor.act(obs[k : k + 1], [s]), dtype=np.float32)
+                                              for k, s in enumerate(slots)])
                 for k, slot in enumerate(slots):
                     if record_observations:
                         state[slot]["seen"].append(state[slot]["obs"])
