@@ -69,7 +69,7 @@ def make_replay(cfg: DictConfig):
 
 
 class PolicyActor:
-    """Evaluation's view of a (policy, method) pair: batched actions, per-episode gate statistics.
+    """Evaluation's view of a (policy, method) pair: actions, per-episode gate statistics.
 
     The method's ``act`` decides how the policy acts at test time (OWL's bandit picks a head per
     episode slot); no task label is passed.

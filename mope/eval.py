@@ -5,7 +5,8 @@ per process) and plays the episodes it is handed; at every step the parent gathe
 observations of all running episodes, asks the :class:`Actor` for their actions and sends them
 back, so the simulators step in parallel. An episode's result depends only on its seed and the
 actor, not on ``num_workers`` or the order of the jobs: the simulator is rebuilt for every episode
-and the actor is asked one episode at a time (see :class:`EpisodeRunner`).
+and the actor is asked one episode at a time (see :class:`EpisodeRunner`). An actor that learns
+across episodes (OWL's bandit) still sees them end in an order that depends on ``num_workers``.
 
 No task label reaches the policy: an actor sees observations and an opaque episode slot only.
 """
