@@ -73,7 +73,8 @@ class _EnvHolder:
     With ``fresh_env`` (the default) the env is rebuilt for every episode: MetaDrive carries physics
     state from one episode into the next (a seed replayed after another episode drifts by ~1e-5
     within 50 steps, which flips the odd outcome), so an episode's result would depend on which
-    episodes its worker played before, i.e. on the number of workers. A rebuild costs ~0.2 s.
+    episodes its worker played before, i.e. on the number of workers. A rebuild (close, build,
+    reset) took 0.2–1 s per episode on a loaded 2-core machine; it is not benchmarked.
     Without it the env is rebuilt only when the scenario changes.
     """
 
