@@ -19,10 +19,13 @@ The recipe, in order:
    (:func:`mope.continual.learn_task`: ``before_task`` — MoPE adds an expert —, W̃ with the
    reservoir of earlier data, ``fit_task``, ``after_task``, the reservoir update) → π_{k+1}.
 
-The labeler is one SAC expert for all of urban (``case_generalization.labeler``, by default
-``runs/experts/<backend>/urban/policy.pt`` from ``python train.py stage=expert scenario=urban``):
-urban mixes intersections, curves and roundabouts on every seed, so no per-block expert applies,
-and the paper's framework labels with RL experts trained on the scenario itself.
+The labeler (``case_generalization.labeler``) is, by default (``shipped``), the shipped SAC experts
+of the stream's scenario kinds routed by route segment (:class:`RoutedLabeler`): every state is
+labelled, and every step of the labeler's own drive is taken, by the expert of the part of the route
+it is on (the env's ``segment`` info: highway-env's urban seed is one layout, MetaDrive's urban route
+is three blocks and the segment is the block the ego drives on or towards). A single policy.pt path
+instead labels every state with one expert, e.g. one trained on urban itself
+(``python train.py stage=expert scenario=urban``); a mapping ``{kind: policy.pt}`` routes to other experts.
 
 Files in the run folder (``continual.out_dir``, ``experiment_name: case_generalization``):
 ``results.json`` (``mope-continual-v1``: the tasks are the urban iterations, the evaluation scenario
@@ -84,10 +87,7 @@ def check_config(cfg: DictConfig) -> None:
     spec = scenario_from_config(cfg, cg.scenario)
     require(cg.probe_episodes <= spec.train_seeds.num, "case_generalization.probe_episodes",
             f"{cg.probe_episodes} probes asked but scenarios.{spec.name}.train_seeds holds {spec.train_seeds.num}")
-    if not Path(cg.labeler).is_file():
-        raise ConfigError(f"config key `case_generalization.labeler`: {cg.labeler} does not exist; train the "
-                          f"{cg.scenario} expert with `python train.py stage=expert scenario={cg.scenario} "
-                          f"env={cfg.env.backend}` or point the key at another SAC policy.pt")
+    labeler_paths(cfg)
 
 
 def probe_seeds(spec: ScenarioSpec, n: int, seed: int, iteration: int) -> list[int]:
@@ -104,28 +104,126 @@ def is_failure(result: EpisodeResult) -> bool:
 
 
 class Labeler(ExpertActor):
-    """The expert that labels failure states (mean action and its pre-tanh Gaussian) and drives
+    """One expert that labels failure states (mean action and its pre-tanh Gaussian) and drives
     failure seeds itself (as an :class:`~mope.eval.Actor`: its mean action)."""
 
     def __init__(self, path: str | Path):
         super().__init__(load_policy(path)[0])
+        self.paths = {"*": str(path)}
 
     @torch.no_grad()
-    def label(self, observations: torch.Tensor) -> TensorDict:
+    def label(self, observations: torch.Tensor, segments: Sequence[str | None] | None = None) -> TensorDict:
         """The dataset rows of ``observations`` ``[n, obs_dim]``: the labeler's mean ``action`` and
-        ``action_loc`` / ``action_scale``, the keys of an expert dataset."""
+        ``action_loc`` / ``action_scale``, the keys of an expert dataset (``segments`` is ignored)."""
         obs = torch.as_tensor(observations, dtype=torch.float32)
         _, mean, loc, scale = self.net(obs)
         return TensorDict(observation=obs, action=mean, action_loc=loc, action_scale=scale, batch_size=[len(obs)])
 
 
-def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeResult], labeler: Labeler,
+class RoutedLabeler:
+    """The scenario experts as one labeler: each state goes to the expert of the route segment it was
+    seen on (the env's ``segment`` info, :data:`mope.envs.layout.SEGMENT_KEY`: on ``urban``,
+    highway-env's layout of the seed, MetaDrive's block the ego drives on or towards).
+
+    This is the paper's "SAC experts label the failure states" with the experts that exist: one per
+    scenario kind. As an :class:`~mope.eval.Actor` it drives with the expert of the current segment.
+
+    Args:
+        paths: ``{segment kind: policy.pt}``, e.g. the shipped ``experts/<backend>/<kind>/policy.pt``.
+        key: the config key the paths came from (for error messages).
+    """
+
+    def __init__(self, paths: dict[str, str | Path], key: str = "case_generalization.labeler"):
+        if not paths:
+            raise ConfigError(f"config key `{key}`: the mapping is empty; give one policy.pt per segment kind")
+        self.key = key
+        self.paths = {str(k): str(v) for k, v in paths.items()}
+        self.experts = {k: ExpertActor(load_policy(v)[0]) for k, v in self.paths.items()}
+        self._segment: dict[int, str | None] = {}
+
+    def _expert(self, segment: str | None) -> ExpertActor:
+        if segment not in self.experts:
+            raise ConfigError(f"config key `{self.key}`: no expert for segment {segment!r} (experts for "
+                              f"{sorted(self.experts)}); add one, or use a single policy.pt for every state")
+        return self.experts[segment]
+
+    @torch.no_grad()
+    def label(self, observations: torch.Tensor, segments: Sequence[str | None] | None = None) -> TensorDict:
+        """As :meth:`Labeler.label`, each row labelled by the expert of its ``segments`` entry."""
+        obs = torch.as_tensor(observations, dtype=torch.float32)
+        if segments is None or len(segments) != len(obs):
+            raise ValueError(f"a routed labeler needs one segment per observation (got "
+                             f"{None if segments is None else len(segments)} for {len(obs)})")
+        out = {}
+        seg = np.asarray([str(x) for x in segments])
+        for kind in dict.fromkeys(seg.tolist()):
+            rows = torch.as_tensor(np.flatnonzero(seg == kind))
+            _, mean, loc, scale = self._expert(None if kind == "None" else kind).net(obs[rows])
+            for name, v in (("action", mean), ("action_loc", loc), ("action_scale", scale)):
+                if name not in out:
+                    out[name] = torch.empty(len(obs), v.shape[-1], dtype=v.dtype)
+                out[name][rows] = v
+        return TensorDict(observation=obs, **out, batch_size=[len(obs)])
+
+    def observe_segment(self, slot: int, segment: str | None) -> None:
+        self._segment[slot] = segment
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, slots) -> np.ndarray:
+        rows = [self._expert(self._segment.get(s)).act(obs[i : i + 1], [s]) for i, s in enumerate(slots)]
+        return np.concatenate(rows)
+
+    def begin_episode(self, slot: int) -> None:
+        self._segment.pop(slot, None)
+
+    def end_episode(self, slot: int, result: EpisodeResult) -> None:
+        pass
+
+
+def labeler_paths(cfg: DictConfig) -> dict[str, str]:
+    """``case_generalization.labeler`` as ``{segment kind or "*": policy.pt}``.
+
+    ``shipped`` (the default): the shipped expert ``experts/<backend>/<kind>/policy.pt`` of every
+    scenario kind in ``tasks.order``; a mapping ``{kind: path}``: those experts; a path: one SAC
+    policy for every state (``"*"``).
+    """
+    from mope.experts.datasets import shipped_expert
+
+    value = cfg.case_generalization.labeler
+    key = "case_generalization.labeler"
+    if OmegaConf.is_dict(value) or isinstance(value, dict):
+        paths = {str(k): str(v) for k, v in dict(value).items()}
+    elif isinstance(value, str) and value == "shipped":
+        kinds = dict.fromkeys(scenario_from_config(cfg, t).kind for t in cfg.tasks.order)
+        paths = {k: str(shipped_expert(cfg.env.backend, k)) for k in kinds}
+    elif isinstance(value, str):
+        paths = {"*": value}
+    else:
+        raise ConfigError(f"config key `{key}`: got {value!r}; use `shipped`, a policy.pt path or a "
+                          f"mapping {{segment kind: policy.pt}}")
+    for kind, path in paths.items():
+        if not Path(path).is_file():
+            where = f"{key}.{kind}" if OmegaConf.is_dict(value) or isinstance(value, dict) else key
+            raise ConfigError(f"config key `{where}`: {path} does not exist; train that expert "
+                              f"(`python train.py stage=expert scenario=<kind> env={cfg.env.backend}`, then "
+                              f"`stage=expert_select`) or point the key at another SAC policy.pt")
+    return paths
+
+
+def make_labeler(cfg: DictConfig) -> Labeler | RoutedLabeler:
+    """The labeler ``case_generalization.labeler`` names (see :func:`labeler_paths`)."""
+    paths = labeler_paths(cfg)
+    return Labeler(paths["*"]) if set(paths) == {"*"} else RoutedLabeler(paths)
+
+
+def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeResult], labeler: Labeler | RoutedLabeler,
               window: int | None = None) -> TensorDict:
     """W_k: the labelled states of the policy's failure episodes and of the labeler's own episodes on
     the same seeds, with each row's ``seed`` and ``source`` (:data:`POLICY_STATE` / :data:`LABELER_STATE`).
 
     Args:
-        failures: the policy's failure episodes (``record_observations=True``).
+        failures: the policy's failure episodes (``record_observations=True``; a routed labeler
+            also reads their ``segments``).
         labeler_runs: the labeler's episodes on the failure seeds (``record_observations=True``).
         labeler: labels every state.
         window: keep only the last ``window`` states of each failure episode (``None``: all).
@@ -133,8 +231,9 @@ def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeR
     parts = []
     for source, runs in ((POLICY_STATE, failures), (LABELER_STATE, labeler_runs)):
         for r in runs:
-            obs = r.observations if (window is None or source == LABELER_STATE) else r.observations[-window:]
-            td = labeler.label(torch.as_tensor(np.asarray(obs)))
+            keep = slice(None) if (window is None or source == LABELER_STATE) else slice(-window, None)
+            obs, segs = r.observations[keep], (None if r.segments is None else r.segments[keep])
+            td = labeler.label(torch.as_tensor(np.asarray(obs)), segs)
             td.set("seed", torch.full((len(td),), r.scenario_seed, dtype=torch.int64))
             td.set("source", torch.full((len(td),), source, dtype=torch.int64))
             parts.append(td)
@@ -233,7 +332,7 @@ def run_case_generalization(cfg: DictConfig, run_dir: Path) -> dict:
                 "policy": to_container(cfg.policy), "replay": to_container(cfg.replay),
                 "continual": {k: v for k, v in to_container(c).items() if k not in ("out_dir", "progress")},
                 "case_generalization": {k: v for k, v in to_container(cg).items() if k not in ("renders",)},
-                "labeler_sha256": file_sha256(cg.labeler), "env": to_container(cfg.env), "seed": int(cfg.seed)}
+                "labeler_sha256": {k: file_sha256(v) for k, v in labeler_paths(cfg).items()}, "env": to_container(cfg.env), "seed": int(cfg.seed)}
     _check_same_run(out, identity)
 
     # 1. The stream (its own folder; run_continual resumes it or returns at once when it is done).
@@ -242,7 +341,7 @@ def run_case_generalization(cfg: DictConfig, run_dir: Path) -> dict:
     OmegaConf.update(stream_cfg, "experiment_name", f"{cfg.get('experiment_name', 'default')}_stream")
     stream = run_continual(stream_cfg, run_dir)
     datasets = make_datasets(cfg, stream_tasks)
-    labeler = Labeler(cg.labeler)
+    labeler = make_labeler(cfg)
 
     method, replay = make_method(cfg), make_replay(cfg)
     start = _last_done(ckpt_dir, N) + 1

@@ -20,7 +20,7 @@ from typing import Any, Iterable, Protocol, Sequence
 
 import numpy as np
 
-from mope.envs.layout import OUTCOME_KEYS
+from mope.envs.layout import OUTCOME_KEYS, SEGMENT_KEY
 from mope.envs.scenarios import ScenarioSpec
 
 
@@ -38,6 +38,7 @@ class EpisodeResult:
     length: int
     route_completion: float
     observations: np.ndarray | None = None  # (length, obs_dim), when requested
+    segments: list[str] | None = None  # the env's ``segment`` at each recorded observation, when requested
     extra: dict = field(default_factory=dict)  # what the actor adds at end_episode (e.g. gate weights)
 
 
@@ -52,6 +53,10 @@ class Actor(Protocol):
 
     def end_episode(self, slot: int, result: EpisodeResult) -> None:
         """The episode in ``slot`` ended; the actor may learn from its return and fill ``result.extra``."""
+
+    # Optional: ``observe_segment(slot, segment)``. An actor that defines it is told, before every
+    # ``act``, the env's ``segment`` info (mope.envs.layout.SEGMENT_KEY) of the episode in ``slot``,
+    # e.g. to route the state to the expert of that part of the route.
 
 
 def ensure_standard_start_method() -> None:
@@ -90,19 +95,26 @@ class _EnvHolder:
             self.close()
             self.env = make_gym_env(spec, backend=self.backend, split=split, env_cfg=self.env_cfg)
             self.key = key
-        obs, _ = self.env.reset(options={"scenario_seed": int(scenario_seed)})
-        return obs
+        obs, info = self.env.reset(options={"scenario_seed": int(scenario_seed)})
+        return obs, _segment(info)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         outcome = {k: bool(info[k]) for k in OUTCOME_KEYS}
         outcome["route_completion"] = float(info["route_completion"])
+        outcome[SEGMENT_KEY] = _segment(info)
         return obs, float(reward), bool(terminated or truncated), outcome
 
     def close(self):
         if self.env is not None:
             self.env.close()
             self.env, self.key = None, None
+
+
+def _segment(info: dict) -> str | None:
+    """The info's ``segment`` as a plain string (None where the env reports none, e.g. the toy env)."""
+    seg = info.get(SEGMENT_KEY)
+    return None if seg is None else str(seg)
 
 
 def _worker(conn, backend: str, env_cfg: dict, fresh_env: bool = True) -> None:
@@ -161,7 +173,7 @@ class _RemoteWorker:
 
     def recv(self):
         reply = self.conn.recv()
-        if isinstance(reply, tuple) and len(reply) == 2 and reply[0] == "error":
+        if isinstance(reply, tuple) and len(reply) == 2 and isinstance(reply[0], str) and reply[0] == "error":
             raise RuntimeError(f"evaluation worker failed: {reply[1]}")
         return reply
 
@@ -244,17 +256,22 @@ class EpisodeRunner:
             index, spec, name, seed = pending.pop(pick)
             workers[slot].send(("reset", (spec, seed, split)))
             workers[slot].scenario = name
-            state[slot] = dict(index=index, name=name, seed=seed, obs=None, ret=0.0, steps=0, seen=[])
+            state[slot] = dict(index=index, name=name, seed=seed, obs=None, segment=None, ret=0.0, steps=0,
+                               seen=[], segments=[])
             actor.begin_episode(slot)
 
         try:
             for slot in range(len(workers)):
                 start(slot)
             for slot in list(state):
-                state[slot]["obs"] = workers[slot].recv()
+                state[slot]["obs"], state[slot]["segment"] = workers[slot].recv()
+            observe_segment = getattr(actor, "observe_segment", None)
             while state:
                 slots = sorted(state)
                 obs = np.stack([state[s]["obs"] for s in slots]).astype(np.float32)
+                if observe_segment is not None:
+                    for s in slots:
+                        observe_segment(s, state[s]["segment"])
                 if self.batch_actions:
                     actions = np.asarray(actor.act(obs, slots), dtype=np.float32)
                 else:  # one row per call: a batched matmul rounds differently with the batch size
@@ -263,17 +280,20 @@ class EpisodeRunner:
                 for k, slot in enumerate(slots):
                     if record_observations:
                         state[slot]["seen"].append(state[slot]["obs"])
+                        state[slot]["segments"].append(state[slot]["segment"])
                     workers[slot].send(("step", actions[k]))
                 restarted = []
                 for slot in slots:
                     ob, reward, done, outcome = workers[slot].recv()
                     ep = state[slot]
                     ep["obs"], ep["ret"], ep["steps"] = ob, ep["ret"] + reward, ep["steps"] + 1
+                    ep["segment"] = outcome[SEGMENT_KEY]
                     if done or (max_steps is not None and ep["steps"] >= max_steps):
                         result = EpisodeResult(
                             scenario=ep["name"], scenario_seed=ep["seed"], return_=ep["ret"], length=ep["steps"],
                             route_completion=outcome["route_completion"],
                             observations=np.stack(ep["seen"]) if record_observations else None,
+                            segments=list(ep["segments"]) if record_observations else None,
                             **{k: outcome[k] for k in OUTCOME_KEYS},
                         )
                         if not done:
@@ -286,7 +306,7 @@ class EpisodeRunner:
                         if slot in state:
                             restarted.append(slot)
                 for slot in restarted:
-                    state[slot]["obs"] = workers[slot].recv()
+                    state[slot]["obs"], state[slot]["segment"] = workers[slot].recv()
         except BaseException:
             self.close()  # workers may be mid-episode: never reuse them
             raise

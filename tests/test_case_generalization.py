@@ -7,27 +7,38 @@ import numpy as np
 import pytest
 import torch
 
-from mope.case_generalization import (LABELER_STATE, POLICY_STATE, Labeler, aggregate, check_config, is_failure,
-                                      probe_seeds, run_case_generalization)
+from mope.case_generalization import (LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, aggregate, check_config,
+                                      is_failure, labeler_paths, make_labeler, probe_seeds, run_case_generalization)
 from mope.config import ConfigError, compose
 from mope.envs.scenarios import scenario_from_config
 from mope.eval import EpisodeResult, EpisodeRunner
 
 
-@pytest.fixture(scope="session")
-def urban_labeler(tmp_path_factory):
-    """An untrained SAC actor saved as the urban labeler's policy.pt (the loop only needs its labels)."""
+def _random_policy(path, seed):
     from torchrl.data import Bounded
 
     from mope.experts.checkpoint import save_policy
     from mope.experts.sac import make_actor
 
-    path = tmp_path_factory.mktemp("labeler") / "urban" / "policy.pt"
     spec = Bounded(-1.0, 1.0, shape=(2,))
-    torch.manual_seed(7)
+    torch.manual_seed(seed)
     save_policy(path, make_actor(259, spec, [32]), obs_dim=259, action_low=spec.space.low,
                 action_high=spec.space.high, hidden=[32], activation="relu", config={}, frames=0)
     return path
+
+
+@pytest.fixture(scope="session")
+def urban_labeler(tmp_path_factory):
+    """An untrained SAC actor saved as the urban labeler's policy.pt (the loop only needs its labels)."""
+    return _random_policy(tmp_path_factory.mktemp("labeler") / "urban" / "policy.pt", 7)
+
+
+@pytest.fixture(scope="session")
+def kind_experts(tmp_path_factory):
+    """Three different untrained SAC actors, one per scenario kind: ``{kind: policy.pt}``."""
+    root = tmp_path_factory.mktemp("kind_experts")
+    return {k: _random_policy(root / k / "policy.pt", 11 + i)
+            for i, k in enumerate(("intersection", "circular", "roundabout"))}
 
 
 def tiny(tmp_path, experts, labeler, *overrides):
@@ -69,6 +80,96 @@ def test_labels_are_the_labelers_mean_action_and_rows_are_the_visited_states(urb
     w3 = aggregate([fail], [drive], labeler, window=3)
     assert torch.equal(w3["observation"][w3["source"] == POLICY_STATE], torch.as_tensor(fail.observations[-3:]))
     assert len(aggregate([], [], labeler)) == 0
+
+
+def test_routed_labeler_labels_every_row_with_the_expert_of_its_segment(kind_experts):
+    from mope.experts.checkpoint import load_policy
+    from mope.experts.datasets import ExpertPolicy
+
+    labeler = RoutedLabeler(kind_experts)
+    obs = torch.as_tensor(np.random.default_rng(1).random((7, 259), dtype=np.float32))
+    segs = ["circular", "intersection", "circular", "roundabout", "roundabout", "intersection", "circular"]
+    w = labeler.label(obs, segs)
+    assert torch.equal(w["observation"], obs)
+    with torch.no_grad():
+        for kind, path in kind_experts.items():
+            rows = [i for i, s in enumerate(segs) if s == kind]
+            _, mean, loc, scale = ExpertPolicy(load_policy(path)[0], 0.0)(obs[rows])
+            assert torch.equal(w["action"][rows], mean)
+            assert torch.equal(w["action_loc"][rows], loc) and torch.equal(w["action_scale"][rows], scale)
+    # The experts differ, so routing matters: labelling everything as `circular` changes some rows.
+    assert not torch.equal(labeler.label(obs, ["circular"] * 7)["action"], w["action"])
+    # Failure episodes carry their segments into aggregate().
+    fail = EpisodeResult("urban", 4, False, True, False, False, -5.0, 7, 0.1, observations=obs.numpy(), segments=segs)
+    assert torch.equal(aggregate([fail], [], labeler)["action"], w["action"])
+    with pytest.raises(ConfigError, match="no expert for segment 'merge'"):
+        labeler.label(obs[:1], ["merge"])
+    with pytest.raises(ValueError, match="one segment per observation"):
+        labeler.label(obs, None)
+
+
+def test_labeler_config_shipped_path_or_mapping(kind_experts, urban_labeler):
+    from mope.experts.datasets import shipped_expert
+
+    for backend in ("metadrive", "highway"):
+        paths = labeler_paths(compose(["+experiment=case_generalization", f"env={backend}"]))
+        assert paths == {k: str(shipped_expert(backend, k)) for k in ("intersection", "circular", "roundabout")}
+    single = compose(["+experiment=case_generalization", f"case_generalization.labeler={urban_labeler}"])
+    assert isinstance(make_labeler(single), Labeler)
+    def as_override(paths):
+        return "case_generalization.labeler={" + ",".join(f"{k}:'{v}'" for k, v in paths.items()) + "}"
+
+    mapping = compose(["+experiment=case_generalization", as_override(kind_experts)])
+    routed = make_labeler(mapping)
+    assert isinstance(routed, RoutedLabeler) and routed.paths == {k: str(v) for k, v in kind_experts.items()}
+    missing = compose(["+experiment=case_generalization",
+                       as_override({**kind_experts, "roundabout": "/nowhere/policy.pt"})])
+    with pytest.raises(ConfigError, match="`case_generalization.labeler.roundabout`"):
+        check_config(missing)
+
+
+def test_routed_labeler_drives_each_urban_layout_with_its_expert_on_highway(kind_experts):
+    """highway-env's urban seed is one layout: the runner reports it as every step's segment, and the
+    routed labeler's actions are exactly that layout's expert's."""
+    from mope.experts.evaluate import ExpertActor
+    from mope.experts.checkpoint import load_policy
+
+    cfg = compose(["+experiment=case_generalization", "env=highway"])
+    spec = scenario_from_config(cfg, "urban")
+    labeler = RoutedLabeler(kind_experts)
+    seeds = [spec.eval_seeds.start + i for i in range(6)]
+    with EpisodeRunner("highway", {}, num_workers=0) as runner:
+        routed = runner.run(labeler, [(spec, s) for s in seeds], record_observations=True, max_steps=8, progress=False)
+        layouts = [r.segments[0] for r in routed]
+        assert all(len(set(r.segments)) == 1 and len(r.segments) == r.length for r in routed)
+        assert len(set(layouts)) >= 2, layouts  # 6 seeds draw more than one layout
+        for r, kind in zip(routed, layouts):
+            alone = runner.run(ExpertActor(load_policy(kind_experts[kind])[0]), [(spec, r.scenario_seed)],
+                               record_observations=True, max_steps=8, progress=False)[0]
+            np.testing.assert_array_equal(alone.observations, r.observations)
+            assert alone.return_ == r.return_
+
+
+def test_metadrive_urban_segment_follows_the_route_blocks(md_env):
+    """MetaDrive's urban route is three blocks: the segment is the kind of the block the ego drives
+    on or towards, so it starts at the first block's kind and only moves forward along the route."""
+    cfg = compose(["+experiment=case_generalization"])
+    spec = scenario_from_config(cfg, "urban")
+    env = md_env(spec, split="eval")
+    kinds = {"X": "intersection", "C": "circular", "O": "roundabout"}
+    for seed in (spec.eval_seeds.start, spec.eval_seeds.start + 1):
+        obs, info = env.reset(options={"scenario_seed": seed})
+        cps = env.metadrive.agent.navigation.checkpoints
+        blocks = [kinds[c[1]] for c in cps if len(c) > 1 and c[1] in kinds]  # one entry per route node
+        segs = [info["segment"]]
+        for _ in range(150):
+            obs, _, term, trunc, info = env.step(env.scripted_action())
+            segs.append(info["segment"])
+            if term or trunc:
+                break
+        runs = [k for i, k in enumerate(segs) if i == 0 or segs[i - 1] != k]
+        route = [k for i, k in enumerate(blocks) if i == 0 or blocks[i - 1] != k]
+        assert runs == route[: len(runs)], (runs, cps)  # starts at the first block, never goes back
 
 
 def test_probe_seeds_come_from_urbans_train_range_never_its_eval_range():

@@ -3,7 +3,6 @@
 # Each method first learns the scenario-adaptation stream (tasks.order), then runs `iterations` rounds of
 # evaluate on urban's held-out seeds → collect failure cases on urban train seeds → the labeler labels
 # them and drives those seeds (DAgger-style aggregation) → the method learns them as a new task.
-#   python train.py stage=expert scenario=urban                    # the labeler, once
 #   python train.py +experiment=case_generalization -m seed=0,1,2   # 4 methods × 3 seeds
 #   python -m mope.report runs/continual/case_generalization
 # Results: runs/continual/case_generalization/<backend>/<task order>/<method>/seed=<seed>/results.json
@@ -23,8 +22,12 @@ case_generalization:
   probe_episodes: 50
   # Keep only the last `failure_window` states of each failure episode (null: every visited state).
   failure_window: null
-  # SAC policy.pt that labels the failure states and drives the failure seeds: one expert for all of urban.
-  labeler: runs/experts/${env.backend}/urban/policy.pt
+  # Who labels the failure states and drives the failure seeds. `shipped`: the shipped SAC experts
+  # experts/<backend>/<kind>/policy.pt of the stream's scenario kinds, each state routed to the expert of
+  # its route segment (the env's `segment` info). A policy.pt path: one expert for every state (e.g.
+  # runs/experts/${env.backend}/urban/policy.pt from `stage=expert scenario=urban`). A mapping
+  # {intersection: path, circular: path, roundabout: path}: route to those experts.
+  labeler: shipped
   # Fig. 7: iteration-0 failure cases rendered top-down before (π_0) and after (π_N); 0 disables.
   renders: 2
   # Simulator worker processes for evaluation, probes and the labeler's rollouts (0: in this process).

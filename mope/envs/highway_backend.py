@@ -92,7 +92,7 @@ import gymnasium as gym
 import numpy as np
 
 from mope.config import ConfigError
-from mope.envs.layout import ACTION_DIM, LIDAR_BEAMS, LIDAR_RANGE_M, OBS_DIM, make_info, terminal_reward
+from mope.envs.layout import ACTION_DIM, LIDAR_BEAMS, LIDAR_RANGE_M, OBS_DIM, SEGMENT_KEY, make_info, terminal_reward
 from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
 
 _ENV_KEYS = {"simulation_frequency", "policy_frequency"}
@@ -425,7 +425,8 @@ class HighwayDrivingEnv(gym.Env):
             success=success, crash=crash, out_of_road=out_of_road, timeout=timeout,
             route_completion=self.route_completion(), reward_driving=r_d, reward_speed=r_s,
             reward_terminal=r_t,
-            extra={"scenario_seed": np.int64(self.scenario_seed), "layout": self.layout.kind},
+            extra={"scenario_seed": np.int64(self.scenario_seed), "layout": self.layout.kind,
+                   SEGMENT_KEY: self.layout.kind},
         )
 
     def _route_lane(self, k: int, pos: np.ndarray):

@@ -44,6 +44,11 @@ OUTCOME_KEYS = ("success", "crash", "out_of_road", "timeout")
 #: Float info keys: route progress in [0, 1] and the three eq. 4 terms of this step's reward.
 FLOAT_KEYS = ("route_completion", "reward_driving", "reward_speed", "reward_terminal")
 INFO_KEYS = OUTCOME_KEYS + FLOAT_KEYS
+#: String info key: the scenario kind (``intersection``, ``circular`` or ``roundabout``) of the part of
+#: the route the ego is on, so a labeler can route a state to that kind's expert. A single-kind scenario
+#: reports its own kind; on ``urban``, highway-env reports the seed's layout and MetaDrive the block
+#: the ego drives on or towards.
+SEGMENT_KEY = "segment"
 
 
 def make_info(

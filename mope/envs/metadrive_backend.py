@@ -17,11 +17,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from mope.envs.layout import ACTION_DIM, LIDAR, LIDAR_BEAMS, OBS_DIM, make_info, terminal_reward
+from mope.envs.layout import ACTION_DIM, LIDAR, LIDAR_BEAMS, OBS_DIM, SEGMENT_KEY, make_info, terminal_reward
 from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
 
 #: MetaDrive 0.4.3 numbers its LiDAR beams counter-clockwise seen from above (beam k at heading
 #: + k·1.5°); the paper's layout is clockwise. Beam k of ours is MetaDrive's beam (240 − k) mod 240.
+#: MetaDrive block IDs of the scenario kinds (``Road.block_ID()``).
+_BLOCK_KINDS = {"X": "intersection", "C": "circular", "O": "roundabout"}
 _CLOCKWISE = np.r_[np.arange(LIDAR.start), LIDAR.start + (-np.arange(LIDAR_BEAMS)) % LIDAR_BEAMS]
 
 _METADRIVE_KEYS = {"map", "destination", "lane_num", "curve_radius", "curve_angle", "num_blocks", "lane_width"}
@@ -201,6 +203,7 @@ class MetaDriveDrivingEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.scenario_seed: int | None = None
         self._driver = None
+        self._route_kinds = None
 
     @property
     def metadrive(self):
@@ -211,6 +214,7 @@ class MetaDriveDrivingEnv(gym.Env):
         super().reset(seed=seed)
         self.scenario_seed = scenario_seed = choose_scenario_seed(self.spec_, self.split, self.np_random, options)
         self._driver = None
+        self._route_kinds = None
         obs, info = self._env.reset(seed=scenario_seed)
         return self._obs(obs), self._info(info, reset=True)
 
@@ -236,8 +240,39 @@ class MetaDriveDrivingEnv(gym.Env):
             reward_driving=0.0 if reset else info["reward_driving"],
             reward_speed=0.0 if reset else info["reward_speed"],
             reward_terminal=0.0 if reset else info["reward_terminal"],
-            extra={"scenario_seed": np.int64(self.scenario_seed)},
+            extra={"scenario_seed": np.int64(self.scenario_seed), SEGMENT_KEY: self.segment()},
         )
+
+    def segment(self) -> str:
+        """The scenario kind of the block the ego drives on or towards (:data:`~mope.envs.layout.SEGMENT_KEY`).
+
+        The first block of the route whose kind is an intersection, curve or roundabout, from the
+        road the ego is on onwards (a road belongs to the block its end node is in, so the straight
+        start block and each block's exit hand over to the next block's kind). Past the last such
+        block, the last one.
+        """
+        from metadrive.component.road_network.road import Road
+
+        nav = self._env.agent.navigation
+        cps = list(getattr(nav, "checkpoints", None) or [])
+        if self._route_kinds is None or self._route_kinds[0] != cps:
+            kinds = []
+            for a, b in zip(cps[:-1], cps[1:]):
+                kinds.append(_BLOCK_KINDS.get(Road(a, b).block_ID()))
+            self._route_kinds = (cps, kinds)
+        _, kinds = self._route_kinds
+        road = getattr(nav, "current_road", None)
+        k = 0
+        if road is not None:
+            for i, (a, b) in enumerate(zip(cps[:-1], cps[1:])):
+                if (road.start_node, road.end_node) == (a, b):
+                    k = i
+                    break
+        ahead = [x for x in kinds[k:] if x is not None]
+        if ahead:
+            return ahead[0]
+        behind = [x for x in kinds[:k] if x is not None]
+        return behind[-1] if behind else self.spec_.kind
 
     def scripted_action(self) -> np.ndarray:
         """The action MetaDrive's IDM + PID lane-following driver would take now (privileged state).
