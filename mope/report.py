@@ -576,6 +576,7 @@ def plot_iterations(runs: Sequence[Run], title: str, confidence: float = 0.95):
         ax.errorbar(ks, [its[k].mean for k in ks], yerr=_err([its[k] for k in ks]), marker="o", capsize=3,
                     color=color, label=method)
     label_axes(ax, "iteration", "success (%)", (-2, 102))
+    ax.set_xticks(sorted({k for its in stats.values() for k in its}))  # iterations are whole numbers
     fig.legend(fontsize=7, loc="outside right upper")
     ax.set_title(f"Fig. 4: success per case-generalization iteration\n{title}", fontsize=9)
     return fig
