@@ -38,7 +38,9 @@ demo:
 
 # stage=expert_eval: an expert's held-out success (mope/experts/evaluate.py).
 expert_eval:
-  # The policy file (null: this scenario's expert, ${expert.out_dir}/policy.pt).
+  # The policy file (null: this scenario's expert, ${expert.out_dir}/policy.pt; `routed`: the shipped
+  # intersection / circular / roundabout experts, each step driven by the expert of the route segment,
+  # as case generalization's default labeler, e.g. `stage=expert_eval scenario=urban expert_eval.policy=routed`).
   policy: null
   episodes: 100
   # Skip the first `offset` held-out seeds (pick a snapshot on one block, quote it on the next).

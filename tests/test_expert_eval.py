@@ -43,3 +43,19 @@ def test_expert_eval_offset_plays_the_next_block_of_seeds(tmp_path, random_exper
                        "expert_eval.offset=499", "expert_eval.num_workers=0", f"+run_dir={tmp_path}"])
     with pytest.raises(ConfigError, match="eval_seeds"):
         run(too_far)
+
+
+def test_expert_eval_routed_plays_the_shipped_experts_by_segment(tmp_path):
+    """`routed` evaluates case generalization's default labeler on urban: the shipped experts, each
+    step driven by the expert of its segment; the shipped eval.json files stay as they are."""
+    from mope.experts.datasets import shipped_expert
+
+    shipped = {k: shipped_expert("highway", k).with_name("eval.json") for k in ("intersection", "circular", "roundabout")}
+    before = {k: p.read_text() for k, p in shipped.items()}
+    cfg = compose(["stage=expert_eval", "env=highway", "scenario=urban", "expert_eval.policy=routed",
+                   "expert_eval.episodes=3", "expert_eval.num_workers=0", f"+run_dir={tmp_path}"])
+    out = run(cfg)
+    assert out["policy"] == "routed" and set(out["policy_sha256"]) == set(shipped)
+    assert out["episodes"] == 3 and out["scenario"] == "urban"
+    assert json.loads((tmp_path / "expert_eval.json").read_text()) == json.loads(json.dumps(out))
+    assert {k: p.read_text() for k, p in shipped.items()} == before

@@ -46,26 +46,40 @@ class ExpertActor:
 
 
 def run_expert_eval(cfg: DictConfig, run_dir: Path) -> dict:
-    """Evaluates ``expert_eval.policy`` (default: this scenario's ``policy.pt``) on held-out seeds."""
+    """Evaluates ``expert_eval.policy`` (default: this scenario's ``policy.pt``; ``routed``: the shipped
+    experts routed by route segment, the case-generalization labeler) on held-out seeds."""
     ev = cfg.expert_eval
     require(isinstance(ev.episodes, int) and ev.episodes > 0, "expert_eval.episodes",
             f"got {ev.episodes!r}; it must be a positive integer")
     offset = ev.get("offset", 0)
     require(isinstance(offset, int) and offset >= 0, "expert_eval.offset", f"got {offset!r}; it must be an integer >= 0")
-    path = Path(ev.policy) if ev.get("policy") else Path(cfg.expert.out_dir) / "policy.pt"
-    actor, info = load_policy(path)
     spec = scenario_from_config(cfg)
     env_cfg = to_container(cfg.env)
     backend = env_cfg.pop("backend")
+    if ev.get("policy") == "routed":
+        # The shipped experts, each state driven by the expert of its route segment: the default
+        # case-generalization labeler (mope.case_generalization.RoutedLabeler).
+        from mope.case_generalization import RoutedLabeler
+        from mope.experts.datasets import shipped_expert
+
+        paths = {k: shipped_expert(backend, k) for k in ("intersection", "circular", "roundabout")}
+        for k, pth in paths.items():
+            require(pth.is_file(), "expert_eval.policy", f"`routed` needs the shipped {k} expert {pth}; it is missing")
+        actor_ = RoutedLabeler(paths, key="expert_eval.policy")
+        path, info, sha = "routed", {"frames": 0}, {k: file_sha256(v) for k, v in paths.items()}
+    else:
+        path = Path(ev.policy) if ev.get("policy") else Path(cfg.expert.out_dir) / "policy.pt"
+        actor, info = load_policy(path)
+        actor_, sha = ExpertActor(actor), file_sha256(path)
     with EpisodeRunner(backend, env_cfg, int(ev.num_workers)) as runner:
-        results = runner.run(ExpertActor(actor), eval_jobs([spec], int(ev.episodes), offset), desc=f"expert {spec.name}")
+        results = runner.run(actor_, eval_jobs([spec], int(ev.episodes), offset), desc=f"expert {spec.name}")
     row = summarize(results)[spec.name]
     out = {
-        "policy": str(path), "policy_sha256": file_sha256(path), "frames": int(info.get("frames", 0)),
+        "policy": str(path), "policy_sha256": sha, "frames": int(info.get("frames", 0)),
         "scenario": spec.name, "backend": backend,
         "eval_seeds": [spec.eval_seeds.start + offset, spec.eval_seeds.start + offset + int(ev.episodes)], **row,
     }
-    if ev.get("write_eval_json", True):
+    if ev.get("write_eval_json", True) and path != "routed":  # `routed` has no policy file to sit beside
         atomic_write_text(path.with_name("eval.json"), json.dumps(out, indent=2))
     atomic_write_text(Path(run_dir) / "expert_eval.json", json.dumps(out, indent=2))
     print(f"expert {path} ({out['frames']} frames) on {spec.name} / {backend}, {row['episodes']} held-out episodes: "
