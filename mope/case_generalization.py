@@ -32,7 +32,7 @@ Files in the run folder (``continual.out_dir``, ``experiment_name: case_generali
 is ``urban``, ``initial`` is iteration 0; plus the ``iterations`` list of Fig. 4),
 ``checkpoints/iter_<k>.pt`` (π_k, the method's state and the reservoir; a rerun resumes at the
 first missing one), ``datasets/W_<k>.pt`` (each aggregated dataset, with the ``seed`` and ``source`` of every
-row: 0 = a state π visited, 1 = a state the labeler visited), ``episodes_iter_<k>.json`` and, for
+row: 0 = a state π visited, 1 = a state the labeler visited, and its ``segment``), ``episodes_iter_<k>.json`` and, for
 Fig. 7, ``fig7/`` with top-down renders of iteration-0 failure cases under π_0 and π_N.
 """
 
@@ -51,7 +51,7 @@ from tensordict import TensorDict
 from mope.config import ConfigError, require, to_container
 from mope.continual import (PolicyActor, _check_same_run, evaluate, learn_task, make_datasets, make_method,
                             make_replay, output_dir, replay_state, restore_data_state, run_continual)
-from mope.envs.scenarios import ScenarioSpec, scenario_from_config
+from mope.envs.scenarios import KINDS, ScenarioSpec, scenario_from_config
 from mope.eval import EpisodeResult, EpisodeRunner
 from mope.experts.evaluate import ExpertActor
 from mope.experts.checkpoint import file_sha256, load_policy
@@ -216,10 +216,17 @@ def make_labeler(cfg: DictConfig) -> Labeler | RoutedLabeler:
     return Labeler(paths["*"]) if set(paths) == {"*"} else RoutedLabeler(paths)
 
 
+def segment_code(segment: str | None) -> int:
+    """W_k's ``segment`` column: the index of the row's segment kind in :data:`mope.envs.scenarios.KINDS`
+    (-1: none reported)."""
+    return KINDS.index(segment) if segment in KINDS else -1
+
+
 def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeResult], labeler: Labeler | RoutedLabeler,
               window: int | None = None) -> TensorDict:
     """W_k: the labelled states of the policy's failure episodes and of the labeler's own episodes on
-    the same seeds, with each row's ``seed`` and ``source`` (:data:`POLICY_STATE` / :data:`LABELER_STATE`).
+    the same seeds, with each row's ``seed``, ``source`` (:data:`POLICY_STATE` / :data:`LABELER_STATE`)
+    and ``segment`` (:func:`segment_code`: which kind's expert a routed labeler used).
 
     Args:
         failures: the policy's failure episodes (``record_observations=True``; a routed labeler
@@ -236,6 +243,8 @@ def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeR
             td = labeler.label(torch.as_tensor(np.asarray(obs)), segs)
             td.set("seed", torch.full((len(td),), r.scenario_seed, dtype=torch.int64))
             td.set("source", torch.full((len(td),), source, dtype=torch.int64))
+            td.set("segment", torch.as_tensor([segment_code(x) for x in segs] if segs is not None else [-1] * len(td),
+                                              dtype=torch.int64))
             parts.append(td)
     return torch.cat(parts) if parts else TensorDict({}, batch_size=[0])
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mope.config import compose
+from mope.config import CONF_DIR, compose
 from mope.report import PAPER_TABLE1, main, make_report
 
 TASKS = ["intersection", "circular", "roundabout"]
@@ -227,10 +227,22 @@ def datasets(tmp_path_factory):
     return tmp_path_factory.mktemp("data")
 
 
+#: Every experiment config, and the smoke runs below that cover them.
+EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
+STREAM_SMOKE = [("scenario_adaptation", "er", "false"), ("scenario_adaptation_quick", "owl", "false"),
+                ("ablation", "mope", "true")]
+CASE_SMOKE = ["case_generalization", "case_generalization_quick"]
+
+
+def test_every_experiment_config_composes_and_has_a_smoke_run():
+    assert sorted([e for e, _, _ in STREAM_SMOKE] + CASE_SMOKE) == EXPERIMENTS
+    for name in EXPERIMENTS:
+        cfg = compose([f"+experiment={name}"])
+        assert cfg.experiment_name == name and cfg.stage in ("continual", "case_generalization")
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("experiment,method,initial", [("scenario_adaptation", "er", "false"),
-                                                       ("scenario_adaptation_quick", "owl", "false"),
-                                                       ("ablation", "mope", "true")])
+@pytest.mark.parametrize("experiment,method,initial", STREAM_SMOKE)
 def test_smoke_every_experiment_end_to_end_then_report(tmp_path, random_experts, datasets, experiment, method, initial):
     """Smoke run: one method of each experiment through the stream with tiny budgets, then the report."""
     from mope.run import run
@@ -251,3 +263,41 @@ def test_smoke_every_experiment_end_to_end_then_report(tmp_path, random_experts,
     assert [r.method for r in rows] == [method] and rows[0].success["roundabout"].n == 1
     assert not rep.collection.unfinished and (runs / "report" / "report.md").is_file()
     assert np.isfinite(rows[0].cl["cl/fwt"].mean) == (initial == "true")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("experiment", CASE_SMOKE)
+def test_smoke_case_generalization_with_the_routed_labeler_then_report(tmp_path, random_experts, datasets, experiment):
+    """Both case-generalization experiments on MetaDrive with tiny budgets, the labeler routing every
+    state to (random stand-in) experts by segment; then Fig. 4 from the report."""
+    import torch
+
+    from mope.case_generalization import RoutedLabeler
+    from mope.envs.scenarios import KINDS
+    from mope.run import run
+
+    kinds = ("intersection", "circular", "roundabout")
+    paths = {k: random_experts / k / "policy.pt" for k in kinds}
+    runs = tmp_path / "runs"
+    cfg = compose([
+        f"+experiment={experiment}", "method=mope", "~logger", f"+run_dir={tmp_path / 'hydra'}",
+        f"continual.out_dir='{runs}/continual/${{experiment_name}}/${{env.backend}}/${{tasks.name}}/${{method.name}}/seed=${{seed}}'",
+        f"dataset.root={datasets}", f"dataset.expert={random_experts}/${{scenario}}/policy.pt",
+        "dataset.transitions=150", "dataset.only_success=false", "tasks.order=[intersection]",
+        "continual.steps_per_task=20", "continual.batch_size=32", "continual.eval.episodes=1",
+        "continual.eval.num_workers=0", "continual.eval.initial=false", "continual.progress=false",
+        "policy.hidden_sizes=[32,32]", "replay.history_size=100",
+        "case_generalization.labeler={" + ",".join(f"{k}:'{v}'" for k, v in paths.items()) + "}",
+        "case_generalization.iterations=1", "case_generalization.eval_episodes=2",
+        "case_generalization.probe_episodes=2", "case_generalization.num_workers=0",
+        "case_generalization.renders=0", "scenarios.urban.horizon=60"])
+    res = run(cfg)
+    assert res["complete"] and res["experiment"] == experiment and len(res["iterations"]) == 2
+    it = res["iterations"][1]
+    assert it["trained"] and it["dataset_size"] > 0
+    w = torch.load(f"{runs}/continual/{experiment}/metadrive/paper/mope/seed=0/datasets/W_1.pt", weights_only=False)
+    segs = [KINDS[c] for c in w["segment"].tolist()]
+    assert set(segs) <= set(kinds)
+    assert torch.equal(w["action"], RoutedLabeler(paths).label(w["observation"], segs)["action"])
+    make_report(runs)
+    assert (runs / "report" / f"fig4_{experiment}_metadrive.png").is_file()
