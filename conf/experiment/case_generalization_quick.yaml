@@ -1,10 +1,8 @@
 # @package _global_
 # Case generalization with small budgets, as a quick check of the whole grid (not the paper's numbers).
 #   python train.py +experiment=case_generalization_quick -m seed=0,1,2 hydra/launcher=joblib hydra.launcher.n_jobs=2
-# Cost ESTIMATE (not a measurement): the stream as in scenario_adaptation_quick (≈ 2–4 min per run), then
-# per iteration 10 evaluation + 10 probe episodes + the labeler on the failure seeds, at most 1500 steps
-# each (urban's horizon) at ~300 env steps/s: ≤ 2.5 min, usually far less; ≈ 10 min per run at worst,
-# 12 runs on 2 cores ≈ 60 min at worst.
+# Measured on the shared 2-core CPU machine (docs/results.md): 13 min 24 s for the 12 jobs on highway-env
+# (env=highway, 2 at a time), about 30 min on MetaDrive (session 3, other jobs sharing the cores).
 defaults:
   - case_generalization
   - _self_
