@@ -78,8 +78,9 @@ class _EnvHolder:
     With ``fresh_env`` (the default) the env is rebuilt for every episode: MetaDrive carries physics
     state from one episode into the next (a seed replayed after another episode drifts by ~1e-5
     within 50 steps, which flips the odd outcome), so an episode's result would depend on which
-    episodes its worker played before, i.e. on the number of workers. A rebuild (close, build,
-    reset) took 0.2–1 s per episode on a loaded 2-core machine; it is not benchmarked.
+    episodes its worker played before, i.e. on the number of workers. ``benchmarks/eval_fresh_env.py``
+    measures the cost: on MetaDrive's intersection with the shipped expert, 1.06x the time of a
+    reused simulator (about 0.6 s per episode, against ~7 s to play one on a loaded 2-core machine).
     Without it the env is rebuilt only when the scenario changes.
     """
 
