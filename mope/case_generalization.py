@@ -109,7 +109,6 @@ class Labeler(ExpertActor):
 
     def __init__(self, path: str | Path):
         super().__init__(load_policy(path)[0])
-        self.paths = {"*": str(path)}
 
     @torch.no_grad()
     def label(self, observations: torch.Tensor, segments: Sequence[str | None] | None = None) -> TensorDict:
@@ -155,10 +154,9 @@ class RoutedLabeler:
             raise ValueError(f"a routed labeler needs one segment per observation (got "
                              f"{None if segments is None else len(segments)} for {len(obs)})")
         out = {}
-        seg = np.asarray([str(x) for x in segments])
-        for kind in dict.fromkeys(seg.tolist()):
-            rows = torch.as_tensor(np.flatnonzero(seg == kind))
-            _, mean, loc, scale = self._expert(None if kind == "None" else kind).net(obs[rows])
+        for kind in dict.fromkeys(segments):
+            rows = torch.as_tensor([i for i, s in enumerate(segments) if s == kind])
+            _, mean, loc, scale = self._expert(kind).net(obs[rows])
             for name, v in (("action", mean), ("action_loc", loc), ("action_scale", scale)):
                 if name not in out:
                     out[name] = torch.empty(len(obs), v.shape[-1], dtype=v.dtype)
