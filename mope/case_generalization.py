@@ -178,6 +178,19 @@ class RoutedLabeler:
         pass
 
 
+def shipped_paths(backend: str, kinds, key: str) -> dict[str, str]:
+    """``{kind: experts/<backend>/<kind>/policy.pt}`` of the shipped experts; a missing one raises a
+    :class:`ConfigError` naming ``key``."""
+    from mope.experts.datasets import shipped_expert
+
+    paths = {k: shipped_expert(backend, k) for k in kinds}
+    for k, path in paths.items():
+        if not path.is_file():
+            raise ConfigError(f"config key `{key}`: the shipped {k} expert {path} is missing; train it "
+                              f"(`python train.py stage=expert scenario={k} env={backend}`, then `stage=expert_select`)")
+    return {k: str(v) for k, v in paths.items()}
+
+
 def labeler_paths(cfg: DictConfig) -> dict[str, str]:
     """``case_generalization.labeler`` as ``{segment kind or "*": policy.pt}``.
 
@@ -185,15 +198,13 @@ def labeler_paths(cfg: DictConfig) -> dict[str, str]:
     scenario kind in ``tasks.order``; a mapping ``{kind: path}``: those experts; a path: one SAC
     policy for every state (``"*"``).
     """
-    from mope.experts.datasets import shipped_expert
-
     value = cfg.case_generalization.labeler
     key = "case_generalization.labeler"
     if OmegaConf.is_dict(value) or isinstance(value, dict):
         paths = {str(k): str(v) for k, v in dict(value).items()}
     elif isinstance(value, str) and value == "shipped":
         kinds = dict.fromkeys(scenario_from_config(cfg, t).kind for t in cfg.tasks.order)
-        paths = {k: str(shipped_expert(cfg.env.backend, k)) for k in kinds}
+        paths = shipped_paths(cfg.env.backend, kinds, key)
     elif isinstance(value, str):
         paths = {"*": value}
     else:

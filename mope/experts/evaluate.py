@@ -59,12 +59,9 @@ def run_expert_eval(cfg: DictConfig, run_dir: Path) -> dict:
     if ev.get("policy") == "routed":
         # The shipped experts, each state driven by the expert of its route segment: the default
         # case-generalization labeler (mope.case_generalization.RoutedLabeler).
-        from mope.case_generalization import RoutedLabeler
-        from mope.experts.datasets import shipped_expert
+        from mope.case_generalization import RoutedLabeler, shipped_paths
 
-        paths = {k: shipped_expert(backend, k) for k in ("intersection", "circular", "roundabout")}
-        for k, pth in paths.items():
-            require(pth.is_file(), "expert_eval.policy", f"`routed` needs the shipped {k} expert {pth}; it is missing")
+        paths = shipped_paths(backend, ("intersection", "circular", "roundabout"), "expert_eval.policy")
         actor_ = RoutedLabeler(paths, key="expert_eval.policy")
         path, info, sha = "routed", {"frames": 0}, {k: file_sha256(v) for k, v in paths.items()}
     else:
