@@ -180,3 +180,50 @@ def test_bc_term_pulls_the_mean_action_to_the_demonstrations_and_resumes_exactly
 def test_bc_weight_needs_demonstrations(tmp_path):
     with pytest.raises(ConfigError, match="`expert.demonstrations.bc_weight`"):
         run(toy_cfg(tmp_path, "expert.demonstrations.bc_weight=1.0"))
+
+
+def test_warm_start_and_critic_pretraining(tmp_path, monkeypatch):
+    """``expert.init_policy`` starts from a policy file's actor; during ``critic_pretrain_updates``
+    only the critics move (actor weights and alpha stay those of the file), afterwards all do."""
+    common = ["expert.hidden=[32,32]", "expert.batch_size=64", "expert.eval.episodes=0",
+              "expert.checkpoint_every_frames=1000"]
+    run(toy_cfg(tmp_path / "a", *common, "expert.frames=1000"))
+    source = tmp_path / "a" / "expert" / "policy.pt"
+    start_actor = torch.load(source, weights_only=True)["actor"]
+
+    seen: list[tuple[bool, bool, bool]] = []  # (actor unchanged, alpha unchanged, critics changed) per update
+    original_update = SACUpdater.update
+
+    def recording_update(self, batch):
+        before = {k: v.clone() for k, v in self.actor.state_dict().items()}
+        alpha, q = self.loss.log_alpha.detach().clone(), self.loss.qvalue_network_params.clone()
+        out = original_update(self, batch)
+        after = self.actor.state_dict()
+        seen.append((all(torch.equal(before[k], after[k]) for k in before),
+                     torch.equal(alpha, self.loss.log_alpha.detach()),
+                     any(not torch.equal(a, b) for a, b in zip(q.values(True, True),
+                                                                self.loss.qvalue_network_params.values(True, True)))))
+        return out
+
+    monkeypatch.setattr(SACUpdater, "update", recording_update)
+    first_weights = {}
+    original_make_collector = trainer.make_collector
+
+    def spy_collector(cfg, policy, total_frames, random_frames, seed):
+        first_weights.update({k: v.clone() for k, v in policy.state_dict().items()})
+        first_weights["random_frames"] = random_frames
+        return original_make_collector(cfg, policy, total_frames, random_frames, seed)
+
+    monkeypatch.setattr(trainer, "make_collector", spy_collector)
+    run(toy_cfg(tmp_path / "b", *common, "expert.frames=1000", f"expert.init_policy={source}",
+                "expert.critic_pretrain_updates=100"))
+    assert first_weights.pop("random_frames") == 0  # warm-up frames come from the warm-started actor
+    assert all(torch.equal(first_weights[k], v) for k, v in start_actor.items())
+    assert len(seen) > 150
+    assert all(a and al and c for a, al, c in seen[:100])
+    assert not any(a for a, _, _ in seen[100:]) and not any(al for _, al, _ in seen[100:])
+
+    with pytest.raises(ConfigError, match=r"expert\.init_policy"):
+        run(toy_cfg(tmp_path / "c", *common, "expert.init_policy=no/such/policy.pt"))
+    with pytest.raises(ConfigError, match=r"expert\.init_policy.*hidden"):
+        run(toy_cfg(tmp_path / "d", "expert.hidden=[16]", "expert.eval.episodes=0", f"expert.init_policy={source}"))

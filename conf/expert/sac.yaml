@@ -29,6 +29,13 @@ eval:
   # Keep every evaluated actor as snapshots/policy_<frames>.pt (10 episodes cannot rank actors;
   # `stage=expert_select` on 100+ episodes does).
   keep_snapshots: true
+# Warm start: a policy.pt (e.g. experts/metadrive/roundabout/policy.pt, same hidden sizes) whose
+# actor weights start training (null: random init). With a warm start the warm-up frames are
+# collected by that actor, not uniformly at random, so the critics learn its own state distribution.
+init_policy: null
+# Gradient updates at the start of training that step only the critics (the actor and alpha stay
+# fixed: policy evaluation of the starting actor before it follows Q; 0: off).
+critic_pretrain_updates: 0
 # Episodes of the backend's scripted driver put in the replay buffer before training (0: none).
 demonstrations:
   episodes: 0

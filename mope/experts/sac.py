@@ -207,6 +207,9 @@ class SACUpdater:
         self.fused = FusedSACUpdate(loss, actor) if mode == "fused" else None
         self.actor = actor
         self.bc: dict | None = None
+        #: While true, :meth:`update` steps only the critics (policy evaluation of the fixed actor):
+        #: the critic pre-training phase of a warm-started run (``expert.critic_pretrain_updates``).
+        self.critic_only = False
 
     def set_demonstrations(self, observation: torch.Tensor, action: torch.Tensor, weight: float,
                            batch_size: int, seed: int) -> None:
@@ -247,9 +250,10 @@ class SACUpdater:
             The detached losses, ``alpha`` and ``entropy``.
         """
         out = self.compute(batch)
-        if self.bc is not None and self.bc["weight"] > 0:
+        if self.bc is not None and self.bc["weight"] > 0 and not self.critic_only:
             out["loss_bc"] = self._bc_loss()
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        keys = ("loss_qvalue",) if self.critic_only else tuple(k for k in out if k.startswith("loss_"))
+        total = sum(out[k] for k in keys)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         self.optimizer.step()

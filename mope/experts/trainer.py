@@ -81,6 +81,12 @@ def check_expert_config(ex: Any) -> None:
     require(0 < ex.gamma <= 1, "expert.gamma", f"got {ex.gamma!r}; it must be in (0, 1]")
     require(0 < ex.tau <= 1, "expert.tau", f"got {ex.tau!r}; it must be in (0, 1]")
     require(ex.alpha_init > 0, "expert.alpha_init", f"got {ex.alpha_init!r}; it must be > 0")
+    init = ex.get("init_policy")
+    require(init is None or (isinstance(init, str) and Path(init).is_file()), "expert.init_policy",
+            f"got {init!r}; give the path of an existing policy.pt (e.g. experts/<backend>/<scenario>/policy.pt) or null")
+    cp = ex.get("critic_pretrain_updates", 0)
+    require(isinstance(cp, int) and not isinstance(cp, bool) and cp >= 0, "expert.critic_pretrain_updates",
+            f"got {cp!r}; it must be an integer >= 0")
     te = ex.target_entropy
     require(te == "auto" or (isinstance(te, (int, float)) and not isinstance(te, bool)), "expert.target_entropy",
             f"got {te!r}; use auto (-|A|) or a number")
@@ -135,6 +141,13 @@ def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
     demos = sac.get("demonstrations") or {}
     if not demos.get("bc_weight"):
         demos.pop("bc_weight", None)  # off: the identity of runs from before the key existed
+    for key in ("init_policy", "critic_pretrain_updates"):  # off: the same identity as before the keys existed
+        if not sac.get(key):
+            sac.pop(key, None)
+    if sac.get("init_policy"):
+        from mope.experts.checkpoint import file_sha256
+
+        sac["init_policy"] = {"path": sac["init_policy"], "sha256": file_sha256(sac["init_policy"])}
     return {"scenario": scenario or cfg.scenario, "task": task_identity(cfg, scenario), "sac": sac, "seed": int(cfg.seed)}
 
 
@@ -211,6 +224,18 @@ def select_batch(batch: TensorDictBase) -> TensorDictBase:
     return batch.reshape(-1).select(*BATCH_KEYS)
 
 
+def warm_start_actor(actor, path: str, obs_dim: int, hidden: list[int]) -> None:
+    """Copies the actor weights of the policy file ``path`` into ``actor`` (``expert.init_policy``)."""
+    from mope.experts.checkpoint import load_policy
+
+    _, info = load_policy(path)
+    if info["obs_dim"] != obs_dim or list(info["hidden"]) != list(hidden):
+        raise ConfigError(f"config key `expert.init_policy`: {path} has obs_dim {info['obs_dim']} and hidden "
+                          f"{info['hidden']}, this run {obs_dim} and {hidden}; set expert.hidden={info['hidden']} "
+                          "or choose a policy of this task")
+    actor.load_state_dict(info["actor"])
+
+
 # -------------------------------------------------------------------------------------------- stage
 class _Means:
     """Running means of scalar tensors between two log lines."""
@@ -254,6 +279,8 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
 
     obs_dim, action_spec = env_specs(cfg)
     actor = make_actor(obs_dim, action_spec, list(ex.hidden), ex.activation)
+    if ex.get("init_policy"):
+        warm_start_actor(actor, ex.init_policy, obs_dim, list(ex.hidden))
     qvalue = make_qvalue(obs_dim, int(action_spec.shape[-1]), list(ex.hidden), ex.activation)
     loss, target_updater = make_loss(actor, qvalue, action_spec, ex)
     optimizer = make_optimizer(loss, ex)
@@ -330,8 +357,11 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
 
     means = _Means()
 
+    critic_pretrain = int(ex.get("critic_pretrain_updates", 0))
+
     def run_updates(n: int) -> None:
         for _ in range(n):
+            updater.critic_only = counters["updates"] < critic_pretrain
             means.add(updater.update(rb.sample()))
             counters["updates"] += 1
 
@@ -361,8 +391,8 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
     start_frames = counters["frames"]
     if start_frames < total:
         eval_env = make_isolated_env(cfg, "eval", seed) if int(ex.eval.episodes) > 0 else None
-        collector = make_collector(cfg, actor, total - start_frames,
-                                   max(0, int(ex.warmup_frames) - start_frames), seed + start_frames)
+        random_frames = 0 if ex.get("init_policy") else max(0, int(ex.warmup_frames) - start_frames)
+        collector = make_collector(cfg, actor, total - start_frames, random_frames, seed + start_frames)
         if rng_state is not None:
             torch.set_rng_state(rng_state)
         run_updates(counters["pending_updates"])
