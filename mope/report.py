@@ -11,6 +11,9 @@ Finds every ``results.json`` under ``folder`` (any depth: a sweep folder, an exp
 - ``fig5_<setting>.png``: MoPE against PEN, success on each scenario after each task;
 - ``fig6_<setting>.png``: MoPE's mean gate weight of each expert, per phase and scenario, and the
   gate entropy;
+- ``gates.csv``: per method with a gate, phase, scenario and expert: mean gate weight, gate entropy,
+  routing accuracy and own-expert share (see :func:`gate_records`); ``report.md`` adds the routing
+  after the last task and R[j, j] against R[T−1, j] for MoPE and PEN;
 - ``fig4_<experiment>_<backend>.png``: success per case-generalization iteration, for runs whose
   results hold an ``iterations`` list (``[{"iteration": k, "success": float, ...}]``);
 - ``report.md``: all of it in one page, with the runs that are not finished.
@@ -516,6 +519,88 @@ def gate_phases(runs: Sequence[Run], scenarios: Sequence[str]) -> list[dict]:
     return out
 
 
+def routing_accuracy(argmax_share: Sequence[float] | None, task_index: int | None) -> float:
+    """Share of a scenario's states whose argmax expert was trained on that scenario's task or later
+    (``nan`` where the run did not record argmax shares or the scenario is not a task)."""
+    if not argmax_share or task_index is None or task_index >= len(argmax_share):
+        return math.nan
+    return float(np.sum(argmax_share[task_index:]))
+
+
+def own_expert_share(argmax_share: Sequence[float] | None, task_index: int | None) -> float:
+    """Share of a scenario's states routed (argmax) to the very expert added for its task: stricter
+    than :func:`routing_accuracy`, which also counts every later expert as right."""
+    if not argmax_share or task_index is None or task_index >= len(argmax_share):
+        return math.nan
+    return float(argmax_share[task_index])
+
+
+def gate_records(method: str, runs: Sequence[Run], scenarios: Sequence[str], tasks: Sequence[str]) -> list[dict]:
+    """``gates.csv``'s rows: per phase, scenario and expert, the mean over seeds of the gate weight,
+    the gate entropy, the routing accuracy and the own-expert share (the last two from the share of
+    evaluation steps on which each expert had the largest weight)."""
+    cells: dict[tuple[int, str], list[dict]] = {}
+    for run in runs:
+        for s, entries in (run.data.get("gates") or {}).items():
+            if s in scenarios:
+                for e in entries or []:
+                    cells.setdefault((int(e["after_task"]), s), []).append(e)
+    records = []
+    for (t, s), entries in sorted(cells.items(), key=lambda kv: (kv[0][0], list(scenarios).index(kv[0][1]))):
+        j = list(tasks).index(s) if s in tasks else None
+        K = max(len(e["weights"]) for e in entries)
+        W = np.array([list(e["weights"]) + [0.0] * (K - len(e["weights"])) for e in entries], dtype=float)
+        shares = [e.get("argmax_share") for e in entries]
+        acc = [routing_accuracy(a, j) for a in shares]
+        own = [own_expert_share(a, j) for a in shares]
+        entropy = float(np.mean([e["entropy"] for e in entries]))
+        mean_or_nan = lambda v: float(np.nanmean(v)) if not all(math.isnan(x) for x in v) else math.nan  # noqa: E731
+        for k in range(K):
+            records.append({"method": method, "phase": t, "phase_task": tasks[t] if t < len(tasks) else str(t),
+                            "scenario": s, "expert": k, "weight": float(W[:, k].mean()), "entropy": entropy,
+                            "routing_accuracy": mean_or_nan(acc), "own_expert_share": mean_or_nan(own),
+                            "seeds": len(entries)})
+    return records
+
+
+def routing_markdown(records: Sequence[dict], tasks: Sequence[str]) -> str:
+    """After the last task: per method and scenario, the gate weight of each expert, entropy and routing."""
+    last = len(tasks) - 1
+    rows = [r for r in records if r["phase"] == last]
+    if not rows:
+        return "No gate statistics after the last task.\n"
+    K = max(r["expert"] for r in rows) + 1
+    head = ["method", "scenario", *(f"w{k}" for k in range(K)), "entropy", "routing acc.", "own expert"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    seen: dict[tuple[str, str], dict] = {}
+    for r in rows:
+        seen.setdefault((r["method"], r["scenario"]), {"w": [math.nan] * K, **r})["w"][r["expert"]] = r["weight"]
+    fmt = lambda x: DASH if isinstance(x, float) and math.isnan(x) else f"{x:.3f}"  # noqa: E731
+    for (m, sc), r in seen.items():
+        lines.append("| " + " | ".join([m, sc, *(fmt(w) for w in r["w"]), fmt(r["entropy"]),
+                                        fmt(r["routing_accuracy"]), fmt(r["own_expert_share"])]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def forgetting_markdown(runs_by_method: dict[str, list[Run]], tasks: Sequence[str], scenarios: Sequence[str],
+                        methods: Sequence[str] = ("mope", "pen"), confidence: float = 0.95) -> str:
+    """R[j, j] (right after task j) against R[T−1, j] (after the last task), in %, mean ± interval."""
+    lines = ["| method | scenario | R[j, j] | R[T−1, j] | R[T−1, j] − R[j, j] |", "|---|---|---|---|---|"]
+    for m in methods:
+        for j, s in enumerate(tasks):
+            if m not in runs_by_method or s not in scenarios:
+                continue
+            pairs = []
+            for r in runs_by_method[m]:
+                R = r.success()
+                col = r.eval_scenarios.index(s)
+                pairs.append((100 * R[j, col], 100 * R[-1, col]))
+            a, b = Stat.of([p[0] for p in pairs], confidence), Stat.of([p[1] for p in pairs], confidence)
+            d = Stat.of([p[1] - p[0] for p in pairs], confidence)
+            lines.append(f"| {m} | {s} | {a.text(1)} | {b.text(1)} | {d.text(1)} |")
+    return "\n".join(lines) + "\n"
+
+
 def plot_gates(runs: Sequence[Run], scenarios: Sequence[str], title: str):
     """Fig. 6: per phase, stacked mean gate weights of the experts on each scenario, and the gate entropy."""
     phases = gate_phases(runs, scenarios)
@@ -638,7 +723,7 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
     md = [f"# mope report: `{folder}`", "",
           f"{len(found.finished)} finished runs, {len(found.unfinished) + len(found.started)} unfinished, "
           f"{len(found.skipped)} skipped.", ""]
-    table_md, csv_records = [], []
+    table_md, csv_records, gate_csv = [], [], []
 
     for setting, by_method in group_by_setting(found.finished).items():
         scenarios = scenarios_of(by_method)
@@ -662,6 +747,16 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
             notes.append(f"Fig. 5 skipped for {title}: it needs finished mope and pen runs "
                          f"(found: {', '.join(by_method)})")
         mope_runs = [r for r in by_method.get("mope", []) if r.data.get("gates")]
+        records = [rec for m, runs in by_method.items() for rec in gate_records(m, runs, scenarios, tasks)]
+        gate_csv += [{"experiment": setting[0], "backend": setting[1], "order": setting[2], **rec} for rec in records]
+        if records:
+            md += ["### Routing after the last task", "",
+                   "Mean over seeds. `routing acc.`: share of the scenario's evaluation steps whose largest gate "
+                   "weight is on an expert trained on that scenario's task or later; `own expert`: on the expert "
+                   "added for that very task. Every phase is in `gates.csv`.", "", routing_markdown(records, tasks)]
+        if "mope" in by_method or "pen" in by_method:
+            md += ["### No forgetting by design: R[j, j] against R[T−1, j]", "",
+                   forgetting_markdown(by_method, tasks, scenarios, confidence=confidence)]
         if mope_runs:
             figs.append((f"fig6_{name}.png", "Fig. 6: MoPE gate weights", lambda: plot_gates(mope_runs, scenarios, title)))
         else:
@@ -690,6 +785,8 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
     table_text = "\n".join(table_md) if table_md else "No finished run.\n"
     files.append(write_text(out / "table1.md", f"# Table 1 (`{folder}`)\n\n{table_text}"))
     files.append(write_text(out / "table1.csv", _csv_text(csv_records)))
+    if gate_csv:
+        files.append(write_text(out / "gates.csv", _csv_text(gate_csv)))
 
     md += ["## Unfinished runs", ""]
     md += [f"- `{p}`: {how}" for p, how in unfinished_runs(found)] or ["None."]

@@ -401,3 +401,111 @@ def test_smoke_growing_policy_replay_and_ewc_on_cuda():
         assert all(p.is_cuda for p in policy.parameters())
         out = method.act(policy, TensorDict({"observation": torch.rand(2, OBS, device="cuda")}, [2]))
         assert out["action"].is_cuda
+
+
+# --- MoPE's gate: entropy sign, routing, the shared history share -------------------------------
+
+
+@pytest.mark.parametrize("beta", [0.5, -0.5])
+def test_gate_entropy_term_moves_entropy_in_the_sign_of_its_weight(beta):
+    """Only the entropy term trains (the gate's eq. 13 term is zero with equal experts)."""
+    torch.manual_seed(0)
+    policy = make_policy("mope", OBS, ACT, hidden_sizes=[8], num_experts=3)
+    net = policy.module
+    with torch.no_grad():
+        net.gate.linear.weight.normal_(0, 0.3)  # start away from both extremes
+    net.freeze()
+    data = _buffer(256)
+    method = make_method("mope", entropy_weight=beta, schedule="split")
+    method._task = 2
+    with torch.no_grad():
+        before = float(gate_entropy(forward(policy, data.sample(256))["gate_weights"]).mean())
+    out = forward(policy, data.sample(8))
+    assert torch.allclose(out["gate_weights"].sum(-1), torch.ones(8))
+    fit_task(policy, method, data, steps=100, batch_size=64, lr=1e-2)
+    with torch.no_grad():
+        after = float(gate_entropy(forward(policy, data.sample(256))["gate_weights"]).mean())
+    assert (after - before) * beta < 0, (before, after)
+    assert abs(after - before) > 0.05
+
+
+def _routing_stream(seed: int = 0, n_train: int = 2000, n_test: int = 300, obs: int = 32):
+    """Three tasks on distinct input clusters (the input identifies the task), each with its own
+    nonlinear target; the reservoir keeps ~10 % of the history, so the newest column cannot
+    learn old tasks as well as the column trained on them."""
+    g = torch.Generator().manual_seed(seed)
+    offsets = torch.tensor([[0.6, -0.6], [-0.6, 0.6], [0.6, 0.6]])
+    train, test = [], []
+    for k in range(3):
+        mu = 0.5 * torch.randn(obs, generator=g)
+        A = 6 * torch.randn(ACT, obs, generator=g) / obs**0.5
+
+        def sample(n):
+            x = mu + 0.2 * torch.randn(n, obs, generator=g)
+            return TensorDict({"observation": x, "action": torch.tanh(torch.atanh(offsets[k]) + (x - mu) @ A.T)}, [n])
+
+        train.append(sample(n_train))
+        test.append(sample(n_test))
+    return train, test
+
+
+def _routing_run(method_cfg: dict, seed: int = 0):
+    """Success matrix (squared error < 0.01) and the argmax expert's share per scenario after the last task."""
+    torch.manual_seed(seed)
+    train, test = _routing_stream(seed)
+    cfg = compose(["method=mope", f"seed={seed}"])
+    policy = make_policy("mope", 32, ACT, hidden_sizes=[32, 32])
+    method = instantiate(cfg.method, policy="mope", **method_cfg)
+    replay = ContinualReplay(history_size=200, seed=seed)
+    R = np.zeros((3, 3))
+    for t in range(3):
+        current = replay.task_buffer(t, train[t])
+        policy = method.before_task(t, policy)
+        fit_task(policy, method, method.train_data(t, current, replay.history if t else None), steps=600,
+                 batch_size=128, lr=1e-3)
+        method.after_task(t, policy, current)
+        replay.add_to_history(t)
+        with torch.no_grad():
+            for j in range(3):
+                out = forward(policy, test[j])
+                R[t, j] = float(((out["action"] - test[j]["action"]).pow(2).sum(-1) < 0.01).float().mean())
+    with torch.no_grad():
+        argmax = [forward(policy, test[j])["gate_weights"].argmax(-1) for j in range(3)]
+    routing = [float((a >= j).float().mean()) for j, a in enumerate(argmax)]  # the report's routing accuracy
+    own = [float((a == j).float().mean()) for j, a in enumerate(argmax)]  # the expert of the task itself
+    return R, routing, own
+
+
+@pytest.fixture(scope="module")
+def routing_default():
+    return _routing_run({})
+
+
+def test_mope_default_gate_routes_each_task_to_its_own_expert(routing_default):
+    R, routing, own = routing_default
+    assert min(routing) >= 0.9 and min(own) >= 0.9, (routing, own)
+    # frozen experts + a gate that routes: nothing learnt is forgotten
+    assert metrics.forgetting(R) < 0.05, R
+    assert np.diag(R).min() > 0.7, R
+
+
+def test_mope_joint_schedule_collapses_onto_the_newest_expert(routing_default):
+    """The first implementation (one loss through gate and column) sends task 0's states to a later
+    expert that learnt task 0 only from the replay, and forgets it: the test above can fail."""
+    R, routing, own = _routing_run({"schedule": "joint", "history_ratio": None})
+    assert own[0] < 0.6, own
+    assert R[-1, 0] < routing_default[0][-1, 0] - 0.3, (R, routing_default[0])
+
+
+@pytest.mark.parametrize("method_name", ["er", "pen", "mope"])
+def test_history_share_key_gives_that_share_of_every_batch(method_name):
+    cfg = compose([f"method={method_name}", "replay.history_share=0.25"])
+    method = instantiate(cfg.method, policy=cfg.policy.name)
+    replay = instantiate(cfg.replay)
+    for t in range(2):
+        replay.task_buffer(t, TensorDict({"observation": torch.randn(400, OBS), "action": torch.rand(400, ACT)}, [400]))
+    replay.add_to_history(0)
+    source = method.train_data(1, replay.tasks[1], replay.history)
+    shares = [float((source.sample(64)["task_id"] == 0).float().mean()) for _ in range(20)]
+    assert all(s == pytest.approx(0.25) for s in shares), shares
+    assert compose([f"method={method_name}"]).method.history_ratio == compose([]).replay.history_share

@@ -112,7 +112,7 @@ def test_gate_weights_sum_to_one_and_gate_grows_keeping_old_rows(gate_input):
     torch.testing.assert_close(net.gate.linear.weight[:2, : old_w.shape[1]], old_w)
     torch.testing.assert_close(net.gate.linear.bias[:2], old_b)
     for obs in (torch.rand(5, OBS) * 10, torch.rand(OBS)):  # batched and batch-1 unbatched
-        action, weights, experts = net(obs)
+        action, weights, experts, _ = net(obs)
         assert weights.shape == (*obs.shape[:-1], 3) and experts.shape == (*obs.shape[:-1], 3, ACT)
         torch.testing.assert_close(weights.sum(-1), torch.ones(obs.shape[:-1]))
         assert (weights >= 0).all()
@@ -122,7 +122,7 @@ def test_gate_weights_sum_to_one_and_gate_grows_keeping_old_rows(gate_input):
 def test_new_expert_prior_sets_its_initial_share():
     net = MoPE(OBS, ACT, hidden_sizes=[8], num_experts=2, new_expert_prior=0.1)
     net.add_expert()
-    _, weights, _ = net(torch.rand(4, OBS))
+    _, weights, _, _ = net(torch.rand(4, OBS))
     torch.testing.assert_close(weights[:, -1], torch.full((4,), 0.1))
     with pytest.raises(ConfigError, match="new_expert_prior"):
         MoPE(OBS, ACT, new_expert_prior=1.5)

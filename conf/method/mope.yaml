@@ -12,11 +12,23 @@ imitation: mse
 target_key: action
 # kl only: action_loc / action_scale are the expert's Gaussian before its tanh (as the datasets store it).
 expert_pre_tanh: true
-# weighted (eq. 13: sum_m w_m ||h_m - y||^2) | mixed (authors' code: ||sum_m w_m h_m - y||^2)
+# What trains on what (mope/cl_baselines/mope.py): joint (one loss through gate and new column on
+# every batch: the gate collapses onto the newest expert) | split (the new column imitates the
+# current task's rows; the gate learns on every row from the experts' detached outputs) | phased
+# (the column first, then the gate alone for the last `gate_phase` of the steps).
+schedule: split
+# split / phased: the rows the new column imitates: current (its own task's) | all (as PEN).
+column_data: current
+gate_phase: 0.3
+# The gate's loss (and the joint schedule's loss): weighted (eq. 13: sum_m w_m ||h_m - y||^2 on
+# detached experts) | mixed (authors' code: ||sum_m w_m h_m - y||^2).
 loss: weighted
-# Weight of the gate-entropy penalty (eqs. 16-17); > 0 makes the gate sparser.
+# Re-initialise the gate before each new task (the authors' code builds a new gate per task).
+reset_gate: false
+# Weight beta of beta * mean gate entropy (eqs. 16-17): > 0 sparser, < 0 smoother, 0 off.
 entropy_weight: 0.0
-history_ratio: null
+# Share of every batch drawn from the history: the shared replay.history_share (null: the union, uniformly).
+history_ratio: ${replay.history_share}
 # Eq. 14: least-squares step on the new expert's output layer at the end of each task.
 least_squares: false
 least_squares_samples: 4096

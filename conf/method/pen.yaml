@@ -12,6 +12,6 @@ imitation: mse
 target_key: action
 # kl only: action_loc / action_scale are the expert's Gaussian before its tanh (as the datasets store it).
 expert_pre_tanh: true
-# Share of every batch drawn from the history; null samples W~_i = current ∪ history uniformly.
-history_ratio: null
+# Share of every batch drawn from the history: the shared replay.history_share (null: the union, uniformly).
+history_ratio: ${replay.history_share}
 seed: ${seed}

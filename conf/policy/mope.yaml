@@ -11,3 +11,5 @@ gate_input: state
 # Initial gate probability of an added expert; null gives it an equal share 1/M.
 new_expert_prior: null
 squash: tanh
+# squashed (each expert squashed, then mixed) | raw (authors' code: linear outputs mixed, then squashed)
+mix: squashed

@@ -2,7 +2,7 @@
 
 The loop owns the order of things; a method only answers questions at fixed points:
 
-``before_task`` → (``train_data`` → ``fit_task``: ``loss`` + ``extra_losses`` per step) →
+``before_task`` → (``train_data`` → ``fit_task``: ``begin_fit``, then ``loss`` + ``extra_losses`` per step) →
 ``after_task`` → evaluation: ``begin_eval``, then per episode ``begin_episode`` → ``act`` per step →
 ``observe_episode``.
 
@@ -70,6 +70,10 @@ class Method:
     ) -> DataSource:
         """What task ``task_id`` trains on, given its buffer and the reservoir of earlier tasks."""
         return current
+
+    def begin_fit(self, steps: int) -> None:
+        """Called by ``fit_task`` before a task's ``steps`` gradient steps (a method with phases
+        counts its steps from here)."""
 
     def imitation_error(
         self, action: torch.Tensor, batch: TensorDictBase, scale: torch.Tensor | None = None

@@ -1,4 +1,24 @@
-"""MoPE (Algorithm 1): a new expert column and gate output per task, trained on W̃_i."""
+"""MoPE (Algorithm 1): a new expert column and gate output per task, trained on W̃_i.
+
+What trains on what is the method's ``schedule``:
+
+- ``joint`` (the first implementation): one loss (``weighted``, eq. 13, or ``mixed``) on every
+  batch of W̃_i, through the gate and the new column at once. Eq. 13 is linear in the gate weights,
+  and the new column reads every older column through its laterals and sees the replay, so it
+  becomes the best expert on every state and the gate puts all weight on it (measured: weight 1.00
+  on the newest expert after every task, i.e. PEN with extra steps).
+- ``split``: two losses on each batch. The new column imitates only the current task's rows
+  (its own action, not the mixture: it becomes the expert of the new task); the gate learns on
+  every row, history included, from the experts' *detached* outputs, so it can only choose
+  among the experts, not change them.
+- ``phased``: the same two losses one after the other: the column phase first (the gate does
+  not move), then ``gate_phase`` of the steps for the gate alone, on experts that no longer move.
+
+With ``split`` / ``phased`` the gate learns to route: old-task states to the frozen experts that
+learned them, new-task states to the new column. ``gate_loss`` is ``weighted`` (eq. 13 on detached
+experts: the gate moves weight to the expert with the lowest error on each state) or ``mixed``
+(the MSE of the mixture, as the authors' code).
+"""
 
 from __future__ import annotations
 
@@ -12,16 +32,26 @@ from mope.modules import least_squares_output_update, unwrap
 from mope.replay.buffers import DataSource
 
 MOPE_LOSSES = ("weighted", "mixed")
+SCHEDULES = ("joint", "split", "phased")
+COLUMN_DATA = ("current", "all")
 
 
 class MoPE(PEN):
     """Grows like PEN; the gate mixes every expert; old columns frozen, the gate always trains.
 
     Args:
-        loss: ``weighted``: ``Σ_m ω_m ||h_m − y||²`` (eq. 13) | ``mixed``: ``||Σ_m ω_m h_m − y||²``
+        loss: the loss of the ``joint`` schedule and the gate's loss of the others:
+            ``weighted``: ``Σ_m ω_m ||h_m − y||²`` (eq. 13) | ``mixed``: ``||Σ_m ω_m h_m − y||²``
             (the authors' code).
-        entropy_weight: weight of ``loss_gate_entropy`` = mean gate entropy (eqs. 16–17); > 0
-            makes the gate sparser.
+        schedule: ``joint`` | ``split`` | ``phased`` (see the module docstring).
+        column_data: ``split`` / ``phased``: the rows the new column imitates: ``current`` (the
+            task's own rows) | ``all`` (the whole batch, history included, as PEN).
+        gate_phase: ``phased``: the share of a task's steps that train the gate (the last ones).
+        reset_gate: re-initialise the gate before every task after the first (zero weights,
+            equal old shares, ``policy.new_expert_prior`` for the new expert), as the authors'
+            code builds a new gate per task.
+        entropy_weight: weight β of ``loss_gate_entropy`` = β · mean gate entropy (eqs. 16–17):
+            β > 0 makes the gate sparser (lower entropy), β < 0 smoother; 0 is off.
         least_squares: after gradient training, apply eq. 14's least-squares step to the new
             expert's output layer on ``least_squares_samples`` samples of W̃_i, then freeze.
         least_squares_samples: batch size of that step.
@@ -37,6 +67,10 @@ class MoPE(PEN):
     def __init__(
         self,
         loss: str = "weighted",
+        schedule: str = "split",
+        column_data: str = "current",
+        gate_phase: float = 0.3,
+        reset_gate: bool = False,
         entropy_weight: float = 0.0,
         least_squares: bool = False,
         least_squares_samples: int = 4096,
@@ -45,28 +79,83 @@ class MoPE(PEN):
     ) -> None:
         super().__init__(**kwargs)
         self.loss_kind = check_choice(loss, MOPE_LOSSES, "method.loss")
+        self.schedule = check_choice(schedule, SCHEDULES, "method.schedule")
+        self.column_data = check_choice(column_data, COLUMN_DATA, "method.column_data")
+        require(isinstance(gate_phase, (int, float)) and 0.0 < gate_phase < 1.0, "method.gate_phase",
+                f"got {gate_phase!r}; the gate's share of a task's steps must be in (0, 1)")
+        self.gate_phase = float(gate_phase)
+        self.reset_gate = bool(reset_gate)
+        require(isinstance(entropy_weight, (int, float)) and not isinstance(entropy_weight, bool),
+                "method.entropy_weight", f"got {entropy_weight!r}; give a number (> 0 sparser, < 0 smoother, 0 off)")
         self.entropy_weight = float(entropy_weight)
         self.least_squares, self.least_squares_samples, self.ridge = least_squares, int(least_squares_samples), ridge
         self._source: DataSource | None = None
+        self._task, self._step, self._column_steps, self._last_phase = 0, 0, None, "all"
 
+    # --- training ---------------------------------------------------------------------
     def before_task(self, task_id: int, policy: nn.Module) -> nn.Module:
         require(hasattr(unwrap(policy), "gate"), "method.policy", "MoPE mixes experts with a gate: use policy=mope")
-        return super().before_task(task_id, policy)
+        self._task = task_id
+        policy = super().before_task(task_id, policy)
+        if self.reset_gate and task_id > 0:
+            unwrap(policy).gate.reset()
+        return policy
+
+    def begin_fit(self, steps: int) -> None:
+        self._step = 0
+        self._column_steps = int(round(steps * (1.0 - self.gate_phase))) if self.schedule == "phased" else None
 
     def train_data(self, task_id: int, current: DataSource, history: DataSource | None) -> DataSource:
         self._source = super().train_data(task_id, current, history)
         return self._source
 
+    def phase(self, num_experts: int) -> str:
+        """What the current step trains: ``all`` (joint), ``both`` (split), ``column`` or ``gate``."""
+        if self.schedule == "joint":
+            return "all"
+        if num_experts == 1:
+            return "column"  # one expert: its weight is 1, there is no gate to train
+        if self.schedule == "split":
+            return "both"
+        return "column" if self._column_steps is None or self._step < self._column_steps else "gate"
+
     def loss(self, batch, output, policy) -> dict[str, torch.Tensor]:
-        if self.loss_kind == "mixed":
-            return super().loss(batch, output, policy)
-        per_expert = self.imitation_error(output.get("expert_actions"), batch)  # [B, M]
-        return {"loss_bc": (output.get("gate_weights") * per_expert).sum(-1).mean()}
+        weights, experts = output.get("gate_weights"), output.get("expert_actions")
+        phase = self._last_phase = self.phase(weights.shape[-1])
+        self._step += 1
+        if phase == "all":
+            if self.loss_kind == "mixed":
+                return super().loss(batch, output, policy)
+            per_expert = self.imitation_error(experts, batch)  # [B, M]
+            return {"loss_bc": (weights * per_expert).sum(-1).mean()}
+        out = {}
+        if phase in ("column", "both"):
+            out["loss_bc"] = self._column_loss(batch, experts[..., -1, :])
+        if phase in ("gate", "both"):
+            out["loss_gate"] = self._gate_loss(batch, output, policy)
+        return out
+
+    def _column_loss(self, batch, action: torch.Tensor) -> torch.Tensor:
+        """The new column's own imitation loss, on the current task's rows (``column_data``)."""
+        error = self.imitation_error(action, batch)
+        if self.column_data == "current" and "task_id" in batch.keys():
+            mask = (batch.get("task_id") == self._task).to(error.dtype)
+            return (error * mask).sum() / mask.sum().clamp_min(1.0)
+        return error.mean()
+
+    def _gate_loss(self, batch, output, policy) -> torch.Tensor:
+        """The gate's loss on the experts' detached outputs (eq. 13 or the mixture's MSE)."""
+        weights, experts = output.get("gate_weights"), output.get("expert_actions").detach()
+        if self.loss_kind == "weighted":
+            return (weights * self.imitation_error(experts, batch)).sum(-1).mean()
+        mixed = unwrap(policy).mix_experts(weights, experts, output.get("expert_outputs").detach())
+        return self.imitation_error(mixed, batch).mean()
 
     def extra_losses(self, batch, policy, output) -> dict[str, torch.Tensor]:
-        if self.entropy_weight <= 0:
+        weights = output.get("gate_weights")
+        if self.entropy_weight == 0 or getattr(self, "_last_phase", "all") == "column":
             return {}
-        return {"loss_gate_entropy": self.entropy_weight * gate_entropy(output.get("gate_weights")).mean()}
+        return {"loss_gate_entropy": self.entropy_weight * gate_entropy(weights).mean()}
 
     def after_task(self, task_id: int, policy: nn.Module, data: DataSource) -> None:
         if self.least_squares:

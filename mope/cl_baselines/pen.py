@@ -16,14 +16,15 @@ class PEN(Method):
     Trains on W̃_i = W_i ∪ the reservoir history, like MoPE, so the ablation isolates the gate.
 
     Args:
-        history_ratio: the history's share of each batch (``None``: sample the union uniformly).
+        history_ratio: the history's share of each batch (``None``: sample the union uniformly);
+            the config sets it from ``replay.history_share``, shared with ER and MoPE.
         seed: seeds the per-batch split when ``history_ratio`` is ``None``.
         **kwargs: see :class:`~mope.cl_baselines.base.Method`.
     """
 
     default_policy = "pen"
 
-    def __init__(self, history_ratio: float | None = None, seed: int | None = None, **kwargs) -> None:
+    def __init__(self, history_ratio: float | None = 0.5, seed: int | None = None, **kwargs) -> None:
         super().__init__(**kwargs)
         self.history_ratio, self.seed = history_ratio, seed
 

@@ -18,6 +18,8 @@ from mope.modules.progressive import PEN
 from mope.modules.squash import squash_derivative
 
 GATE_INPUTS = ("state", "actions", "both")
+#: Where the squash sits relative to the mixture (see :class:`MoPE`).
+MIXES = ("squashed", "raw")
 
 
 class Gate(nn.Module):
@@ -63,6 +65,18 @@ class Gate(nn.Module):
     def num_experts(self) -> int:
         return self.linear.out_features
 
+    def reset(self) -> None:
+        """Re-initialises the gate for a new task (the authors' code builds a new gate per task):
+        zero weights; equal biases for the old experts and ``new_expert_prior`` of the bias-only
+        softmax mass for the newest (an equal share when it is ``None``)."""
+        with torch.no_grad():
+            self.linear.weight.zero_()
+            self.linear.bias.zero_()
+            n = self.num_experts
+            if n > 1 and self.new_expert_prior is not None:
+                p = self.new_expert_prior
+                self.linear.bias[-1] = math.log(n - 1) + math.log(p / (1.0 - p))
+
     def add_expert(self) -> None:
         """Adds one output; old rows are kept, the new row has zero weights and a bias that
         gives the new expert ``new_expert_prior`` of the bias-only softmax mass."""
@@ -95,8 +109,9 @@ class MoPE(PEN):
     """Progressive columns whose squashed actions are mixed by a softmax gate (eq. 12): PEN's
     columns plus the gate (PEN's ``freeze`` leaves the gate trainable).
 
-    ``forward`` returns ``(action, gate_weights, expert_actions)``; as a policy it writes them
-    to ``action``, ``gate_weights`` and ``expert_actions`` (the per-expert actions eq. 13 needs).
+    ``forward`` returns ``(action, gate_weights, expert_actions, expert_outputs)``; as a policy it
+    writes them to ``action``, ``gate_weights``, ``expert_actions`` (each expert's squashed action,
+    what eq. 13 compares) and ``expert_outputs`` (each expert's linear output, before the squash).
 
     Args:
         obs_dim: observation size (from the env spec).
@@ -104,12 +119,15 @@ class MoPE(PEN):
         hidden_sizes: hidden widths of every column.
         num_experts: experts to start with.
         gate_input: ``state`` (paper) | ``actions`` (authors' code) | ``both``.
-        squash: ``tanh`` | ``clamp`` | ``none``, applied to each expert's output before mixing,
-            so the convex mixture stays in [-1, 1].
+        squash: ``tanh`` | ``clamp`` | ``none``.
+        mix: where the squash sits. ``squashed`` (default): each expert's output is squashed, then
+            the squashed actions are mixed (the convex mixture stays in [-1, 1]). ``raw`` (the
+            authors' code): the experts' linear outputs are mixed, then the mixture is squashed;
+            ``expert_actions`` are still each expert's squashed output (what eq. 13 compares).
         new_expert_prior: see :class:`Gate`.
     """
 
-    out_keys = ("action", "gate_weights", "expert_actions")
+    out_keys = ("action", "gate_weights", "expert_actions", "expert_outputs")
 
     def __init__(
         self,
@@ -120,8 +138,10 @@ class MoPE(PEN):
         gate_input: str = "state",
         squash: str = "tanh",
         new_expert_prior: float | None = None,
+        mix: str = "squashed",
     ) -> None:
         super().__init__(obs_dim, action_dim, hidden_sizes, num_experts, squash)
+        self.mix = check_choice(mix, MIXES, "policy.mix")
         self.gate = Gate(obs_dim, action_dim, num_experts, gate_input, new_expert_prior)
 
     def add_expert(self) -> int:
@@ -130,10 +150,17 @@ class MoPE(PEN):
         return super().add_expert()
 
     def forward(self, observation: torch.Tensor):
-        expert_actions = self._squash(self.columns(observation))
-        weights = self.gate(observation, expert_actions)
-        action = (weights.unsqueeze(-1) * expert_actions).sum(-2)
-        return action, weights, expert_actions
+        raw = self.columns(observation)
+        expert_actions = self._squash(raw)
+        weights = self.gate(observation, expert_actions if self.mix == "squashed" else raw)
+        return self.mix_experts(weights, expert_actions, raw), weights, expert_actions, raw
+
+    def mix_experts(self, weights: torch.Tensor, expert_actions: torch.Tensor, expert_outputs: torch.Tensor) -> torch.Tensor:
+        """The mixed action (eq. 12) from gate weights ``[..., M]`` and the experts' squashed
+        actions / linear outputs ``[..., M, A]`` (so a loss can mix detached experts)."""
+        if self.mix == "squashed":
+            return (weights.unsqueeze(-1) * expert_actions).sum(-2)
+        return self._squash((weights.unsqueeze(-1) * expert_outputs).sum(-2))
 
 
 @torch.no_grad()
@@ -163,6 +190,7 @@ def least_squares_output_update(
     Returns:
         The mixed-action MSE (sum over action dims, mean over the batch) after the update.
     """
+    require(net.mix == "squashed", "policy.mix", "the least-squares step (eq. 14) needs policy.mix=squashed")
     n = net.num_experts
     m = expert % n
     layer = net.columns.columns[m][-1]
@@ -185,5 +213,5 @@ def least_squares_output_update(
         delta = torch.linalg.solve(a.T @ a + ridge * eye, a.T @ residual[:, d])
         layer.weight[d] += delta[:-1]
         layer.bias[d] += delta[-1]
-    action, _, _ = net(observation)
+    action = net(observation)[0]
     return (action - target).pow(2).sum(-1).mean()

@@ -163,10 +163,18 @@ class ContinualReplay:
         seed: base seed of every buffer's generator (task ``i`` uses ``seed + 1 + i``).
         device: where the history lives and where task data is moved (``None``: task data stays
             where it is, e.g. memory-mapped on disk; the history is then on the CPU).
+        history_share: ``replay.history_share``, kept for the record (methods get it as their
+            ``history_ratio`` through the config).
     """
 
-    def __init__(self, history_size: int, seed: int = 0, device: str | torch.device | None = None) -> None:
+    def __init__(self, history_size: int, seed: int = 0, device: str | torch.device | None = None,
+                 history_share: float | None = None) -> None:
+        require(history_share is None or 0.0 <= history_share <= 1.0, "replay.history_share",
+                f"must be null (sample the union) or in [0, 1], got {history_share}")
         self.seed, self.device = int(seed), device
+        #: The history's share of a batch that replaying methods use (``replay.history_share``;
+        #: they read it through their ``history_ratio``).
+        self.history_share = history_share
         self.history = make_reservoir_buffer(history_size, seed=self.seed, device=device or "cpu")
         self.tasks: dict[int, TensorDictReplayBuffer] = {}
 
