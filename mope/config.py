@@ -7,12 +7,10 @@ from typing import Any, Iterable, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
+from mope.errors import ConfigError
+
 #: The repository's Hydra config folder (``conf/``), next to the ``mope`` package.
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
-
-
-class ConfigError(ValueError):
-    """A config value is wrong. The message names the key, what was wrong and what to do."""
 
 
 def require(condition: bool, key: str, message: str) -> None:

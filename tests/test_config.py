@@ -23,13 +23,20 @@ def test_default_config_composes_with_every_scenario():
     assert cfg.hydra.run.dir.startswith("runs/")
 
 
-@pytest.mark.parametrize("group,option", [(g, o) for g, opts in GROUPS.items() for o in opts])
+@pytest.mark.parametrize("group,option", [(g, o) for g, opts in GROUPS.items() for o in opts if o != "none"])
 def test_every_group_option_composes(group, option):
     cfg = compose([f"{group}={option}"])
     assert cfg[group] is not None
 
 
-@pytest.mark.parametrize("group,option", [("logger", o) for o in GROUPS["logger"]])
+def test_logger_none_turns_logging_off(tmp_path):
+    from mope.logging import make_logger
+
+    cfg = compose(["logger=none"])
+    assert cfg.logger is None and make_logger(cfg, tmp_path, exp_name="t") is None
+
+
+@pytest.mark.parametrize("group,option", [("logger", o) for o in GROUPS["logger"] if o != "none"])
 def test_every_logger_writes_under_the_run_dir(tmp_path, group, option):
     from mope.logging import make_logger
 

@@ -100,18 +100,14 @@ def save_policy(path: str | Path, actor: torch.nn.Module, *, obs_dim: int, actio
     }, path)
 
 
-def load_policy(path: str | Path):
-    """Rebuilds an expert's actor from its ``policy.pt``.
-
-    Returns:
-        ``(actor, info)``: the ``ProbabilisticActor`` and the file's other fields.
+def load_policy_info(path: str | Path) -> dict:
+    """The fields of an expert's ``policy.pt`` (sizes, config, actor weights), without building the actor.
 
     Raises:
-        FileNotFoundError / ValueError: naming the file when it is missing or not a policy file.
+        FileNotFoundError: naming the file when it is missing.
+        CheckpointError: naming the file when it cannot be read, holds code, or is not a policy file.
     """
-    from torchrl.data import Bounded
-
-    from mope.experts.sac import make_actor
+    from mope.errors import CheckpointError
 
     path = Path(path)
     if not path.is_file():
@@ -119,9 +115,32 @@ def load_policy(path: str | Path):
     try:
         info = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 — any unreadable file gets the same clear message
-        raise ValueError(f"expert policy {path} cannot be read ({exc}); retrain or restore it") from exc
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise CheckpointError(f"expert policy {path} cannot be read ({first}); retrain or restore it") from exc
     if not isinstance(info, dict) or info.get("format") != POLICY_FORMAT:
-        raise ValueError(f"{path} is not a mope SAC policy file (expected format {POLICY_FORMAT!r})")
+        raise CheckpointError(f"{path} is not a mope SAC policy file (expected format {POLICY_FORMAT!r})")
+    missing = [k for k in ("actor", "obs_dim", "action_dim", "action_low", "action_high", "hidden", "activation")
+               if k not in info]
+    if missing:
+        raise CheckpointError(f"{path} is not a complete mope SAC policy file (missing {', '.join(missing)})")
+    return info
+
+
+def load_policy(path: str | Path):
+    """Rebuilds an expert's actor from its ``policy.pt``.
+
+    Returns:
+        ``(actor, info)``: the ``ProbabilisticActor`` and the file's other fields.
+
+    Raises:
+        FileNotFoundError / CheckpointError (a ``ValueError``): naming the file when it is missing or
+        not a policy file.
+    """
+    from torchrl.data import Bounded
+
+    from mope.experts.sac import make_actor
+
+    info = load_policy_info(path)
     spec = Bounded(torch.tensor(info["action_low"]), torch.tensor(info["action_high"]), shape=(info["action_dim"],))
     actor = make_actor(info["obs_dim"], spec, info["hidden"], info["activation"])
     actor.load_state_dict(info["actor"])
