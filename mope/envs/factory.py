@@ -25,13 +25,17 @@ def make_gym_env(
     Args:
         scenario: a shipped scenario name (``conf/scenarios/<name>.yaml``), a spec, or a
             ``{"name": ..., **fields}`` mapping.
-        backend: ``metadrive`` or ``highway``.
+        backend: ``metadrive``, ``highway`` or ``toy`` (the 1-D test task; the scenario is ignored).
         split: ``train`` or ``eval`` (which seed range episodes use).
         env_cfg: backend options (``conf/env/<backend>.yaml`` minus ``backend``).
         render_mode: passed to the backend (``topdown`` / ``rgb_array``).
         **overrides: scenario fields to replace when ``scenario`` is a name, e.g. ``traffic_density=0``.
     """
-    check_choice(backend, BACKENDS, "env.backend")
+    check_choice(backend, (*BACKENDS, "toy"), "env.backend")
+    if backend == "toy":  # one task whatever the scenario (conf/env/toy.yaml)
+        from mope.envs.toy import ToyGymEnv, ToyParams
+
+        return ToyGymEnv(ToyParams(**{k: v for k, v in dict(env_cfg or {}).items() if k != "backend"}), split=split)
     if isinstance(scenario, str):
         spec = load_scenario(scenario, overrides)
     elif isinstance(scenario, ScenarioSpec):

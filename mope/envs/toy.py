@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gymnasium as gym
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
@@ -144,3 +146,38 @@ class ToyEnvFactory:
         if self.seed is not None:
             env.set_seed(self.seed)
         return env
+
+
+class ToyGymEnv(gym.Env):
+    """The toy task as a gymnasium env, so closed-loop evaluation (:mod:`mope.eval`) runs on it too
+    (``env=toy stage=continual``). Episode ``k`` (``reset(options={"scenario_seed": k})``) starts
+    where :class:`DriveToTargetEnv` seeded with ``k`` starts; the info carries the outcome keys and a
+    ``route_completion`` (the fraction of the start distance covered)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, params: ToyParams = ToyParams(), split: str = "train"):
+        self.env = DriveToTargetEnv(params, split=split)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(params.obs_dim,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._d0 = 1.0
+
+    def _info(self, td: TensorDictBase) -> dict:
+        info = {k: np.bool_(bool(td.get(k))) for k in OUTCOME_KEYS}
+        d = float(self.env._d.abs())
+        info["route_completion"] = np.float32(1.0 if info["success"] else max(0.0, 1.0 - d / max(self._d0, 1e-6)))
+        return info
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        k = (options or {}).get("scenario_seed", seed)
+        self.env._set_seed(None if k is None else int(k))
+        td = self.env._reset()
+        self._d0 = float(self.env._d.abs())
+        return td.get("observation").numpy(), self._info(td)
+
+    def step(self, action):
+        td = self.env._step(TensorDict(action=torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1),
+                                       batch_size=[]))
+        return (td.get("observation").numpy(), float(td.get("reward")), bool(td.get("terminated")),
+                bool(td.get("truncated")), self._info(td))
