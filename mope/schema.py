@@ -1,0 +1,199 @@
+"""Typed schemas of the stage sections of the config, checked once at start-up (:func:`check_sections`).
+
+Each section a stage reads (``continual``, ``expert``, ``dataset``, ``expert_eval``,
+``expert_select``, ``case_generalization``, ``demo``) has a dataclass here listing every key it may
+hold and its type. ``mope.run.run`` checks the composed config against them before any stage starts,
+so an unknown key (``+continual.step_per_task=10``, a typo that would otherwise run the defaults) or a
+value of the wrong type fails at once, as a :class:`~mope.errors.ConfigError` naming the key. The
+defaults live in the YAML files (``conf/``), not here: the dataclasses only say which keys exist and
+what they hold; the stages' own checks still judge the values (ranges, choices, files).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, List, Optional
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
+
+from mope.errors import ConfigError
+
+
+# ------------------------------------------------------------------------------------- sections
+@dataclass
+class DemoSchema:
+    scenarios: List[str] = field(default_factory=list)
+    episodes: int = 1
+    max_steps: int = 400
+
+
+@dataclass
+class ExpertEvalSchema:
+    policy: Optional[str] = None
+    episodes: int = 100
+    offset: int = 0
+    num_workers: int = 2
+    write_eval_json: bool = True
+
+
+@dataclass
+class ExpertSelectSchema:
+    candidates: int = 4
+    files: Optional[List[str]] = None
+    select_episodes: int = 100
+    report_episodes: int = 100
+    num_workers: int = 2
+    ship: bool = True
+
+
+@dataclass
+class ContinualEvalSchema:
+    episodes: int = 20
+    num_workers: int = 2
+    scenarios: Optional[List[str]] = None
+    initial: bool = True
+
+
+@dataclass
+class ContinualSchema:
+    steps_per_task: int = 5000
+    batch_size: int = 512
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: Optional[float] = None
+    log_every: int = 100
+    out_dir: Optional[str] = None
+    progress: bool = True
+    eval: ContinualEvalSchema = field(default_factory=ContinualEvalSchema)
+
+
+@dataclass
+class ExpertLrSchema:
+    actor: float = 3e-4
+    critic: float = 3e-4
+    alpha: float = 3e-4
+
+
+@dataclass
+class ExpertEvalEverySchema:
+    every_frames: int = 10000
+    episodes: int = 10
+    keep_snapshots: bool = True
+
+
+@dataclass
+class DemonstrationsSchema:
+    episodes: int = 0
+    bc_weight: float = 0.0
+
+
+@dataclass
+class ExpertSchema:
+    out_dir: str = ""
+    frames: int = 300000
+    warmup_frames: int = 5000
+    frames_per_batch: int = 100
+    utd_ratio: float = 1.0
+    num_workers: int = 1
+    batch_size: int = 256
+    buffer_size: int = 300000
+    hidden: List[int] = field(default_factory=list)
+    activation: str = "relu"
+    lr: ExpertLrSchema = field(default_factory=ExpertLrSchema)
+    gamma: float = 0.99
+    tau: float = 0.005
+    alpha_init: float = 1.0
+    target_entropy: Any = "auto"  # "auto" or a number (the trainer's check judges it)
+    update: str = "fused"
+    eval: ExpertEvalEverySchema = field(default_factory=ExpertEvalEverySchema)
+    init_policy: Optional[str] = None
+    critic_pretrain_updates: int = 0
+    demonstrations: DemonstrationsSchema = field(default_factory=DemonstrationsSchema)
+    checkpoint_every_frames: int = 10000
+    log_every_frames: int = 1000
+    train_window: int = 50
+    progress_bar: bool = True
+
+
+@dataclass
+class DatasetSchema:
+    root: str = ""
+    expert: str = "auto"
+    transitions: int = 50000
+    only_success: bool = True
+    noise_std: float = 0.0
+    seed: int = 0
+    max_episodes: int = 2000
+
+
+@dataclass
+class CaseGeneralizationSchema:
+    scenario: str = "urban"
+    iterations: int = 3
+    eval_episodes: int = 50
+    probe_episodes: int = 50
+    failure_window: Optional[int] = None
+    labeler: Any = "shipped"  # `shipped`, a policy.pt path or a {kind: path} mapping
+    renders: int = 2
+    num_workers: int = 2
+
+
+#: Section name -> its schema. ``case_generalization`` exists only under its experiment configs.
+SECTIONS: dict[str, type] = {
+    "demo": DemoSchema,
+    "expert_eval": ExpertEvalSchema,
+    "expert_select": ExpertSelectSchema,
+    "continual": ContinualSchema,
+    "expert": ExpertSchema,
+    "dataset": DatasetSchema,
+    "case_generalization": CaseGeneralizationSchema,
+}
+
+
+# ------------------------------------------------------------------------------------ checking
+def _key_of(section: str, exc: OmegaConfBaseException) -> str:
+    key = getattr(exc, "full_key", None) or getattr(exc, "key", None) or ""
+    return f"{section}.{key}" if key else section
+
+
+def check_section(name: str, node: Any) -> None:
+    """Checks one section against its schema; raises :class:`ConfigError` naming the first bad key."""
+    schema = OmegaConf.structured(SECTIONS[name])
+    if not OmegaConf.is_dict(node) and not isinstance(node, dict):
+        raise ConfigError(f"config key `{name}`: got {node!r}; it must be a section of keys")
+    try:
+        values = OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else dict(node)
+    except OmegaConfBaseException as exc:
+        raise ConfigError(f"config key `{_key_of(name, exc)}`: {_reason(exc)}") from exc
+    try:
+        OmegaConf.merge(schema, values)
+    except ConfigKeyError as exc:
+        key = _key_of(name, exc)
+        parent = key.rsplit(".", 1)[0]
+        known = _known_keys(SECTIONS[name], key[len(name) + 1:].rsplit(".", 1)[0] if "." in key[len(name) + 1:] else "")
+        raise ConfigError(f"config key `{key}`: no such key under `{parent}`; the keys there are "
+                          f"{', '.join(known)} (check the spelling)") from exc
+    except OmegaConfBaseException as exc:
+        raise ConfigError(f"config key `{_key_of(name, exc)}`: {_reason(exc)}") from exc
+
+
+def _known_keys(schema: type, sub: str) -> list[str]:
+    node = OmegaConf.structured(schema)
+    for part in [p for p in sub.split(".") if p]:
+        node = node[part]
+    return sorted(node.keys())
+
+
+def _reason(exc: OmegaConfBaseException) -> str:
+    msg = str(exc).splitlines()[0].strip()
+    return msg or type(exc).__name__
+
+
+def check_sections(cfg: DictConfig) -> None:
+    """Checks every stage section present in ``cfg`` against :data:`SECTIONS`."""
+    for name in SECTIONS:
+        if name in cfg and cfg[name] is not None:
+            check_section(name, cfg[name])
+        elif name != "case_generalization" and name not in cfg:
+            raise ConfigError(f"config key `{name}` is missing; it comes from conf/config.yaml (was it deleted?)")
