@@ -48,20 +48,45 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
+from mope import safe_io
 from mope.config import ConfigError, require, to_container
-from mope.continual import (PolicyActor, _check_same_run, evaluate, learn_task, make_datasets, make_method,
-                            make_replay, output_dir, replay_state, restore_data_state, run_continual)
+from mope.continual import (PolicyActor, _check_same_run, evaluate, learn_task, load_checkpoint, make_datasets,
+                            make_method, make_replay, output_dir, policy_state, replay_state, restore_data_state,
+                            restore_policy, run_continual, save_checkpoint, to_json)
 from mope.envs.scenarios import KINDS, ScenarioSpec, scenario_from_config
+from mope.errors import CheckpointError
 from mope.eval import EpisodeResult, EpisodeRunner
 from mope.experts.evaluate import ExpertActor
 from mope.experts.checkpoint import file_sha256, load_policy
 from mope.io import atomic_write, atomic_write_text
+from mope.seeding import seeded
 
 RESULTS = "results.json"
 #: What a case-generalization iteration records of its evaluation (the report's Fig. 4 reads ``success``).
 OUTCOMES = ("success", "crash", "out_of_road", "timeout", "route_completion", "return_")
 #: ``source`` values of W_k's rows.
 POLICY_STATE, LABELER_STATE = 0, 1
+#: The format of ``datasets/W_<k>.pt`` (tensors only, loaded with ``weights_only=True``).
+AGGREGATED_FORMAT = "mope-aggregated-dataset-v1"
+
+
+def save_aggregated(path: Path, w: TensorDict) -> Path:
+    """Writes W_k (:func:`aggregate`) as tensors, atomically."""
+    return safe_io.save(path, {"format": AGGREGATED_FORMAT, "data": w}, what=path.name)
+
+
+def load_aggregated(path: str | Path) -> TensorDict:
+    """Reads a W_k written by :func:`save_aggregated` (``weights_only``: a file holding code is refused).
+
+    Raises:
+        CheckpointError: naming the file when it is unreadable, holds code, or is of another format.
+    """
+    path = Path(path)
+    fix = f"delete it and the checkpoints from its iteration on ({path.parent.parent / 'checkpoints'}) to redo them"
+    obj = safe_io.load(path, "aggregated dataset", fix)
+    if not isinstance(obj, dict) or obj.get("format") != AGGREGATED_FORMAT or not isinstance(obj.get("data"), TensorDict):
+        raise CheckpointError(f"aggregated dataset {path} is not in format {AGGREGATED_FORMAT!r}; {fix}")
+    return obj["data"]
 
 
 # ------------------------------------------------------------------------------ the loop's parts
@@ -364,18 +389,24 @@ def run_case_generalization(cfg: DictConfig, run_dir: Path) -> dict:
     method, replay = make_method(cfg), make_replay(cfg)
     start = _last_done(ckpt_dir, N) + 1
     if start == 0:
-        state = torch.load(out / "stream" / "checkpoints" / f"task_{T - 1}.pt", weights_only=False)
+        path = out / "stream" / "checkpoints" / f"task_{T - 1}.pt"
+        state = load_checkpoint(path)
         iterations: list[dict] = []
     else:
-        state = torch.load(ckpt_dir / f"iter_{start - 1}.pt", weights_only=False)
-        iterations = json.loads((out / RESULTS).read_text())["iterations"][:start]
+        # The checkpoint holds the results record of its iteration: a kill between it and
+        # results.json (or a missing results.json) loses nothing.
+        path = ckpt_dir / f"iter_{start - 1}.pt"
+        state = load_checkpoint(path, identity)
+        iterations = json.loads(state["results"])["iterations"][:start]
         print(f"resuming {out} at iteration {start}")
-    policy = state["policy"]
+    policy = restore_policy(cfg, state["policy"], path)
+    grown = list(state["policy"]["grown"])
+    obs_dim, action_dim = state["policy"]["obs_dim"], state["policy"]["action_dim"]
     method.load_state_dict(state["method"])
     finished = list(enumerate(datasets))
     for row in iterations:
         if row.get("trained"):
-            w = torch.load(data_dir / f"W_{row['iteration']}.pt", weights_only=False)
+            w = load_aggregated(data_dir / f"W_{row['iteration']}.pt")
             finished.append((T + row["iteration"] - 1, w.select(*_TRAIN_KEYS)))
     restore_data_state(method, replay, finished, state.get("replay"))
 
@@ -405,8 +436,9 @@ def run_case_generalization(cfg: DictConfig, run_dir: Path) -> dict:
                 seeds = probe_seeds(spec, int(cg.probe_episodes), int(cfg.seed), k)
                 method.begin_eval(policy)
                 policy.eval()
-                probes = runner.run(PolicyActor(policy, method), [(spec, s) for s in seeds], record_observations=True,
-                                    split="train", progress=c.progress, desc=f"probe {spec.name} {k}")
+                with seeded(cfg.seed, "eval", "probe", k):
+                    probes = runner.run(PolicyActor(policy, method), [(spec, s) for s in seeds], record_observations=True,
+                                        split="train", progress=c.progress, desc=f"probe {spec.name} {k}")
                 policy.train()
                 failures = [r for r in probes if is_failure(r)]
                 driven = runner.run(labeler, [(spec, r.scenario_seed) for r in failures], record_observations=True,
@@ -421,28 +453,34 @@ def run_case_generalization(cfg: DictConfig, run_dir: Path) -> dict:
                              "labeler_states": int((w["source"] == LABELER_STATE).sum()) if len(w) else 0,
                              "labeler_success": float(np.mean([r.success for r in driven])) if driven else None}
                 if len(w):
-                    atomic_write(data_dir / f"W_{k}.pt", lambda tmp: torch.save(w, tmp))
+                    save_aggregated(data_dir / f"W_{k}.pt", w)
                     policy, stats = learn_task(cfg, T + k - 1, w.select(*_TRAIN_KEYS), policy, method, replay)
+                    grown.append(T + k - 1)
                     data_info["train_stats"] = {"task": tasks[k - 1], **{s: float(v) for s, v in stats.items()}}
-            ev = evaluate(policy, method, runner, [spec], int(cg.eval_episodes), progress=c.progress)[spec.name]
+            with seeded(cfg.seed, "eval", "case", k):
+                ev = evaluate(policy, method, runner, [spec], int(cg.eval_episodes), progress=c.progress)[spec.name]
             atomic_write_text(out / f"episodes_iter_{k}.json", json.dumps(ev["episodes_detail"]))
             iterations.append(_iteration_row(k, ev, data_info))
-            # Checkpoint first, then results: an iterations entry always has its checkpoint.
-            snapshot = {"policy": policy, "method": method.state_dict(), "replay": replay_state(replay), "iteration": k}
-            atomic_write(ckpt_dir / f"iter_{k}.pt", lambda tmp: torch.save(snapshot, tmp))
-            atomic_write_text(out / RESULTS, json.dumps(results(complete=False), indent=1))
+            # Checkpoint first, then results: an iterations entry always has its checkpoint, and
+            # the checkpoint holds the same record.
+            record = to_json(results(complete=False), indent=1)
+            save_checkpoint(ckpt_dir / f"iter_{k}.pt", iteration=k, identity=json.dumps(identity),
+                            policy=policy_state(policy, grown, obs_dim, action_dim), method=method.state_dict(),
+                            replay=replay_state(replay), results=record)
+            atomic_write_text(out / RESULTS, record)
             print(f"iteration {k}: {spec.name} success {ev['success']:.2f} over {ev['episodes']} held-out episodes"
                   + ("" if data_info is None else f"; trained on {data_info['dataset_size']} states from "
                      f"{data_info['failure_cases']}/{cg.probe_episodes} failure cases"))
 
     final = results(complete=True)
     if int(cg.renders) > 0 and N > 0 and iterations[1].get("failures"):
-        first = torch.load(ckpt_dir / "iter_0.pt", weights_only=False)
+        first = load_checkpoint(ckpt_dir / "iter_0.pt", identity)
         before_method = make_method(cfg)
         before_method.load_state_dict(first["method"])
-        final["renders"] = write_renders(out, iterations[1]["failures"][: int(cg.renders)], first["policy"], policy,
+        before = restore_policy(cfg, first["policy"], ckpt_dir / "iter_0.pt")
+        final["renders"] = write_renders(out, iterations[1]["failures"][: int(cg.renders)], before, policy,
                                          before_method, method, spec, backend, env_cfg)
-    atomic_write_text(out / RESULTS, json.dumps(final, indent=1))
+    atomic_write_text(out / RESULTS, to_json(final, indent=1))
     print(f"\n{cfg.method.name} on {backend}, seed {cfg.seed}: {spec.name} success per iteration "
           + ", ".join(f"{it['iteration']}: {it['success']:.2f}" for it in iterations))
     print(f"results: {out / RESULTS}")

@@ -26,13 +26,17 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 from tensordict import TensorDict
 
-from mope import metrics
+from mope import metrics, safe_io
 from mope.config import ConfigError, check_choice, require, to_container
 from mope.envs.scenarios import ScenarioSpec, scenario_from_config
+from mope.errors import CheckpointError
 from mope.eval import EpisodeResult, EpisodeRunner, eval_jobs, summarize
-from mope.io import atomic_write, atomic_write_text
+from mope.io import atomic_write_text
+from mope.seeding import seeded
 
 RESULTS = "results.json"
+#: The format of ``checkpoints/task_<t>.pt`` (tensors and plain data only, loaded with ``weights_only=True``).
+CHECKPOINT_FORMAT = "mope-continual-checkpoint-v2"
 #: Outcome matrices kept per run (rows: after task t; columns: evaluation scenario j).
 MATRICES = ("success", "crash", "out_of_road", "timeout", "route_completion", "return_")
 
@@ -40,8 +44,10 @@ MATRICES = ("success", "crash", "out_of_road", "timeout", "route_completion", "r
 # --------------------------------------------------------------------------- the recipe's parts
 def make_datasets(cfg: DictConfig, tasks: Sequence[str]) -> list[TensorDict]:
     """Each task's expert dataset (collected on first use, reused after), all of one size."""
-    from mope.experts.datasets import dataset_for, load_dataset
+    from mope.experts.datasets import check_expert_for, dataset_for, load_dataset
 
+    for name in tasks:  # every task's expert before the first collection: a wrong one fails at once
+        check_expert_for(cfg, name)
     datasets = []
     for name in tasks:
         data = load_dataset(dataset_for(cfg, name))
@@ -54,8 +60,10 @@ def make_datasets(cfg: DictConfig, tasks: Sequence[str]) -> list[TensorDict]:
 
 
 def make_policy(cfg: DictConfig, obs_dim: int, action_dim: int):
-    """The policy network of ``cfg.policy`` with sizes from the data."""
-    return instantiate(cfg.policy)(obs_dim=obs_dim, action_dim=action_dim)
+    """The policy network of ``cfg.policy`` with sizes from the data, its initial weights drawn from
+    the ``policy_init`` seed (:mod:`mope.seeding`): the same whatever ran before it."""
+    with seeded(cfg.seed, "policy_init"):
+        return instantiate(cfg.policy)(obs_dim=obs_dim, action_dim=action_dim)
 
 
 def make_method(cfg: DictConfig):
@@ -103,7 +111,7 @@ class PolicyActor:
 
 
 def evaluate(policy, method, runner: EpisodeRunner, specs: Sequence[ScenarioSpec], episodes: int,
-             progress: bool = True) -> dict[str, dict[str, Any]]:
+             progress: bool = True, tasks: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
     """Closed-loop evaluation on every scenario; one evaluation stream per scenario (no task label).
 
     Returns:
@@ -113,7 +121,7 @@ def evaluate(policy, method, runner: EpisodeRunner, specs: Sequence[ScenarioSpec
     policy.eval()
     out = {}
     for spec in specs:
-        method.begin_eval(policy)
+        method.begin_eval(policy, task_hint=(list(tasks).index(spec.name) if tasks and spec.name in tasks else None))
         actor = PolicyActor(policy, method)
         results = runner.run(actor, eval_jobs([spec], episodes), progress=progress, desc=f"eval {spec.name}")
         row = summarize(results)[spec.name]
@@ -146,29 +154,48 @@ def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy, method, replay
         ``(policy, stats)``: the trained policy and :func:`~mope.cl_baselines.fit_task`'s statistics.
     """
     from mope.cl_baselines import fit_task
+    from mope.errors import TrainingError
 
     c = cfg.continual
-    torch.manual_seed(int(cfg.seed) * 1000 + t)
-    current = replay.task_buffer(t, data)
-    policy = method.before_task(t, policy)
-    source = method.train_data(t, current, replay.history if len(replay.history) else None)
-    stats = fit_task(policy, method, source, steps=int(c.steps_per_task), batch_size=int(c.batch_size),
-                     lr=float(c.lr), weight_decay=float(c.weight_decay),
-                     grad_clip=None if c.grad_clip is None else float(c.grad_clip),
-                     log_every=int(c.log_every), log_fn=log_fn)
-    method.after_task(t, policy, current)
-    replay.add_to_history(t)
+    with seeded(cfg.seed, "train", t):
+        current = replay.task_buffer(t, data)
+        policy = method.before_task(t, policy)
+        source = method.train_data(t, current, replay.history if len(replay.history) else None)
+        try:
+            stats = fit_task(policy, method, source, steps=int(c.steps_per_task), batch_size=int(c.batch_size),
+                             lr=float(c.lr), weight_decay=float(c.weight_decay),
+                             grad_clip=None if c.grad_clip is None else float(c.grad_clip),
+                             log_every=int(c.log_every), log_fn=log_fn)
+        except TrainingError as err:
+            raise TrainingError(f"task {t}: {err}") from err
+        method.after_task(t, policy, current)
+        replay.add_to_history(t)
     return policy, stats
 
 
 def replay_state(replay) -> dict:
-    """What a checkpoint keeps of the replay: the reservoir itself and each task buffer's generator.
+    """What a checkpoint keeps of the replay, as tensors: the reservoir's items, its write count and
+    generator, and each task buffer's generator.
 
     Training draws from the reservoir and the task buffers with their own generators, which moves
     them; rebuilding from the datasets alone would give another reservoir and other batches.
     """
-    return {"history": replay.history,
+    h = replay.history
+    n = len(h)
+    return {"history": {"data": h.storage.get(torch.arange(n)).to("cpu") if n else None,
+                        "write_count": int(h._writer._write_count),
+                        "rng": None if h._rng is None else h._rng.get_state()},
             "task_rng": {t: b._rng.get_state() for t, b in replay.tasks.items() if b._rng is not None}}
+
+
+def _restore_history(history, saved: dict) -> None:
+    """Puts :func:`replay_state`'s reservoir back into a fresh (empty) history buffer."""
+    data = saved["data"]
+    if data is not None and len(data):
+        history.storage.set(torch.arange(len(data)), data.to(history.storage.device))
+    history._writer._write_count = int(saved["write_count"])
+    if saved.get("rng") is not None and history._rng is not None:
+        history._rng.set_state(saved["rng"])
 
 
 def restore_data_state(method, replay, finished: Sequence[tuple[int, TensorDict]], saved: dict | None = None) -> None:
@@ -187,9 +214,89 @@ def restore_data_state(method, replay, finished: Sequence[tuple[int, TensorDict]
         if saved is None:
             replay.add_to_history(t)
     if saved is not None:
-        replay.history = saved["history"]
+        _restore_history(replay.history, saved["history"])
         for t, rng_state in saved["task_rng"].items():
             replay.tasks[t]._rng.set_state(rng_state)
+
+
+# ------------------------------------------------------------------------------- checkpoints
+def policy_state(policy, grown: Sequence[int], obs_dim: int, action_dim: int) -> dict:
+    """The policy as data: weights, which parameters train, the modules' scalar attributes (OWL's
+    active head…) and ``grown``, the task ids ``method.before_task`` was called with (in order), from
+    which :func:`restore_policy` rebuilds the grown structure (MoPE / PEN columns, OWL heads)."""
+    attrs = {name: {k: v for k, v in vars(m).items() if not k.startswith("_") and isinstance(v, (bool, int, float, str))}
+             for name, m in policy.named_modules()}
+    return {"weights": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
+            "requires_grad": {k: bool(p.requires_grad) for k, p in policy.named_parameters()},
+            "attributes": attrs, "grown": [int(t) for t in grown], "obs_dim": int(obs_dim), "action_dim": int(action_dim)}
+
+
+def restore_policy(cfg: DictConfig, saved: dict, path: Path):
+    """Rebuilds the policy of :func:`policy_state`: a fresh ``cfg.policy``, grown by replaying a fresh
+    method's ``before_task`` over ``saved["grown"]``, then its weights, trainable flags and attributes.
+
+    Raises:
+        CheckpointError: naming ``path`` when the saved weights do not fit the rebuilt structure.
+    """
+    with torch.random.fork_rng(devices=[]):  # growing draws initial weights, which the saved ones replace
+        policy = make_policy(cfg, saved["obs_dim"], saved["action_dim"])
+        shaper = make_method(cfg)
+        for t in saved["grown"]:
+            policy = shaper.before_task(int(t), policy)
+    try:
+        policy.load_state_dict(saved["weights"])
+    except (RuntimeError, KeyError) as exc:
+        raise CheckpointError(f"checkpoint {path} does not fit the policy this config builds "
+                              f"({str(exc).splitlines()[0]}); delete {path.parent} to start over") from exc
+    params = dict(policy.named_parameters())
+    for k, flag in saved["requires_grad"].items():
+        if k in params:
+            params[k].requires_grad_(flag)
+    modules = dict(policy.named_modules())
+    for name, attrs in saved["attributes"].items():
+        m = modules.get(name)
+        for k, v in attrs.items():
+            if m is not None and k in vars(m) and type(vars(m)[k]) is type(v):
+                setattr(m, k, v)
+    return policy
+
+
+def load_checkpoint(path: Path, identity: dict | None = None) -> dict:
+    """A checkpoint of this module's format (``weights_only``), checked to be of the run ``identity``.
+
+    Raises:
+        CheckpointError: naming the file when it is unreadable, holds code, or is of another format.
+        ConfigError: when it was written by a run with another config.
+    """
+    fix = (f"delete it (and any later task_*.pt / iter_*.pt) to resume from the one before, or delete "
+           f"{path.parent.parent} to start over (a checkpoint from a mope before tensor-only checkpoints "
+           "cannot be resumed)")
+    state = safe_io.load(path, "checkpoint", fix)
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        got = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(f"checkpoint {path} has format {got!r}, not {CHECKPOINT_FORMAT!r}; {fix}")
+    if identity is not None:
+        _check_identity(path, json.loads(state["identity"]), identity)
+    return state
+
+
+def save_checkpoint(path: Path, **state: Any) -> None:
+    """Writes a checkpoint (tensors and plain data, atomically; see :func:`load_checkpoint`)."""
+    safe_io.save(path, {"format": CHECKPOINT_FORMAT, **state}, what=path.name)
+
+
+def to_json(obj: Any, **kw: Any) -> str:
+    """``json.dumps`` with NaN / inf written as ``null``, so the file is always valid JSON."""
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+
+    return json.dumps(clean(obj), allow_nan=False, **kw)
 
 
 # ------------------------------------------------------------------------------ results on disk
@@ -239,9 +346,18 @@ def check_continual_config(cfg: DictConfig) -> None:
     for key in ("steps_per_task", "batch_size"):
         v = c[key]
         require(isinstance(v, int) and v > 0, f"continual.{key}", f"got {v!r}; it must be a positive integer")
-    require(c.lr > 0, "continual.lr", f"got {c.lr}; it must be > 0")
+    require(isinstance(c.log_every, int) and not isinstance(c.log_every, bool) and c.log_every > 0,
+            "continual.log_every", f"got {c.log_every!r}; it must be a positive integer (steps between two log lines)")
+    number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)  # noqa: E731
+    require(number(c.lr) and c.lr > 0, "continual.lr", f"got {c.lr!r}; it must be a number > 0")
+    require(number(c.weight_decay) and c.weight_decay >= 0, "continual.weight_decay",
+            f"got {c.weight_decay!r}; it must be a number >= 0")
+    require(c.grad_clip is None or (number(c.grad_clip) and c.grad_clip > 0), "continual.grad_clip",
+            f"got {c.grad_clip!r}; it must be a number > 0 (the largest gradient norm) or null (no clipping)")
     require(isinstance(c.eval.episodes, int) and c.eval.episodes >= 0, "continual.eval.episodes",
             f"got {c.eval.episodes!r}; it must be an integer >= 0")
+    require(isinstance(c.eval.num_workers, int) and not isinstance(c.eval.num_workers, bool) and c.eval.num_workers >= 0,
+            "continual.eval.num_workers", f"got {c.eval.num_workers!r}; it must be an integer >= 0 (0: in this process)")
     for name in c.eval.scenarios or []:
         check_choice(name, list(cfg.scenarios.keys()), "continual.eval.scenarios")
 
@@ -269,6 +385,9 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
                 "continual": {k: v for k, v in to_container(c).items() if k not in ("out_dir", "progress")},
                 "env": to_container(cfg.env), "seed": int(cfg.seed)}
     _check_same_run(out, identity)
+    T = len(tasks)
+    start = _last_finished(ckpt_dir, T) + 1
+    state = load_checkpoint(ckpt_dir / f"task_{start - 1}.pt", identity) if start > 0 else None
 
     datasets = make_datasets(cfg, tasks)
     obs_dim, action_dim = datasets[0]["observation"].shape[-1], datasets[0]["action"].shape[-1]
@@ -279,20 +398,26 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
     env_cfg = to_container(cfg.env)
     backend = env_cfg.pop("backend")
 
-    T, J = len(tasks), len(eval_names)
+    J = len(eval_names)
     mats = {k: np.full((T, J), np.nan) for k in MATRICES}
     gates: dict[str, list] = {}
     R_init = None
     task_stats: list[dict] = []
 
-    start = _last_finished(ckpt_dir, T) + 1
-    if start > 0:
-        state = torch.load(ckpt_dir / f"task_{start - 1}.pt", weights_only=False)
-        policy = state["policy"]
+    if state is not None:
+        # The checkpoint holds the results record of its task, so a kill between the checkpoint
+        # and results.json (or a missing results.json) loses nothing: results are rebuilt from it.
+        path = ckpt_dir / f"task_{start - 1}.pt"
+        if (state["policy"]["obs_dim"], state["policy"]["action_dim"]) != (obs_dim, action_dim):
+            raise CheckpointError(f"checkpoint {path} is of a policy on obs/action sizes "
+                                  f"{state['policy']['obs_dim']}/{state['policy']['action_dim']}, the datasets give "
+                                  f"{obs_dim}/{action_dim}; delete {out} to start over")
+        policy = restore_policy(cfg, state["policy"], path)
         method.load_state_dict(state["method"])
-        prev = json.loads((out / RESULTS).read_text())
+        prev = json.loads(state["results"])
         for k in MATRICES:
-            mats[k][:start] = np.asarray(prev["matrices"][k], dtype=float)[:start]
+            mats[k][:start] = np.asarray([[np.nan if x is None else x for x in row] for row in prev["matrices"][k]],
+                                         dtype=float)[:start]
         gates, task_stats = prev.get("gates", {}), prev.get("task_stats", [])[:start]
         R_init = None if prev.get("initial") is None else np.asarray(prev["initial"]["success"], dtype=float)
         restore_data_state(method, replay, list(enumerate(datasets[:start])), state.get("replay"))
@@ -313,7 +438,8 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
     step0 = sum(s.get("steps", 0) + s.get("extra_steps", 0) for s in task_stats)
     with EpisodeRunner(backend, env_cfg, int(c.eval.num_workers)) as runner:
         if c.eval.initial and R_init is None and c.eval.episodes > 0 and start == 0:
-            init = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress)
+            with seeded(cfg.seed, "eval", -1):
+                init = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress)
             R_init = np.array([init[n]["success"] for n in eval_names])
         for t in range(start, T):
             def log_fn(step: int, values: dict, _t=t) -> None:
@@ -327,7 +453,8 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
             task_stats.append(stats)
 
             if c.eval.episodes > 0:
-                ev = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress)
+                with seeded(cfg.seed, "eval", t):
+                    ev = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress)
                 for j, name in enumerate(eval_names):
                     for k in MATRICES:
                         mats[k][t, j] = ev[name][k]
@@ -336,16 +463,19 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
                             {"after_task": t, "weights": ev[name]["gate_weights"], "entropy": ev[name]["gate_entropy"]})
                 _log_eval(logger, t, ev, eval_names, mats["success"], tasks)
                 atomic_write_text(out / f"episodes_task_{t}.json", json.dumps({n: ev[n]["episodes_detail"] for n in eval_names}))
-            # Checkpoint first, then results: a results.json row always has its checkpoint.
-            state = {"policy": policy, "method": method.state_dict(), "replay": replay_state(replay), "task": t}
-            atomic_write(ckpt_dir / f"task_{t}.pt", lambda tmp: torch.save(state, tmp))
-            atomic_write_text(out / RESULTS, json.dumps(results(complete=t == T - 1), indent=1))
+            # Checkpoint first, then results: a results.json row always has its checkpoint, and the
+            # checkpoint holds the same record, so resuming after a kill between the two rebuilds it.
+            record = to_json(results(complete=t == T - 1), indent=1)
+            save_checkpoint(ckpt_dir / f"task_{t}.pt", task=t, identity=json.dumps(identity),
+                            policy=policy_state(policy, range(t + 1), obs_dim, action_dim),
+                            method=method.state_dict(), replay=replay_state(replay), results=record)
+            atomic_write_text(out / RESULTS, record)
             atomic_write_text(out / "success_matrix.csv", _matrix_csv(eval_names, tasks, mats["success"]))
             print(f"task {t} ({tasks[t]}) trained: {stats['steps']:.0f} steps, loss_bc {stats.get('loss_bc', float('nan')):.4f}; "
                   + ", ".join(f"{n} {mats['success'][t, j]:.2f}" for j, n in enumerate(eval_names)))
 
     final = results(complete=True)
-    atomic_write_text(out / RESULTS, json.dumps(final, indent=1))
+    atomic_write_text(out / RESULTS, to_json(final, indent=1))
     atomic_write_text(out / "success_matrix.csv", _matrix_csv(eval_names, tasks, mats["success"]))
     print(f"\n{cfg.method.name} on {backend}, seed {cfg.seed}: success matrix R[t, j] ({c.eval.episodes} held-out episodes each)")
     print(format_matrix(eval_names, tasks, mats["success"]))
@@ -387,14 +517,37 @@ def _last_finished(ckpt_dir: Path, T: int) -> int:
     return done
 
 
-def _check_same_run(out: Path, identity: dict) -> None:
-    """Refuses to resume a folder written by a different config (it would mix two runs' results)."""
-    path = out / RESULTS
+def read_results(path: Path) -> dict | None:
+    """A ``results.json`` (``None`` when there is none).
+
+    Raises:
+        CheckpointError: naming the file when it is not valid JSON, with what to do.
+    """
     if not path.is_file():
-        return
-    prev = json.loads(path.read_text()).get("identity")
-    if prev is not None and prev != json.loads(json.dumps(identity)):
-        diff = sorted(k for k in set(prev) | set(identity) if prev.get(k) != json.loads(json.dumps(identity)).get(k))
+        return None
+    try:
+        prev = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path} is not valid JSON ({exc}); delete it: rerunning rebuilds it from "
+                              f"{path.parent / 'checkpoints'} (or starts over if there are none)") from exc
+    if not isinstance(prev, dict):
+        raise CheckpointError(f"{path} does not hold a results record; delete it: rerunning rebuilds it from "
+                              f"{path.parent / 'checkpoints'}")
+    return prev
+
+
+def _check_identity(path: Path, prev: dict | None, identity: dict) -> None:
+    now = json.loads(json.dumps(identity))
+    if prev is not None and prev != now:
+        diff = sorted(k for k in set(prev) | set(now) if prev.get(k) != now.get(k))
         raise ConfigError(
             f"{path} was written by a run with a different config (differs in: {', '.join(diff)}); "
             "set `continual.out_dir` to a new folder, or delete that folder to start over")
+
+
+def _check_same_run(out: Path, identity: dict) -> None:
+    """Refuses to resume a folder written by a different config (it would mix two runs' results)."""
+    path = out / RESULTS
+    prev = read_results(path)
+    if prev is not None:
+        _check_identity(path, prev.get("identity"), identity)

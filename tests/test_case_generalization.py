@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from mope.case_generalization import (LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, aggregate, check_config,
-                                      is_failure, labeler_paths, make_labeler, probe_seeds, run_case_generalization)
+                                      is_failure, labeler_paths, load_aggregated, make_labeler, probe_seeds,
+                                      run_case_generalization)
 from mope.config import ConfigError, compose
 from mope.envs.scenarios import scenario_from_config
 from mope.eval import EpisodeResult, EpisodeRunner
@@ -221,18 +222,20 @@ def test_mope_iterations_grow_an_expert_each_and_aggregate_visited_failure_state
         it = its[k]
         assert all(s in spec.train_seeds and s not in spec.eval_seeds for s in it["probe_seeds"])
         assert it["failure_cases"] > 0 and set(it["failure_seeds"]) <= set(it["probe_seeds"])
-        w = torch.load(out / "datasets" / f"W_{k}.pt", weights_only=False)
+        w = load_aggregated(out / "datasets" / f"W_{k}.pt")
         assert len(w) == it["dataset_size"] == it["policy_states"] + it["labeler_states"]
         assert torch.equal(w["action"], labeler.label(w["observation"])["action"])
         # The policy rows are the states π_{k-1} visited on its failure seeds: replay them.
-        prev = torch.load(out / "checkpoints" / f"iter_{k - 1}.pt", weights_only=False)
-        from mope.continual import PolicyActor, make_method
+        from mope.continual import PolicyActor, load_checkpoint, make_method, restore_policy
 
+        path = out / "checkpoints" / f"iter_{k - 1}.pt"
+        prev = load_checkpoint(path)
         method = make_method(cfg)
         method.load_state_dict(prev["method"])
-        prev["policy"].eval()
+        prev_policy = restore_policy(cfg, prev["policy"], path)
+        prev_policy.eval()
         with EpisodeRunner("metadrive", num_workers=0) as runner:
-            seen = runner.run(PolicyActor(prev["policy"], method), [(spec, s) for s in it["failure_seeds"]],
+            seen = runner.run(PolicyActor(prev_policy, method), [(spec, s) for s in it["failure_seeds"]],
                               record_observations=True, split="train", progress=False)
         visited = torch.as_tensor(np.concatenate([r.observations for r in seen]))
         assert torch.equal(w["observation"][w["source"] == POLICY_STATE], visited)

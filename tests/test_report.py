@@ -272,7 +272,7 @@ def test_smoke_case_generalization_with_the_routed_labeler_then_report(tmp_path,
     state to (random stand-in) experts by segment; then Fig. 4 from the report."""
     import torch
 
-    from mope.case_generalization import RoutedLabeler
+    from mope.case_generalization import RoutedLabeler, load_aggregated
     from mope.envs.scenarios import KINDS
     from mope.run import run
 
@@ -295,7 +295,7 @@ def test_smoke_case_generalization_with_the_routed_labeler_then_report(tmp_path,
     assert res["complete"] and res["experiment"] == experiment and len(res["iterations"]) == 2
     it = res["iterations"][1]
     assert it["trained"] and it["dataset_size"] > 0
-    w = torch.load(f"{runs}/continual/{experiment}/metadrive/paper/mope/seed=0/datasets/W_1.pt", weights_only=False)
+    w = load_aggregated(f"{runs}/continual/{experiment}/metadrive/paper/mope/seed=0/datasets/W_1.pt")
     segs = [KINDS[c] for c in w["segment"].tolist()]
     assert set(segs) <= set(kinds)
     assert torch.equal(w["action"], RoutedLabeler(paths).label(w["observation"], segs)["action"])

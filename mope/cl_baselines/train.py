@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections import defaultdict
 from typing import Callable
@@ -12,6 +13,7 @@ from torch import nn
 
 from mope.cl_baselines.base import Method
 from mope.config import require
+from mope.errors import TrainingError
 from mope.replay.buffers import DataSource
 
 
@@ -96,6 +98,9 @@ def fit_task(
     Returns:
         ``steps`` and ``extra_steps`` (Γ), ``loss_*`` means over the last ``log_every`` steps,
         ``output_difference`` (when Γ is on), ``seconds`` and ``samples_per_s``.
+
+    Raises:
+        TrainingError: a loss term is NaN or infinite (named with the step), before it is applied.
     """
     params = [p for p in policy.parameters() if p.requires_grad]
     require(len(params) > 0, "policy", "no trainable parameters (was everything frozen?)")
@@ -110,15 +115,22 @@ def fit_task(
             output = forward(policy, batch)
             losses = {**method.loss(batch, output, policy), **method.extra_losses(batch, policy, output)}
             total = sum(v for k, v in losses.items() if k.startswith("loss"))
+            values = {k: float(v.detach()) for k, v in losses.items()}
+            values["loss"] = float(total.detach())
+            bad = [k for k, v in values.items() if k.startswith("loss") and not math.isfinite(v)]
+            if bad:  # stop before the step: one NaN would turn every parameter NaN
+                raise TrainingError(
+                    f"{bad[0]} is {values[bad[0]]} at training step {state['step'] + 1}; the parameters were "
+                    "not updated with it; check the dataset for extreme values, lower continual.lr or set "
+                    "continual.grad_clip")
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             if grad_clip is not None:
                 torch.nn.utils.clip_grad_norm_(params, grad_clip)
             optimizer.step()
             state["step"] += 1
-            for k, v in losses.items():
-                window[k].append(float(v.detach()))
-            window["loss"].append(float(total.detach()))
+            for k, v in values.items():
+                window[k].append(v)
             if state["step"] % log_every == 0:
                 last.clear()
                 last.update({k: sum(v) / len(v) for k, v in window.items()})

@@ -33,7 +33,8 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from mope.config import require, to_container
-from mope.experts.checkpoint import config_hash, file_sha256, load_policy
+from mope.errors import DatasetError
+from mope.experts.checkpoint import config_hash, file_sha256, load_policy, load_policy_info
 
 FORMAT = "mope-expert-dataset-v1"
 #: Per-transition keys and their trailing shapes (``obs`` / ``act`` stand for the dims in meta.json).
@@ -41,10 +42,6 @@ KEYS = {
     "observation": ("obs",), "action": ("act",), "action_loc": ("act",), "action_scale": ("act",),
     "reward": (1,), "done": (1,), "success": (), "episode": (), "scenario": (),
 }
-
-
-class DatasetError(ValueError):
-    """A dataset on disk is missing, truncated or does not match what is asked of it."""
 
 
 # ------------------------------------------------------------------------------------- config
@@ -120,6 +117,41 @@ def expert_policy_path(cfg: DictConfig, scenario: str | None = None) -> Path:
         f"env={cfg.env.backend}`, or set dataset.expert to one of {', '.join(EXPERT_CHOICES)} or a policy.pt path")
 
 
+def env_sizes(cfg: DictConfig) -> tuple[int, int]:
+    """``(obs_dim, action_dim)`` of ``cfg.env``'s observations and actions (no simulator started)."""
+    if cfg.env.backend == "toy":
+        return int(cfg.env.obs_dim), 1
+    from mope.envs.layout import ACTION_DIM, OBS_DIM
+
+    return OBS_DIM, ACTION_DIM
+
+
+def check_expert_for(cfg: DictConfig, scenario: str | None = None) -> Path | None:
+    """Start-up check of the expert a missing dataset of ``scenario`` would be collected with: it
+    exists, is a policy file, and reads this env's observations and writes its actions.
+
+    Returns:
+        The expert's path (``None`` when the dataset is already there: nothing will be collected).
+
+    Raises:
+        FileNotFoundError: naming ``dataset.expert`` when there is no such expert.
+        ConfigError: naming ``dataset.expert`` and the file when its sizes do not fit the env.
+    """
+    from mope.errors import ConfigError
+
+    cfg = for_scenario(cfg, scenario)
+    if dataset_path(cfg).is_dir():
+        return None
+    path = expert_policy_path(cfg)
+    info = load_policy_info(path)
+    obs_dim, action_dim = env_sizes(cfg)
+    if (info["obs_dim"], info["action_dim"]) != (obs_dim, action_dim):
+        raise ConfigError(f"config key `dataset.expert`: {path} reads {info['obs_dim']}-dim observations and writes "
+                          f"{info['action_dim']}-dim actions, but env={cfg.env.backend} has {obs_dim} and {action_dim}; "
+                          f"give an expert trained on env={cfg.env.backend}")
+    return path
+
+
 def dataset_path(cfg: DictConfig, scenario: str | None = None) -> Path:
     """Where the dataset of this config and expert lives (whether or not it exists yet)."""
     cfg = for_scenario(cfg, scenario)
@@ -154,11 +186,20 @@ def collect(cfg: DictConfig, out_dir: Path) -> dict:
     Returns:
         The dataset's ``meta.json`` content.
     """
-    from mope.experts.trainer import episode_cap, make_isolated_env
+    from mope.seeding import seeded
 
     ds = cfg.dataset
     check_dataset_config(ds)
-    expert_path = expert_policy_path(cfg)
+    expert_path = check_expert_for(cfg) or expert_policy_path(cfg)
+    # Collection draws (the expert's noise, loading it) from its own seed, never from the run's RNG.
+    with seeded(int(ds.seed), "collect", cfg.env.backend, cfg.scenario):
+        return _collect(cfg, out_dir, expert_path)
+
+
+def _collect(cfg: DictConfig, out_dir: Path, expert_path: Path) -> dict:
+    from mope.experts.trainer import episode_cap, make_isolated_env
+
+    ds = cfg.dataset
     expert_sha = file_sha256(expert_path)
     actor, info = load_policy(expert_path)
     policy = TensorDictModule(ExpertPolicy(actor, ds.noise_std), in_keys=["observation"],
@@ -301,7 +342,21 @@ def load_dataset(path: str | Path, obs_dim: int | None = None, action_dim: int |
         if list(data[key].shape) != meta["keys"][key]["shape"]:
             raise DatasetError(f"{data_dir / (key + '.memmap')}: shape {list(data[key].shape)} does not match "
                                f"{meta_path} ({meta['keys'][key]['shape']})")
+        check_finite(data[key], data_dir / f"{key}.memmap", path)
     return data
+
+
+def check_finite(values: torch.Tensor, file: Path, folder: Path | None = None) -> None:
+    """Refuses a floating-point tensor with a NaN or an infinity (one bad row would turn every
+    trained parameter NaN); the error names the file, the first bad row and how many there are."""
+    if not values.is_floating_point():
+        return
+    bad = ~torch.isfinite(values)
+    if bad.any():
+        rows = bad.reshape(len(values), -1).any(-1) if values.dim() else bad.reshape(1)
+        first = int(rows.nonzero()[0, 0])
+        raise DatasetError(f"{file} holds non-finite values (NaN or inf) in {int(rows.sum())} of {len(rows)} rows, "
+                           f"the first at row {first}; delete {folder or file} and collect it again")
 
 
 def load_meta(path: str | Path) -> dict:

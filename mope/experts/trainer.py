@@ -35,6 +35,7 @@ from mope.config import ConfigError, check_choice, require, to_container
 from mope.io import atomic_write_text
 from mope.experts.checkpoint import (atomic_torch_save, changed_keys, config_hash, publish_dir,
                                     recover_published, save_policy)
+from mope.experts.buffer_io import load_buffer, save_buffer
 from mope.experts.demos import scripted_demonstrations
 from mope.experts.sac import ACTIVATIONS, BATCH_KEYS, UPDATES, SACUpdater, make_actor, make_loss, make_optimizer, make_qvalue
 
@@ -305,7 +306,7 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
                 f"or delete {ckpt_dir} to start over")
         loss.load_state_dict(state["loss"])
         optimizer.load_state_dict(state["optimizer"])
-        rb.loads(str(ckpt_dir / "buffer"))
+        load_buffer(rb, ckpt_dir / "buffer")  # tensors only (weights_only); never unpickles
         counters.update({k: state["counters"][k] for k in counters})
         window.extend(tuple(r) for r in state["window"])
         eval_history = json.loads(state["eval_history"])
@@ -337,7 +338,7 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
         tmp = out_dir / "checkpoint.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
-        rb.dumps(str(tmp / "buffer"))
+        save_buffer(rb, tmp / "buffer")
         atomic_torch_save({
             "identity_hash": ident_hash, "identity": json.dumps(identity, sort_keys=True),
             "loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
