@@ -30,11 +30,12 @@ def final_success(R) -> float:
 
 
 def forgetting_per_task(R) -> np.ndarray:
-    """Per task j < T−1: success at the end of its own training minus the final success,
-    ``R[j, j] − R[T-1, j]`` (Continual World's forgetting). Empty for a single task."""
+    """Per task j < T−1: the best success on j before the last task minus the final success,
+    ``max_{j <= l < T-1} R[l, j] − R[T-1, j]`` (Chaudhry et al. 2018's forgetting: a task that got
+    better after its own training and then dropped counts the whole drop). Empty for one task."""
     R = _matrix(R)
     T = R.shape[0]
-    return np.array([R[j, j] - R[T - 1, j] for j in range(T - 1)])
+    return np.array([R[j : T - 1, j].max() - R[T - 1, j] for j in range(T - 1)])
 
 
 def forgetting(R) -> float:
@@ -44,9 +45,13 @@ def forgetting(R) -> float:
 
 
 def backward_transfer(R) -> float:
-    """GEM's BWT: ``mean_{j<T-1} (R[T-1, j] − R[j, j])`` (the negative of :func:`forgetting`)."""
-    f = forgetting_per_task(R)
-    return float(-f.mean()) if f.size else float("nan")
+    """GEM's BWT: ``mean_{j<T-1} (R[T-1, j] − R[j, j])``: the final success against the success right
+    after each task's own training (≥ −forgetting; equal when no task improved after its training)."""
+    R = _matrix(R)
+    T = R.shape[0]
+    if T < 2:
+        return float("nan")
+    return float(np.mean([R[T - 1, j] - R[j, j] for j in range(T - 1)]))
 
 
 def auc(curve: Sequence[float]) -> float:

@@ -52,7 +52,7 @@ PAPER_TABLE1: dict[str, dict[str, float]] = {
 }
 PAPER_SCENARIOS = ("intersection", "circular", "roundabout")
 #: Row order of the tables and figures (methods not listed follow, sorted).
-METHOD_ORDER = ("finetune", "joint", "er", "ewc", "owl", "pen", "mope")
+METHOD_ORDER = ("finetune", "joint", "er", "ewc", "owl", "owl (oracle)", "pen", "mope")
 #: Per-run metrics of the table: (results.json key, column title).
 CL_COLUMNS = (("cl/final_success", "average"), ("cl/forgetting", "forgetting"), ("cl/bwt", "BWT"),
               ("cl/fwt", "FWT"))
@@ -75,7 +75,10 @@ class Run:
 
     @property
     def method(self) -> str:
-        return str(self.data.get("method", "?"))
+        """The method's name; OWL's oracle-head reference row is ``owl (oracle)``."""
+        name = str(self.data.get("method", "?"))
+        ident = (self.data.get("identity") or {}).get("method") or {}
+        return f"{name} (oracle)" if ident.get("head_selection") == "oracle" else name
 
     @property
     def seed(self) -> Any:
@@ -262,8 +265,12 @@ def final_success(run: Run, scenario: str) -> float:
 
 def run_metrics(run: Run) -> dict[str, float]:
     """The run's CL metrics (0–1 scale): as stored in ``results.json``, recomputed where missing."""
-    stored = run.data.get("metrics") or {}
+    stored = dict(run.data.get("metrics") or {})
     keys = [k for k, _ in CL_COLUMNS]
+    # Forgetting and BWT from the matrix itself, so runs written before forgetting became
+    # Chaudhry et al.'s (max over earlier rows) are reported by the same definition.
+    stored.pop("cl/forgetting", None)
+    stored.pop("cl/bwt", None)
     # The loop stores None for an undefined metric, and leaves FWT out without an initial evaluation.
     needed = [k for k in keys if k != "cl/fwt" or (run.data.get("initial") and len(run.tasks) > 1)]
     if all(k in stored for k in needed):

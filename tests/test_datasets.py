@@ -191,3 +191,28 @@ def test_shipped_experts_load_and_match_their_eval_json():
         obs = torch.rand(4, 259)
         td = actor(TensorDict({"observation": obs}, batch_size=[4]))
         assert td["action"].shape == (4, 2) and td["action"].abs().max() <= 1.0
+
+
+def test_dart_collection_labels_the_clean_action_and_executes_the_noisy_one(tmp_path, toy_expert):
+    """DART (``dataset.noise_std``): the env moves by the noisy action, the stored label is the
+    expert's clean mean action. On the toy task the executed action is readable from the next
+    observation: d' = d + max_move · a."""
+    cfg = toy_cfg(tmp_path, toy_expert, "dataset.noise_std=0.3", "dataset.only_success=false",
+                  "dataset.transitions=200")
+    data = load_dataset(dataset_for(cfg), obs_dim=4, action_dim=1)
+    d = data["observation"][:, 0]
+    torch.testing.assert_close(data["action"][:, 0], torch.tanh(-2 * d))  # the clean label, every row
+    same_episode = (data["episode"][1:] == data["episode"][:-1]) & ~data["done"][:-1, 0]
+    executed = ((d[1:] - d[:-1]) / cfg.env.max_move)[same_episode]
+    label = data["action"][:-1, 0][same_episode]
+    assert same_episode.sum() > 50
+    gap = (executed - label).abs()
+    assert float(gap.mean()) > 0.1  # the executed action carries the noise ...
+    assert float((executed - label).std()) == pytest.approx(0.3, abs=0.1)  # ... of about noise_std
+    # without noise the executed action is the label
+    clean = load_dataset(dataset_for(toy_cfg(tmp_path, toy_expert, "dataset.only_success=false",
+                                             "dataset.transitions=200")), obs_dim=4, action_dim=1)
+    dc = clean["observation"][:, 0]
+    same = (clean["episode"][1:] == clean["episode"][:-1]) & ~clean["done"][:-1, 0]
+    torch.testing.assert_close(((dc[1:] - dc[:-1]) / cfg.env.max_move)[same], clean["action"][:-1, 0][same],
+                               atol=1e-5, rtol=1e-5)

@@ -509,3 +509,40 @@ def test_history_share_key_gives_that_share_of_every_batch(method_name):
     shares = [float((source.sample(64)["task_id"] == 0).float().mean()) for _ in range(20)]
     assert all(s == pytest.approx(0.25) for s in shares), shares
     assert compose([f"method={method_name}"]).method.history_ratio == compose([]).replay.history_share
+
+
+def test_owl_oracle_head_selection_drives_each_scenario_with_its_own_head():
+    policy = make_policy("owl", OBS, ACT, hidden_sizes=[8])
+    method = make_method("owl", head_selection="oracle", seed=0)
+    for t in range(3):
+        policy = method.before_task(t, policy)
+    obs = TensorDict({"observation": torch.randn(4, OBS)}, [4])
+    every = policy.module.all_heads(obs["observation"])
+    for task in (0, 1, 2, None):
+        method.begin_eval(policy, task_hint=task)
+        for slot in range(4):
+            method.begin_episode(slot)
+        action = method.act(policy, obs.clone(), slots=[0, 1, 2, 3])["action"]
+        torch.testing.assert_close(action, every[:, 2 if task is None else task])
+    with pytest.raises(ConfigError, match="head_selection"):
+        make_method("owl", head_selection="psychic")
+
+
+def test_joint_from_scratch_reinitialises_before_each_task_and_trains_on_the_union():
+    for from_scratch in (True, False):
+        policy = make_policy("mlp", OBS, ACT, hidden_sizes=[16])
+        method = make_method("joint", from_scratch=from_scratch, seed=0)
+        replay = ContinualReplay(history_size=32, seed=0)
+        after_task0 = None
+        for t in range(2):
+            torch.manual_seed(100 + t)
+            policy = method.before_task(t, policy)
+            if t == 1:  # from scratch: the weights after task 0 are gone before task 1 trains
+                same = all(torch.equal(a, b) for a, b in zip(policy.parameters(), after_task0))
+                assert same is not from_scratch
+            current = replay.task_buffer(t, _buffer(64, shift=float(t), seed=t).sample(64).exclude("index"))
+            source = method.train_data(t, current, replay.history)
+            fit_task(policy, method, source, steps=20, batch_size=16, lr=1e-3)
+            after_task0 = after_task0 or [p.detach().clone() for p in policy.parameters()]
+            replay.add_to_history(t)
+        assert isinstance(source, UnionSource) and len(source.sources) == 2

@@ -29,6 +29,15 @@ def test_forgetting_is_own_end_of_training_minus_final():
     assert metrics.backward_transfer(R) == pytest.approx(-0.25)
 
 
+def test_forgetting_is_the_drop_from_the_best_earlier_row_chaudhry():
+    """Task 0 improves after its own training (0.5 → 0.9) and ends at 0.6: forgetting counts the
+    drop from the best row (0.3), BWT compares with the end of its own training (+0.1)."""
+    R2 = np.array([[0.5, 0.0, 0.0], [0.9, 0.7, 0.0], [0.6, 0.7, 0.8]])
+    np.testing.assert_allclose(metrics.forgetting_per_task(R2), [0.9 - 0.6, 0.7 - 0.7])
+    assert metrics.forgetting(R2) == pytest.approx(0.15)
+    assert metrics.backward_transfer(R2) == pytest.approx(((0.6 - 0.5) + 0.0) / 2)
+
+
 def test_no_forgetting_and_improvement():
     perfect = np.array([[1.0, 0.0], [1.0, 1.0]])
     assert metrics.forgetting(perfect) == 0.0

@@ -13,3 +13,6 @@ target_key: action
 # kl only: action_loc / action_scale are the expert's Gaussian before its tanh (as the datasets store it).
 expert_pre_tanh: true
 seed: ${seed}
+# Re-initialise the policy before every task (joint BC from scratch on the union so far: the
+# imitation ceiling); false continues from the previous task's weights.
+from_scratch: false

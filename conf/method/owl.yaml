@@ -22,4 +22,7 @@ bandit_lr: 1.0
 bandit_decay: 0.9
 bandit_epsilon: 0.1
 bandit_window: 5
+# bandit (OWL: no task label at test time) | oracle (a reference row: each scenario's own head;
+# run it as `method=owl method.head_selection=oracle` beside the bandit row).
+head_selection: bandit
 seed: ${seed}

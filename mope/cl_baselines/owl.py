@@ -14,7 +14,9 @@ import torch
 from torch import nn
 
 from mope.cl_baselines.ewc import EWC
-from mope.config import require
+from mope.config import check_choice, require
+
+HEAD_SELECTIONS = ("bandit", "oracle")
 from mope.modules import unwrap
 from mope.replay.buffers import DataSource
 
@@ -93,6 +95,9 @@ class OWL(EWC):
         bandit_epsilon: :class:`ExpWeights` exploration rate.
         bandit_window: :class:`ExpWeights` feedback window.
         seed: seeds the bandit (each evaluation stream gets ``seed + k``).
+        head_selection: ``bandit`` (the method: no task label at test time) | ``oracle`` (a
+            reference row, not a method: every scenario is driven by its own task's head, the
+            newest head on a scenario that is not a task), so the bandit's cost shows beside it.
         **kwargs: see :class:`~mope.cl_baselines.ewc.EWC`.
     """
 
@@ -105,9 +110,12 @@ class OWL(EWC):
         bandit_epsilon: float = 0.1,
         bandit_window: int = 5,
         seed: int | None = None,
+        head_selection: str = "bandit",
         **kwargs,
     ) -> None:
         super().__init__(**kwargs)
+        self.head_selection = check_choice(head_selection, HEAD_SELECTIONS, "method.head_selection")
+        self._oracle_head: int | None = None
         self.bandit_cfg = dict(lr=bandit_lr, decay=bandit_decay, epsilon=bandit_epsilon, window=bandit_window)
         self.seed = seed
         self.bandit: ExpWeights | None = None
@@ -128,7 +136,10 @@ class OWL(EWC):
             k: p for k, p in unwrap(policy).named_parameters() if k.startswith("trunk.") and p.requires_grad
         }
 
-    def begin_eval(self, policy: nn.Module) -> None:
+    def begin_eval(self, policy: nn.Module, task_hint: int | None = None) -> None:
+        heads = unwrap(policy).num_heads
+        self._oracle_head = (heads - 1 if task_hint is None else min(int(task_hint), heads - 1)) \
+            if self.head_selection == "oracle" else None
         seed = None if self.seed is None else self.seed + self._streams
         self._streams += 1
         self.bandit = ExpWeights(unwrap(policy).num_heads, seed=seed, **self.bandit_cfg)
@@ -150,6 +161,8 @@ class OWL(EWC):
             if slot not in self._arms:
                 self.begin_episode(slot)
         heads = [self._arms[slot] for slot in rows]
+        if self._oracle_head is not None:
+            heads = [self._oracle_head] * len(rows)
         if len(set(heads)) == 1:
             net.set_head(heads[0])
             return policy(tensordict)
