@@ -106,8 +106,10 @@ class Method:
     # --- evaluation ---------------------------------------------------------------------
     # Episodes may run concurrently (``mope.eval`` batches them); ``slot`` names one running
     # episode, never a task.
-    def begin_eval(self, policy: nn.Module) -> None:
-        """A new evaluation stream starts (e.g. the next scenario). No task label is given."""
+    def begin_eval(self, policy: nn.Module, task_hint: int | None = None) -> None:
+        """A new evaluation stream starts (e.g. the next scenario). ``task_hint`` is the index of
+        the scenario's task in the stream (``None``: not a task). Methods must not use it: it
+        exists for oracle reference rows (OWL's ``head_selection=oracle``), labelled as such."""
 
     def begin_episode(self, slot: int = 0) -> None:
         """An episode starts in ``slot``."""

@@ -139,6 +139,7 @@ def fit_task(
                     log_fn(state["step"], {f"train/{k}": v for k, v in last.items()})
 
     start = time.perf_counter()
+    method.begin_fit(steps)
     train_steps(steps)
     stats: dict[str, float] = {"steps": steps, "extra_steps": 0}
     if method.tolerance is not None:
