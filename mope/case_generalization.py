@@ -106,12 +106,18 @@ def check_config(cfg: DictConfig) -> None:
                 f"got {v!r}; it must be a positive integer")
     require(isinstance(cg.renders, int) and cg.renders >= 0, "case_generalization.renders",
             f"got {cg.renders!r}; it must be an integer >= 0 (0: no renders)")
+    require(cfg.env.backend != "toy" or cg.renders == 0, "case_generalization.renders",
+            f"got {cg.renders}; the toy env draws no frames, set case_generalization.renders=0")
+    require(isinstance(cg.num_workers, int) and not isinstance(cg.num_workers, bool) and cg.num_workers >= 0,
+            "case_generalization.num_workers", f"got {cg.num_workers!r}; it must be an integer >= 0 (0: in this process)")
     w = cg.failure_window
     require(w is None or (isinstance(w, int) and w > 0), "case_generalization.failure_window",
             f"got {w!r}; use null (every visited state) or a positive number of final steps")
     spec = scenario_from_config(cfg, cg.scenario)
     require(cg.probe_episodes <= spec.train_seeds.num, "case_generalization.probe_episodes",
             f"{cg.probe_episodes} probes asked but scenarios.{spec.name}.train_seeds holds {spec.train_seeds.num}")
+    require(cg.eval_episodes <= spec.eval_seeds.num, "case_generalization.eval_episodes",
+            f"{cg.eval_episodes} episodes asked but scenarios.{spec.name}.eval_seeds holds {spec.eval_seeds.num}")
     labeler_paths(cfg)
 
 

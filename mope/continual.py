@@ -360,6 +360,10 @@ def check_continual_config(cfg: DictConfig) -> None:
             "continual.eval.num_workers", f"got {c.eval.num_workers!r}; it must be an integer >= 0 (0: in this process)")
     for name in c.eval.scenarios or []:
         check_choice(name, list(cfg.scenarios.keys()), "continual.eval.scenarios")
+    for name in c.eval.scenarios or order:
+        spec = scenario_from_config(cfg, name)
+        require(c.eval.episodes <= spec.eval_seeds.num, "continual.eval.episodes",
+                f"{c.eval.episodes} episodes asked but scenarios.{name}.eval_seeds holds {spec.eval_seeds.num}")
 
 
 def output_dir(cfg: DictConfig, run_dir: Path) -> Path:

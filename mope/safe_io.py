@@ -14,6 +14,7 @@ turns them into tagged plain dicts and :func:`decode` rebuilds them, and only th
 from __future__ import annotations
 
 import pickle
+import re
 import zipfile
 from pathlib import Path
 from typing import Any, Callable
@@ -123,10 +124,18 @@ def tensordict_from_plain(obj: dict) -> TensorDict:
 
 
 def _refusal(exc: Exception) -> str:
-    """The one line of torch's weights-only refusal that says what was refused."""
-    for line in str(exc).splitlines():
-        if "GLOBAL" in line or "Unsupported" in line or "invalid load key" in line:
-            return line.strip().rstrip(".")
+    """What torch's weights-only unpickler refused, in a few words (not its advice on allowing it)."""
+    text = str(exc)
+    found = re.search(r"GLOBAL ([\w.]+)", text)
+    if found:
+        return f"it names {found.group(1)}"
+    for line in text.splitlines():
+        if "Unsupported" in line or "invalid load key" in line:
+            return line.replace("WeightsUnpickler error:", "").strip().rstrip(".")
+    return _first_line(exc)
+
+
+def _first_line(exc: Exception) -> str:
     return (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
 
 
@@ -160,11 +169,11 @@ def load(path: str | Path, what: str = "checkpoint", fix: str = "delete it", mma
         if "GLOBAL" in str(exc):  # an object of some class: unpickling it could run code
             raise CheckpointError(f"{what} {path} was refused: it holds more than tensors and plain data, so "
                                   f"opening it could run code ({_refusal(exc)}); nothing in it was run; {fix}") from exc
-        raise CheckpointError(f"{what} {path} cannot be read: it is damaged or not a file of tensors and plain "
-                              f"data ({_refusal(exc)}); {fix}") from exc
+        raise CheckpointError(f"{what} {path} cannot be read: it is damaged, truncated or not a torch file "
+                              f"({_refusal(exc)}); {fix}") from exc
     except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, KeyError, AttributeError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{what} {path} cannot be read ({first}); {fix}") from exc
+        raise CheckpointError(f"{what} {path} cannot be read: it is damaged, truncated or not a torch file "
+                              f"({_first_line(exc)}); {fix}") from exc
     try:
         return obj if raw else decode(obj)
     except (CheckpointError, KeyError, TypeError, ValueError, AttributeError) as exc:
