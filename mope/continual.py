@@ -5,7 +5,9 @@ reservoir of earlier tasks' data), let the method grow / prepare the policy, tra
 evaluate it closed-loop on every evaluation scenario over held-out seeds. The success matrix
 ``R[t, j]`` (success on scenario j after task t) and the crash / out-of-road matrices are written
 after every task; the policy and the method's state are checkpointed per task, so running the same
-command again resumes at the first unfinished task.
+command again resumes at the first unfinished task. A checkpoint (``checkpoints/task_<t>.pt``) holds
+only tensors and plain data (loaded with ``weights_only=True``: a planted file cannot run code) and
+the results record of its task, from which a resume rebuilds ``results.json``.
 
 The recipe, in order: ``make_datasets → make_policy → make_method → make_replay → make_runner``,
 then the explicit task loop in :func:`run_continual`.

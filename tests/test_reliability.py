@@ -173,6 +173,24 @@ def test_a_torchrl_layout_buffer_resumes_without_opening_its_pickles(tmp_path):
     assert torch.equal(other.storage[:]["next", "reward"], rb.storage[:]["next", "reward"])
 
 
+def test_an_expert_checkpointed_by_torchrl_dumps_resumes(tmp_path, monkeypatch):
+    """An expert run from before the tensor-only buffer (its checkpoint written by TorchRL's dumps,
+    a prefetch.pkl planted beside it) resumes with the new code, and the pickle is never opened."""
+    import mope.experts.trainer as trainer
+
+    monkeypatch.setattr(trainer, "save_buffer", lambda rb, folder: rb.dumps(folder))
+    run(expert_cfg(tmp_path))
+    buf = tmp_path / "expert" / "checkpoint" / "buffer"
+    assert (buf / "storage").is_dir() and not (buf / "buffer.pt").exists()
+    marker = tmp_path / "PWNED"
+    with open(buf / "prefetch.pkl", "wb") as f:
+        pickle.dump(Payload(marker), f)
+    monkeypatch.undo()
+    result = run(expert_cfg(tmp_path, "expert.frames=400"))
+    assert result["frames"] == 400 and not marker.exists()
+    assert (buf / "buffer.pt").is_file()  # re-checkpointed in the new format
+
+
 def test_no_module_loads_torch_files_with_the_full_unpickler():
     hits = [f"{p.relative_to(ROOT)}:{i}" for p in (ROOT / "mope").rglob("*.py")
             for i, line in enumerate(p.read_text().splitlines(), 1) if "weights_only=False" in line]
