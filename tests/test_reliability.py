@@ -425,6 +425,18 @@ def test_a_kill_between_checkpoint_and_results_resumes_to_the_unbroken_results(t
     assert on_disk["complete"] and all(x is not None for row in on_disk["matrices"]["success"] for x in row)
 
 
+@pytest.mark.parametrize("method", ["finetune", "joint", "er", "ewc", "owl", "pen", "mope"])
+def test_every_method_resumes_from_its_tensor_only_checkpoint(tmp_path, toy_expert, method):
+    """Each method's state (EWC's Fisher, OWL's bandit and heads, PEN / MoPE's grown columns) goes
+    through the tensor-only checkpoint and back: a resume from task 0 equals the unbroken run."""
+    cfg = toy(tmp_path, toy_expert, f"method={method}")
+    unbroken = run(cfg)
+    for t in (1, 2):
+        (tmp_path / "run" / "checkpoints" / f"task_{t}.pt").unlink()
+    resumed = run(cfg)
+    assert untimed(resumed) == untimed(unbroken)
+
+
 def test_a_case_generalization_kill_between_checkpoint_and_results_resumes(tmp_path, toy_expert, monkeypatch):
     import mope.case_generalization as cg
 
