@@ -64,6 +64,10 @@ expert_select:
 
 # Names result folders of sweeps; experiment configs set it.
 experiment_name: default
+# Names the method's row in results and reports (default: the method's name). Give variants of
+# one method their own, e.g. `label=mope_joint method.schedule=joint`: the result folder and the
+# report's row follow it.
+label: ${method.name}
 
 # The continual loop (stage=continual, mope/continual.py). The task stream is `tasks.order`
 # (group conf/tasks/: `tasks=reverse`, or `tasks.order=[circular,roundabout]`).
@@ -76,11 +80,14 @@ continual:
   grad_clip: null
   log_every: 100
   # Fixed result folder, so running the same command again resumes at the first unfinished task.
-  out_dir: runs/continual/${experiment_name}/${env.backend}/${tasks.name}/${method.name}/seed=${seed}
+  out_dir: runs/continual/${experiment_name}/${env.backend}/${tasks.name}/${label}/seed=${seed}
   progress: true
   eval:
     # Held-out episodes per scenario after every task (the first `episodes` eval seeds of each scenario).
     episodes: 20
+    # Episodes per scenario after the last task (Table 1's row; null: `episodes`). More here buys
+    # a tighter final number without paying for it after every task.
+    final_episodes: null
     # Simulator worker processes (one env each); actions are batched across them.
     num_workers: 2
     # Scenarios evaluated after every task (null: the task stream's).

@@ -349,6 +349,7 @@ def _iteration_row(k: int, ev: dict, data_info: dict | None) -> dict:
     row = {"iteration": k, **{key: ev[key] for key in OUTCOMES}, "episodes": ev["episodes"]}
     if "gate_weights" in ev:
         row["gate_weights"], row["gate_entropy"] = ev["gate_weights"], ev["gate_entropy"]
+        row["gate_argmax_share"] = ev.get("gate_argmax_share")
     row.update(data_info or {"trained": False, "failure_cases": None, "dataset_size": None})
     return row
 
@@ -423,7 +424,7 @@ def run_case_generalization(cfg: DictConfig, run_dir: Path) -> dict:
         gates = {spec.name: [{"after_task": it["iteration"] - 1, "weights": it["gate_weights"],
                               "entropy": it["gate_entropy"]} for it in iterations[1:] if "gate_weights" in it]}
         return {
-            "format": "mope-continual-v1", "complete": complete, "method": cfg.method.name,
+            "format": "mope-continual-v1", "complete": complete, "method": cfg.method.name, "label": str(cfg.get("label") or cfg.method.name),
             "policy": cfg.policy.name, "seed": int(cfg.seed), "backend": backend, "tasks": tasks,
             "task_order": cfg.tasks.get("name", "custom"), "experiment": cfg.get("experiment_name", "default"),
             "eval_scenarios": [spec.name], "eval_episodes": int(cg.eval_episodes), "matrices": mats,

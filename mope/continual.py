@@ -110,6 +110,8 @@ class PolicyActor:
             g = np.stack(g)
             result.extra["gate_weights"] = g.mean(0).tolist()
             result.extra["gate_entropy"] = float(-(g * np.log(np.clip(g, 1e-12, None))).sum(1).mean())
+            # Steps on which each expert had the largest weight (routing accuracy reads these).
+            result.extra["gate_argmax"] = np.bincount(g.argmax(1), minlength=g.shape[1]).tolist()
 
 
 def evaluate(policy, method, runner: EpisodeRunner, specs: Sequence[ScenarioSpec], episodes: int,
@@ -131,6 +133,8 @@ def evaluate(policy, method, runner: EpisodeRunner, specs: Sequence[ScenarioSpec
         if gates:
             row["gate_weights"] = np.mean(gates, 0).tolist()
             row["gate_entropy"] = float(np.mean([r.extra["gate_entropy"] for r in results]))
+            counts = np.sum([r.extra["gate_argmax"] for r in results if "gate_argmax" in r.extra], 0)
+            row["gate_argmax_share"] = (counts / max(1, counts.sum())).tolist()  # over every step of every episode
         row["episodes_detail"] = [
             dict(seed=r.scenario_seed, success=r.success, crash=r.crash, out_of_road=r.out_of_road,
                  timeout=r.timeout, return_=round(r.return_, 3), length=r.length) for r in results]
@@ -362,10 +366,20 @@ def check_continual_config(cfg: DictConfig) -> None:
             "continual.eval.num_workers", f"got {c.eval.num_workers!r}; it must be an integer >= 0 (0: in this process)")
     for name in c.eval.scenarios or []:
         check_choice(name, list(cfg.scenarios.keys()), "continual.eval.scenarios")
+    final = c.eval.get("final_episodes")
+    require(final is None or (isinstance(final, int) and not isinstance(final, bool) and final >= 0),
+            "continual.eval.final_episodes", f"got {final!r}; it must be null (= continual.eval.episodes) or an integer >= 0")
     for name in c.eval.scenarios or order:
         spec = scenario_from_config(cfg, name)
-        require(c.eval.episodes <= spec.eval_seeds.num, "continual.eval.episodes",
-                f"{c.eval.episodes} episodes asked but scenarios.{name}.eval_seeds holds {spec.eval_seeds.num}")
+        for key, n in (("episodes", c.eval.episodes), ("final_episodes", final or 0)):
+            require(n <= spec.eval_seeds.num, f"continual.eval.{key}",
+                    f"{n} episodes asked but scenarios.{name}.eval_seeds holds {spec.eval_seeds.num}")
+
+
+def eval_episodes(c: DictConfig, last: bool) -> int:
+    """Episodes per scenario of the evaluation after a task (``continual.eval.final_episodes`` for the last)."""
+    final = c.eval.get("final_episodes")
+    return int(final) if last and final is not None else int(c.eval.episodes)
 
 
 def output_dir(cfg: DictConfig, run_dir: Path) -> Path:
@@ -432,6 +446,7 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
     def results(complete: bool) -> dict:
         return {
             "format": "mope-continual-v1", "complete": complete, "method": cfg.method.name,
+            "label": str(cfg.get("label") or cfg.method.name), "final_eval_episodes": eval_episodes(c, last=True),
             "policy": cfg.policy.name, "seed": int(cfg.seed), "backend": backend, "tasks": tasks,
             "task_order": cfg.tasks.get("name", "custom"), "experiment": cfg.get("experiment_name", "default"),
             "eval_scenarios": eval_names, "eval_episodes": int(c.eval.episodes),
@@ -445,7 +460,7 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
     with EpisodeRunner(backend, env_cfg, int(c.eval.num_workers)) as runner:
         if c.eval.initial and R_init is None and c.eval.episodes > 0 and start == 0:
             with seeded(cfg.seed, "eval", -1):
-                init = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress)
+                init = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress, tasks=tasks)
             R_init = np.array([init[n]["success"] for n in eval_names])
         for t in range(start, T):
             def log_fn(step: int, values: dict, _t=t) -> None:
@@ -458,15 +473,17 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
             stats = {"task": tasks[t], **{k: float(v) for k, v in stats.items()}}
             task_stats.append(stats)
 
-            if c.eval.episodes > 0:
+            episodes = eval_episodes(c, last=t == T - 1)
+            if episodes > 0:
                 with seeded(cfg.seed, "eval", t):
-                    ev = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress)
+                    ev = evaluate(policy, method, runner, specs, episodes, progress=c.progress, tasks=tasks)
                 for j, name in enumerate(eval_names):
                     for k in MATRICES:
                         mats[k][t, j] = ev[name][k]
                     if "gate_weights" in ev[name]:
                         gates.setdefault(name, []).append(
-                            {"after_task": t, "weights": ev[name]["gate_weights"], "entropy": ev[name]["gate_entropy"]})
+                            {"after_task": t, "weights": ev[name]["gate_weights"], "entropy": ev[name]["gate_entropy"],
+                             "argmax_share": ev[name]["gate_argmax_share"]})
                 _log_eval(logger, t, ev, eval_names, mats["success"], tasks)
                 atomic_write_text(out / f"episodes_task_{t}.json", json.dumps({n: ev[n]["episodes_detail"] for n in eval_names}))
             # Checkpoint first, then results: a results.json row always has its checkpoint, and the
@@ -483,7 +500,8 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
     final = results(complete=True)
     atomic_write_text(out / RESULTS, to_json(final, indent=1))
     atomic_write_text(out / "success_matrix.csv", _matrix_csv(eval_names, tasks, mats["success"]))
-    print(f"\n{cfg.method.name} on {backend}, seed {cfg.seed}: success matrix R[t, j] ({c.eval.episodes} held-out episodes each)")
+    print(f"\n{cfg.method.name} on {backend}, seed {cfg.seed}: success matrix R[t, j] ({c.eval.episodes} held-out "
+          f"episodes each, {eval_episodes(c, last=True)} after the last task)")
     print(format_matrix(eval_names, tasks, mats["success"]))
     print("  ".join(f"{k} {v:.3f}" for k, v in final["metrics"].items() if v is not None))
     print(f"results: {out / RESULTS}")

@@ -76,7 +76,7 @@ class Run:
     @property
     def method(self) -> str:
         """The method's name; OWL's oracle-head reference row is ``owl (oracle)``."""
-        name = str(self.data.get("method", "?"))
+        name = str(self.data.get("label") or self.data.get("method", "?"))
         ident = (self.data.get("identity") or {}).get("method") or {}
         return f"{name} (oracle)" if ident.get("head_selection") == "oracle" else name
 

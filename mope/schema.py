@@ -50,6 +50,7 @@ class ExpertSelectSchema:
 @dataclass
 class ContinualEvalSchema:
     episodes: int = 20
+    final_episodes: Optional[int] = None
     num_workers: int = 2
     scenarios: Optional[List[str]] = None
     initial: bool = True

@@ -301,3 +301,38 @@ def test_smoke_case_generalization_with_the_routed_labeler_then_report(tmp_path,
     assert torch.equal(w["action"], RoutedLabeler(paths).label(w["observation"], segs)["action"])
     make_report(runs)
     assert (runs / "report" / f"fig4_{experiment}_metadrive.png").is_file()
+
+
+def test_gates_csv_routing_accuracy_and_no_forgetting_table(tmp_path):
+    """gates.csv holds one row per method, phase, scenario and expert; routing accuracy and the
+    own-expert share come from the argmax shares; report.md has R[j, j] against R[T−1, j]."""
+    root = tmp_path / "sa"
+    # after task t, scenario j's argmax share: seed 0 routes every task's states to its own expert,
+    # seed 1 sends intersection's states to the newest expert (routing counts it right, own does not)
+    for seed in (0, 1):
+        data = results("mope", seed, success_matrix("mope", seed))
+        gates = {}
+        for j, s in enumerate(TASKS):
+            entries = []
+            for t in range(3):
+                share = np.zeros(t + 1)
+                share[min(j, t) if (seed == 0 or j > 0) else t] = 1.0
+                entries.append({"after_task": t, "weights": share.tolist(), "entropy": 0.0, "argmax_share": share.tolist()})
+            gates[s] = entries
+        data["gates"] = gates
+        write(root / "metadrive" / "paper" / "mope" / f"seed={seed}", data)
+        write(root / "metadrive" / "paper" / "pen" / f"seed={seed}", results("pen", seed, success_matrix("er", seed)))
+    make_report(root, tmp_path / "out")
+    rows = list(csv.DictReader((tmp_path / "out" / "gates.csv").open()))
+    assert {"phase", "scenario", "expert", "weight", "entropy", "routing_accuracy"} <= set(rows[0])
+    assert len(rows) == 3 * (1 + 2 + 3)  # scenarios × experts per phase (phases 0, 1, 2)
+    last = {(r["scenario"], int(r["expert"])): r for r in rows if r["phase"] == "2"}
+    assert float(last[("intersection", 0)]["weight"]) == pytest.approx(0.5)  # seed 0: 1.0, seed 1: 0.0
+    assert float(last[("intersection", 2)]["routing_accuracy"]) == pytest.approx(1.0)
+    assert float(last[("intersection", 2)]["own_expert_share"]) == pytest.approx(0.5)
+    assert float(last[("roundabout", 2)]["own_expert_share"]) == pytest.approx(1.0)
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "Routing after the last task" in md and "R[j, j] against R[T−1, j]" in md
+    R0, R1 = success_matrix("mope", 0), success_matrix("mope", 1)
+    diff = np.mean([R0[-1, 0] - R0[0, 0], R1[-1, 0] - R1[0, 0]]) * 100
+    assert f"| mope | intersection | " in md and f"{diff:.1f}" in md
