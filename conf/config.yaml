@@ -88,6 +88,9 @@ continual:
     # Episodes per scenario after the last task (Table 1's row; null: `episodes`). More here buys
     # a tighter final number without paying for it after every task.
     final_episodes: null
+    # Skip the first `offset` held-out seeds of every scenario (e.g. 100: the block on which
+    # `stage=expert_select` quotes the shipped experts, so a cloned policy meets its expert's episodes).
+    offset: 0
     # Simulator worker processes (one env each); actions are batched across them.
     num_workers: 2
     # Scenarios evaluated after every task (null: the task stream's).

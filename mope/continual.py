@@ -115,7 +115,7 @@ class PolicyActor:
 
 
 def evaluate(policy, method, runner: EpisodeRunner, specs: Sequence[ScenarioSpec], episodes: int,
-             progress: bool = True, tasks: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
+             progress: bool = True, tasks: Sequence[str] | None = None, offset: int = 0) -> dict[str, dict[str, Any]]:
     """Closed-loop evaluation on every scenario; one evaluation stream per scenario (no task label).
 
     Returns:
@@ -127,7 +127,7 @@ def evaluate(policy, method, runner: EpisodeRunner, specs: Sequence[ScenarioSpec
     for spec in specs:
         method.begin_eval(policy, task_hint=(list(tasks).index(spec.name) if tasks and spec.name in tasks else None))
         actor = PolicyActor(policy, method)
-        results = runner.run(actor, eval_jobs([spec], episodes), progress=progress, desc=f"eval {spec.name}")
+        results = runner.run(actor, eval_jobs([spec], episodes, offset), progress=progress, desc=f"eval {spec.name}")
         row = summarize(results)[spec.name]
         gates = [r.extra["gate_weights"] for r in results if "gate_weights" in r.extra]
         if gates:
@@ -371,9 +371,12 @@ def check_continual_config(cfg: DictConfig) -> None:
             "continual.eval.final_episodes", f"got {final!r}; it must be null (= continual.eval.episodes) or an integer >= 0")
     for name in c.eval.scenarios or order:
         spec = scenario_from_config(cfg, name)
+        offset = c.eval.get("offset", 0)
+        require(isinstance(offset, int) and not isinstance(offset, bool) and offset >= 0, "continual.eval.offset",
+                f"got {offset!r}; it must be an integer >= 0")
         for key, n in (("episodes", c.eval.episodes), ("final_episodes", final or 0)):
-            require(n <= spec.eval_seeds.num, f"continual.eval.{key}",
-                    f"{n} episodes asked but scenarios.{name}.eval_seeds holds {spec.eval_seeds.num}")
+            require(offset + n <= spec.eval_seeds.num, f"continual.eval.{key}",
+                    f"{n} episodes from held-out seed {offset} asked but scenarios.{name}.eval_seeds holds {spec.eval_seeds.num}")
 
 
 def eval_episodes(c: DictConfig, last: bool) -> int:
@@ -447,6 +450,7 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
         return {
             "format": "mope-continual-v1", "complete": complete, "method": cfg.method.name,
             "label": str(cfg.get("label") or cfg.method.name), "final_eval_episodes": eval_episodes(c, last=True),
+            "eval_offset": int(c.eval.get("offset", 0)),
             "policy": cfg.policy.name, "seed": int(cfg.seed), "backend": backend, "tasks": tasks,
             "task_order": cfg.tasks.get("name", "custom"), "experiment": cfg.get("experiment_name", "default"),
             "eval_scenarios": eval_names, "eval_episodes": int(c.eval.episodes),
@@ -460,7 +464,8 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
     with EpisodeRunner(backend, env_cfg, int(c.eval.num_workers)) as runner:
         if c.eval.initial and R_init is None and c.eval.episodes > 0 and start == 0:
             with seeded(cfg.seed, "eval", -1):
-                init = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress, tasks=tasks)
+                init = evaluate(policy, method, runner, specs, int(c.eval.episodes), progress=c.progress, tasks=tasks,
+                                offset=int(c.eval.get("offset", 0)))
             R_init = np.array([init[n]["success"] for n in eval_names])
         for t in range(start, T):
             def log_fn(step: int, values: dict, _t=t) -> None:
@@ -476,7 +481,8 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
             episodes = eval_episodes(c, last=t == T - 1)
             if episodes > 0:
                 with seeded(cfg.seed, "eval", t):
-                    ev = evaluate(policy, method, runner, specs, episodes, progress=c.progress, tasks=tasks)
+                    ev = evaluate(policy, method, runner, specs, episodes, progress=c.progress, tasks=tasks,
+                                  offset=int(c.eval.get("offset", 0)))
                 for j, name in enumerate(eval_names):
                     for k in MATRICES:
                         mats[k][t, j] = ev[name][k]

@@ -16,6 +16,8 @@ Finds every ``results.json`` under ``folder`` (any depth: a sweep folder, an exp
   after the last task and R[j, j] against R[T−1, j] for MoPE and PEN;
 - ``fig4_<experiment>_<backend>.png``: success per case-generalization iteration, for runs whose
   results hold an ``iterations`` list (``[{"iteration": k, "success": float, ...}]``);
+- ``imitation_ceiling.md``: for ``+experiment=imitation_ceiling`` runs, each shipped expert's
+  held-out success beside one-task and joint behaviour cloning (:func:`ceiling_markdown`);
 - ``report.md``: all of it in one page, with the runs that are not finished.
 
 Unfinished runs (``complete: false`` or missing matrix rows) are listed, never averaged in. The
@@ -608,6 +610,49 @@ def forgetting_markdown(runs_by_method: dict[str, list[Run]], tasks: Sequence[st
     return "\n".join(lines) + "\n"
 
 
+#: The repository's shipped experts (``experts/<backend>/<scenario>/eval.json``).
+SHIPPED_EXPERTS = Path(__file__).resolve().parents[1] / "experts"
+
+
+def expert_eval(backend: str, scenario: str, root: Path = SHIPPED_EXPERTS) -> dict | None:
+    """The shipped expert's ``eval.json`` (``None`` where there is none)."""
+    path = Path(root) / backend / scenario / "eval.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def ceiling_markdown(runs: Sequence[Run], confidence: float = 0.95, experts_root: Path = SHIPPED_EXPERTS) -> str:
+    """The imitation ceiling (``+experiment=imitation_ceiling``): per backend and scenario, the shipped
+    expert's held-out success beside one-task BC (runs whose stream is that scenario alone) and joint
+    BC (the last row of runs on a stream of several scenarios), with their ratios to the expert."""
+    lines = []
+    for backend in sorted({r.setting[1] for r in runs}):
+        mine = [r for r in runs if r.setting[1] == backend]
+        scenarios = list(dict.fromkeys(s for r in mine for s in r.tasks))
+        lines += [f"**{backend}**", "",
+                  "| scenario | expert (episodes, seeds) | one-task BC | one-task / expert | joint BC | joint / expert |",
+                  "|---|---|---|---:|---|---:|"]
+        for s in scenarios:
+            one = Stat.of([100 * final_success(r, s) for r in mine if r.tasks == [s]], confidence)
+            joint = Stat.of([100 * final_success(r, s) for r in mine if len(r.tasks) > 1 and s in r.tasks], confidence)
+            ev = expert_eval(backend, s, experts_root)
+            if ev is None:
+                expert_txt, ratio = DASH, lambda st: DASH  # noqa: E731
+            else:
+                e = 100 * float(ev["success"])
+                seeds = ev.get("eval_seeds")
+                expert_txt = f"{e:.1f} ({ev.get('episodes', '?')}, {seeds[0]}–{seeds[1] - 1})" if seeds else f"{e:.1f}"
+                ratio = lambda st, e=e: DASH if st.n == 0 or e == 0 else f"{st.mean / e:.2f}"  # noqa: E731
+            lines.append(f"| {s} | {expert_txt} | {one.text(1)} | {ratio(one)} | {joint.text(1)} | {ratio(joint)} |")
+        episodes = sorted({int(r.data.get("final_eval_episodes") or r.data.get("eval_episodes") or 0) for r in mine})
+        offsets = sorted({int(r.data.get("eval_offset") or 0) for r in mine})
+        lines += ["", f"BC: mean ± {int(confidence * 100)} % interval over seeds, {episodes} final episodes per cell "
+                      f"from held-out seed offset {offsets}.", ""]
+    return "\n".join(lines) + "\n"
+
+
 def plot_gates(runs: Sequence[Run], scenarios: Sequence[str], title: str):
     """Fig. 6: per phase, stacked mean gate weights of the experts on each scenario, and the gate entropy."""
     phases = gate_phases(runs, scenarios)
@@ -771,6 +816,12 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
         for fname, caption, make in figs:
             files.append(write_figure(out / fname, make()))
             md += [f"### {caption}", "", f"![{caption}]({fname})", ""]
+
+    ceiling = [r for r in found.finished if r.setting[0] == "imitation_ceiling"]
+    if ceiling:
+        text = ceiling_markdown(ceiling, confidence)
+        files.append(write_text(out / "imitation_ceiling.md", f"# The imitation ceiling (`{folder}`)\n\n{text}"))
+        md += ["## The imitation ceiling", "", text]
 
     by_exp: dict[tuple[str, str], list[Run]] = {}
     for run in found.iterations:

@@ -51,6 +51,7 @@ class ExpertSelectSchema:
 class ContinualEvalSchema:
     episodes: int = 20
     final_episodes: Optional[int] = None
+    offset: int = 0
     num_workers: int = 2
     scenarios: Optional[List[str]] = None
     initial: bool = True

@@ -336,3 +336,31 @@ def test_gates_csv_routing_accuracy_and_no_forgetting_table(tmp_path):
     R0, R1 = success_matrix("mope", 0), success_matrix("mope", 1)
     diff = np.mean([R0[-1, 0] - R0[0, 0], R1[-1, 0] - R1[0, 0]]) * 100
     assert f"| mope | intersection | " in md and f"{diff:.1f}" in md
+
+
+def test_imitation_ceiling_table_sets_bc_beside_the_shipped_expert(tmp_path):
+    root = tmp_path / "ic"
+    experts = tmp_path / "experts"
+    (experts / "metadrive" / "circular").mkdir(parents=True)
+    (experts / "metadrive" / "circular" / "eval.json").write_text(json.dumps(
+        {"success": 0.8, "episodes": 100, "eval_seeds": [100100, 100200]}))
+    for seed, (one, joint) in enumerate([(0.7, 0.5), (0.9, 0.7)]):
+        single = results("joint", seed, np.full((3, 3), one), experiment="imitation_ceiling")
+        single.update(tasks=["circular"], eval_scenarios=["circular"], task_order="only_circular",
+                      matrices={"success": [[one]]}, initial=None, final_eval_episodes=100, eval_offset=100)
+        write(root / "metadrive" / "only_circular" / "joint" / f"seed={seed}", single)
+        R = np.full((3, 3), 0.1)
+        R[-1, 1] = joint
+        write(root / "metadrive" / "paper" / "joint" / f"seed={seed}",
+              results("joint", seed, R, experiment="imitation_ceiling") | {"final_eval_episodes": 100, "eval_offset": 100})
+    from mope.report import ceiling_markdown, find_runs
+
+    text = ceiling_markdown(find_runs(root).finished, experts_root=experts)
+    row = next(line for line in text.splitlines() if line.startswith("| circular"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1].startswith("80.0 (100, 100100–100199)")
+    assert cells[2].startswith("80.0 ±") and cells[3] == "1.00"  # one-task BC: mean of 70 and 90
+    assert cells[4].startswith("60.0 ±") and cells[5] == "0.75"  # joint BC: mean of 50 and 70
+    assert "[100] final episodes" in text and "offset [100]" in text
+    make_report(root, tmp_path / "out")
+    assert (tmp_path / "out" / "imitation_ceiling.md").is_file()

@@ -1,0 +1,3 @@
+# One task: intersection alone (the imitation ceiling's one-task behaviour cloning).
+name: only_intersection
+order: [intersection]
