@@ -230,7 +230,7 @@ def datasets(tmp_path_factory):
 #: Every experiment config, and the smoke runs below that cover them.
 EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
 STREAM_SMOKE = [("scenario_adaptation", "er", "false"), ("scenario_adaptation_quick", "owl", "false"),
-                ("ablation", "mope", "true")]
+                ("ablation", "mope", "true"), ("imitation_ceiling", "joint", "false")]
 CASE_SMOKE = ["case_generalization", "case_generalization_quick"]
 
 
@@ -253,7 +253,8 @@ def test_smoke_every_experiment_end_to_end_then_report(tmp_path, random_experts,
         f"continual.out_dir='{runs}/continual/${{experiment_name}}/${{env.backend}}/${{tasks.name}}/${{method.name}}/seed=${{seed}}'",
         f"dataset.root={datasets}", f"continual.eval.initial={initial}", f"dataset.expert={random_experts}/${{scenario}}/policy.pt",
         "dataset.transitions=150", "dataset.only_success=false", "continual.steps_per_task=30",
-        "continual.batch_size=64", "continual.eval.episodes=2", "continual.eval.num_workers=0",
+        "continual.batch_size=64", "continual.eval.episodes=2", "continual.eval.final_episodes=2",
+        "continual.eval.num_workers=0",
         "continual.progress=false", "policy.hidden_sizes=[32,32]", "replay.history_size=100"])
     assert cfg.continual.out_dir == f"{runs}/continual/{experiment}/metadrive/paper/{method}/seed=0"
     res = run(cfg)
