@@ -88,6 +88,8 @@ class ExpertEvalEverySchema:
 class DemonstrationsSchema:
     episodes: int = 0
     bc_weight: float = 0.0
+    source: str = "scripted"
+    bc_decay_updates: int = 0
 
 
 @dataclass

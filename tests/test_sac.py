@@ -227,3 +227,39 @@ def test_warm_start_and_critic_pretraining(tmp_path, monkeypatch):
         run(toy_cfg(tmp_path / "c", *common, "expert.init_policy=no/such/policy.pt"))
     with pytest.raises(ConfigError, match=r"expert\.init_policy.*hidden"):
         run(toy_cfg(tmp_path / "d", "expert.hidden=[16]", "expert.eval.episodes=0", f"expert.init_policy={source}"))
+
+
+def test_bc_to_the_warm_start_actor_annealed(tmp_path, monkeypatch):
+    """``demonstrations.source=init_policy``: the warm start's own actor drives the demonstrations
+    (the BC term anchors the actor to where it started); ``bc_decay_updates`` anneals the weight
+    linearly to 0 after the critic pre-training."""
+    common = ["expert.hidden=[32,32]", "expert.batch_size=64", "expert.eval.episodes=0",
+              "expert.checkpoint_every_frames=1000"]
+    run(toy_cfg(tmp_path / "a", *common, "expert.frames=1000"))
+    source = tmp_path / "a" / "expert" / "policy.pt"
+    weights: list[float] = []
+    original_update = SACUpdater.update
+
+    def recording_update(self, batch):
+        weights.append(self.bc["weight"])
+        return original_update(self, batch)
+
+    monkeypatch.setattr(SACUpdater, "update", recording_update)
+    demo_calls = []
+    original_demos = trainer.scripted_demonstrations
+
+    def spy_demos(cfg, episodes, seed, policy_path=None):
+        demo_calls.append(policy_path)
+        return original_demos(cfg, episodes, seed, policy_path=policy_path)
+
+    monkeypatch.setattr(trainer, "scripted_demonstrations", spy_demos)
+    run(toy_cfg(tmp_path / "b", *common, "expert.frames=1000", f"expert.init_policy={source}",
+                "expert.critic_pretrain_updates=50", "expert.demonstrations.episodes=5",
+                "expert.demonstrations.source=init_policy", "expert.demonstrations.bc_weight=2.0",
+                "expert.demonstrations.bc_decay_updates=200"))
+    assert demo_calls == [str(source)]
+    assert weights[:50] == [2.0] * 50  # the critic phase does not count
+    assert weights[150] == pytest.approx(2.0 * (1 - 100 / 200))
+    assert all(w == 0.0 for w in weights[250:]) and len(weights) > 300
+    with pytest.raises(ConfigError, match=r"expert\.demonstrations\.source"):
+        run(toy_cfg(tmp_path / "c", *common, "expert.demonstrations.episodes=5", "expert.demonstrations.source=init_policy"))

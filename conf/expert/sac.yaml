@@ -42,6 +42,12 @@ demonstrations:
   # Weight of a behaviour-cloning term on the demonstrations added to every actor loss
   # (loss_bc = w * ||mean action - demo action||^2; 0: off, the demonstrations are only replay data).
   bc_weight: 0.0
+  # Who drives the demonstrations: scripted (the backend's scripted driver) | init_policy (the
+  # warm start's own deterministic actor: with bc_weight it anchors the actor where it started).
+  source: scripted
+  # Anneal bc_weight linearly to 0 over this many actor updates (after any critic pre-training;
+  # 0: a fixed weight).
+  bc_decay_updates: 0
 checkpoint_every_frames: 10000
 log_every_frames: 1000
 # Episodes in the rolling train/success and train/return.

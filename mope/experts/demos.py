@@ -16,8 +16,11 @@ from tensordict import TensorDict
 from mope.config import ConfigError, to_container
 
 
-def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int) -> tuple[TensorDict, dict]:
-    """Drives ``episodes`` train-split episodes with the scripted driver.
+def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_path: str | None = None
+                            ) -> tuple[TensorDict, dict]:
+    """Drives ``episodes`` train-split episodes with the scripted driver, or with the deterministic
+    (mean) action of the SAC actor in ``policy_path`` (``expert.demonstrations.source=init_policy``:
+    a warm-started run's behaviour-cloning term then anchors the actor to where it started).
 
     The env is closed before returning, so the calling process can build its own MetaDrive engine.
 
@@ -32,10 +35,22 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int) -> tuple[
     env_cfg = to_container(cfg.env)
     backend = env_cfg.pop("backend")
     env = make_gym_env(scenario_from_config(cfg), backend=backend, split="train", env_cfg=env_cfg)
-    if not hasattr(env.unwrapped, "scripted_action"):
+    if policy_path is not None:
+        from mope.experts.checkpoint import load_policy
+        from mope.experts.datasets import ExpertPolicy
+
+        net = ExpertPolicy(load_policy(policy_path)[0], noise_std=0.0).eval()
+
+        def drive(_env, obs):
+            with torch.no_grad():
+                return net(torch.as_tensor(np.asarray(obs, dtype=np.float32))[None])[1][0].numpy()
+    elif not hasattr(env.unwrapped, "scripted_action"):
         env.close()
         raise ConfigError(f"config key `expert.demonstrations.episodes`: the {backend} backend has no scripted "
                           "driver; set it to 0")
+    else:
+        def drive(_env, _obs):
+            return _env.unwrapped.scripted_action()
     obs_l, act_l, next_l, rew_l, term_l, done_l = [], [], [], [], [], []
     successes = 0
     try:
@@ -43,7 +58,7 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int) -> tuple[
             obs, info = env.reset(seed=seed + ep)
             terminated = truncated = False
             while not (terminated or truncated):
-                action = np.clip(np.asarray(env.unwrapped.scripted_action(), dtype=np.float32), -1.0, 1.0)
+                action = np.clip(np.asarray(drive(env, obs), dtype=np.float32), -1.0, 1.0)
                 nobs, reward, terminated, truncated, info = env.step(action)
                 obs_l.append(obs), act_l.append(action), next_l.append(nobs), rew_l.append(reward)
                 term_l.append(terminated), done_l.append(terminated or truncated)

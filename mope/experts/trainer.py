@@ -64,6 +64,12 @@ def check_expert_config(ex: Any) -> None:
     bc = ex.demonstrations.get("bc_weight", 0.0)
     require(isinstance(bc, (int, float)) and not isinstance(bc, bool) and bc >= 0, "expert.demonstrations.bc_weight",
             f"got {bc!r}; it must be a number >= 0")
+    check_choice(ex.demonstrations.get("source", "scripted"), ("scripted", "init_policy"), "expert.demonstrations.source")
+    require(ex.demonstrations.get("source", "scripted") == "scripted" or ex.get("init_policy"),
+            "expert.demonstrations.source", "init_policy demonstrations need expert.init_policy (a policy.pt)")
+    decay = ex.demonstrations.get("bc_decay_updates", 0)
+    require(isinstance(decay, int) and not isinstance(decay, bool) and decay >= 0,
+            "expert.demonstrations.bc_decay_updates", f"got {decay!r}; it must be an integer >= 0 (0: fixed weight)")
     require(not bc or ex.demonstrations.episodes > 0, "expert.demonstrations.bc_weight",
             "a behaviour-cloning weight needs demonstrations: set expert.demonstrations.episodes > 0")
     require(ex.frames >= ex.warmup_frames, "expert.frames",
@@ -142,6 +148,9 @@ def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
     demos = sac.get("demonstrations") or {}
     if not demos.get("bc_weight"):
         demos.pop("bc_weight", None)  # off: the identity of runs from before the key existed
+    for key, off in (("source", "scripted"), ("bc_decay_updates", 0)):  # defaults: the identity of older runs
+        if demos.get(key, off) == off:
+            demos.pop(key, None)
     for key in ("init_policy", "critic_pretrain_updates"):  # off: the same identity as before the keys existed
         if not sac.get(key):
             sac.pop(key, None)
@@ -318,10 +327,12 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
     bc_weight = float(ex.demonstrations.get("bc_weight", 0.0))
     if demo_episodes > 0 and (rng_state is None or bc_weight > 0):
         # The same seed drives the same episodes, so a resumed run rebuilds the BC pairs exactly.
-        demos, demo_stats = scripted_demonstrations(cfg, demo_episodes, seed + 10_000_019)
+        by_actor = ex.demonstrations.get("source", "scripted") == "init_policy"
+        demos, demo_stats = scripted_demonstrations(cfg, demo_episodes, seed + 10_000_019,
+                                                    policy_path=ex.init_policy if by_actor else None)
         if rng_state is None:
             rb.extend(demos)
-            print(f"replay buffer seeded with {demo_stats['frames']} scripted frames "
+            print(f"replay buffer seeded with {demo_stats['frames']} {'actor' if by_actor else 'scripted'} frames "
                   f"({demo_episodes} episodes, success {demo_stats['success']:.2f})")
         if bc_weight > 0:
             updater.set_demonstrations(demos.get("observation"), demos.get("action"), bc_weight,
@@ -360,9 +371,14 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
 
     critic_pretrain = int(ex.get("critic_pretrain_updates", 0))
 
+    bc_decay = int(ex.demonstrations.get("bc_decay_updates", 0))
+
     def run_updates(n: int) -> None:
         for _ in range(n):
             updater.critic_only = counters["updates"] < critic_pretrain
+            if updater.bc is not None and bc_decay > 0:
+                done = max(0, counters["updates"] - critic_pretrain)
+                updater.bc["weight"] = bc_weight * max(0.0, 1.0 - done / bc_decay)
             means.add(updater.update(rb.sample()))
             counters["updates"] += 1
 
