@@ -12,15 +12,11 @@ episode into the next (see ``mope/eval.py``).
 
 from __future__ import annotations
 
-import argparse
 import time
 
-from mope.config import compose, to_container
-from mope.envs.scenarios import scenario_from_config
+from _expert_episodes import parse_args, scenario_and_expert
+
 from mope.eval import EpisodeRunner, eval_jobs
-from mope.experts.checkpoint import load_policy
-from mope.experts.datasets import shipped_expert
-from mope.experts.evaluate import ExpertActor
 
 
 def play(backend: str, env_cfg: dict, spec, actor, episodes: int, fresh: bool) -> tuple[float, int]:
@@ -32,17 +28,8 @@ def play(backend: str, env_cfg: dict, spec, actor, episodes: int, fresh: bool) -
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--backend", default="metadrive", choices=["metadrive", "highway"])
-    ap.add_argument("--scenario", default="intersection", choices=["intersection", "circular", "roundabout"])
-    ap.add_argument("--episodes", type=int, default=4)
-    ap.add_argument("--rounds", type=int, default=2)
-    a = ap.parse_args()
-    cfg = compose([f"env={a.backend}", f"scenario={a.scenario}"])
-    spec = scenario_from_config(cfg)
-    env_cfg = to_container(cfg.env)
-    env_cfg.pop("backend")
-    actor = ExpertActor(load_policy(shipped_expert(a.backend, a.scenario))[0])
+    a = parse_args(__doc__, episodes=4)
+    spec, env_cfg, actor = scenario_and_expert(a.backend, a.scenario)
     best = {True: float("inf"), False: float("inf")}
     steps = {}
     for _ in range(a.rounds):

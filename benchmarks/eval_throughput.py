@@ -19,18 +19,13 @@ round. The issue's goal: the closed loop at >= 0.8x raw.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
+from _expert_episodes import parse_args, scenario_and_expert
 
-from mope.config import compose, to_container
 from mope.envs.factory import make_gym_env
-from mope.envs.scenarios import scenario_from_config
 from mope.eval import EpisodeRunner, eval_jobs
-from mope.experts.checkpoint import load_policy
-from mope.experts.datasets import shipped_expert
-from mope.experts.evaluate import ExpertActor
 
 
 def raw(backend: str, env_cfg: dict, spec, actor, jobs) -> tuple[float, int]:
@@ -56,17 +51,8 @@ def runner(backend: str, env_cfg: dict, actor, jobs, workers: int) -> tuple[floa
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--backend", default="metadrive", choices=["metadrive", "highway"])
-    ap.add_argument("--scenario", default="intersection", choices=["intersection", "circular", "roundabout"])
-    ap.add_argument("--episodes", type=int, default=3)
-    ap.add_argument("--rounds", type=int, default=2)
-    a = ap.parse_args()
-    cfg = compose([f"env={a.backend}", f"scenario={a.scenario}"])
-    spec = scenario_from_config(cfg)
-    env_cfg = to_container(cfg.env)
-    env_cfg.pop("backend")
-    actor = ExpertActor(load_policy(shipped_expert(a.backend, a.scenario))[0])
+    a = parse_args(__doc__, episodes=3)
+    spec, env_cfg, actor = scenario_and_expert(a.backend, a.scenario)
     jobs = eval_jobs([spec], a.episodes)
     ways = {"raw": lambda: raw(a.backend, env_cfg, spec, actor, jobs),
             "runner, in process": lambda: runner(a.backend, env_cfg, actor, jobs, 0),

@@ -19,21 +19,11 @@ from mope.cl_baselines.train import forward
 from mope.modules import make_policy
 from mope.replay import ContinualReplay
 from mope import metrics
+from mope.replay.synthetic import cluster_stream
 
 OBS, ACT = 32, 2
 def stream(seed, n_train=2000, n_test=300):
-    g = torch.Generator().manual_seed(seed)
-    offsets = torch.tensor([[0.6, -0.6], [-0.6, 0.6], [0.6, 0.6]])
-    train, test = [], []
-    for k in range(3):
-        mu = 0.5 * torch.randn(OBS, generator=g)
-        A = 6 * torch.randn(ACT, OBS, generator=g) / OBS**0.5
-        def sample(n):
-            x = mu + 0.2 * torch.randn(n, OBS, generator=g)
-            y = torch.tanh(torch.atanh(offsets[k]) + (x - mu) @ A.T)
-            return TensorDict({"observation": x, "action": y}, [n])
-        train.append(sample(n_train)); test.append(sample(n_test))
-    return train, test
+    return cluster_stream(seed, n_train, n_test, obs_dim=OBS, action_dim=ACT, mu_scale=0.5, spread=0.2, gain=6.0)
 
 def run(seed, policy_kw, method_kw, name="mope", steps=600, history=200):
     torch.manual_seed(seed)

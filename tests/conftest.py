@@ -8,6 +8,29 @@ import pytest
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 
+def write_toy_expert(path):
+    """Writes a hand-set toy "expert" policy.pt to ``path`` (action = tanh(-2 d): it drives to the
+    target with no training; its scale is small) and returns the path."""
+    import torch
+    from torchrl.data import Bounded
+
+    from mope.experts.checkpoint import save_policy
+    from mope.experts.sac import make_actor
+
+    spec = Bounded(-1.0, 1.0, shape=(1,))
+    actor = make_actor(4, spec, [2])
+    mlp = actor.module[0].module[0]
+    with torch.no_grad():
+        for p in mlp.parameters():
+            p.zero_()
+        mlp[0].weight[0, 0], mlp[0].weight[1, 0] = 1.0, -1.0  # relu(d), relu(-d)
+        mlp[2].weight[0, 0], mlp[2].weight[0, 1] = -2.0, 2.0  # loc = -2 d
+        mlp[2].bias[1] = -5.0  # small scale
+    save_policy(path, actor, obs_dim=4, action_low=spec.space.low, action_high=spec.space.high, hidden=[2],
+                activation="relu", config={}, frames=0)
+    return path
+
+
 @pytest.fixture(autouse=True, scope="session")
 def one_torch_thread():
     """One torch thread, as runs use (``num_threads: 1``): the networks here gain nothing from

@@ -7,30 +7,18 @@ import json
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import Bounded
 
+from conftest import write_toy_expert
 from mope.config import compose
-from mope.experts.checkpoint import save_policy
 from mope.experts.datasets import DatasetError, dataset_for, dataset_path, load_dataset, write_dataset
-from mope.experts.sac import make_actor
 
 
 @pytest.fixture
 def toy_expert(tmp_path):
     """A hand-set toy "expert": action = tanh(-2 d), so it drives to the target (no training)."""
-    spec = Bounded(-1.0, 1.0, shape=(1,))
-    actor = make_actor(4, spec, [2])
-    mlp = actor.module[0].module[0]
-    with torch.no_grad():
-        for p in mlp.parameters():
-            p.zero_()
-        mlp[0].weight[0, 0], mlp[0].weight[1, 0] = 1.0, -1.0  # relu(d), relu(-d)
-        mlp[2].weight[0, 0], mlp[2].weight[0, 1] = -2.0, 2.0  # loc = -2 d
-        mlp[2].bias[1] = -5.0  # small scale
     path = tmp_path / "expert" / "policy.pt"
-    save_policy(path, actor, obs_dim=4, action_low=spec.space.low, action_high=spec.space.high, hidden=[2],
-                activation="relu", config={}, frames=0)
-    return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return write_toy_expert(path)
 
 
 def toy_cfg(tmp_path, expert, *overrides):

@@ -26,6 +26,7 @@ from mope.cl_baselines.train import forward
 from mope.config import ConfigError, compose
 from mope.modules import make_policy
 from mope.replay import ContinualReplay, UnionSource, make_task_buffer
+from mope.replay.synthetic import cluster_stream
 
 OBS, ACT = 9, 2
 
@@ -338,21 +339,7 @@ TOY_OBS = 259
 
 def _toy_stream(seed: int = 0, n_train: int = 512, n_test: int = 256):
     """3 tasks: inputs from distinct clusters, targets tanh(offset_k + A_k (x − μ_k)) per task."""
-    g = torch.Generator().manual_seed(seed)
-    offsets = torch.tensor([[0.6, -0.6], [-0.6, 0.6], [0.6, 0.6]])
-    train, test = [], []
-    for k in range(3):
-        mu = 0.15 * torch.randn(TOY_OBS, generator=g)
-        A = 3 * torch.randn(ACT, TOY_OBS, generator=g) / TOY_OBS**0.5
-
-        def sample(n):
-            x = mu + 0.1 * torch.randn(n, TOY_OBS, generator=g)
-            y = torch.tanh(torch.atanh(offsets[k]) + (x - mu) @ A.T)
-            return TensorDict({"observation": x, "action": y}, [n])
-
-        train.append(sample(n_train))
-        test.append(sample(n_test))
-    return train, test
+    return cluster_stream(seed, n_train, n_test, obs_dim=TOY_OBS, action_dim=ACT)
 
 
 def _run_stream(name: str, policy_name: str, seed: int = 0, **cfg) -> np.ndarray:
@@ -453,20 +440,7 @@ def _routing_stream(seed: int = 0, n_train: int = 2000, n_test: int = 300, obs: 
     """Three tasks on distinct input clusters (the input identifies the task), each with its own
     nonlinear target; the reservoir keeps ~10 % of the history, so the newest column cannot
     learn old tasks as well as the column trained on them."""
-    g = torch.Generator().manual_seed(seed)
-    offsets = torch.tensor([[0.6, -0.6], [-0.6, 0.6], [0.6, 0.6]])
-    train, test = [], []
-    for k in range(3):
-        mu = 0.5 * torch.randn(obs, generator=g)
-        A = 6 * torch.randn(ACT, obs, generator=g) / obs**0.5
-
-        def sample(n):
-            x = mu + 0.2 * torch.randn(n, obs, generator=g)
-            return TensorDict({"observation": x, "action": torch.tanh(torch.atanh(offsets[k]) + (x - mu) @ A.T)}, [n])
-
-        train.append(sample(n_train))
-        test.append(sample(n_test))
-    return train, test
+    return cluster_stream(seed, n_train, n_test, obs_dim=obs, action_dim=ACT, mu_scale=0.5, spread=0.2, gain=6.0)
 
 
 def _routing_run(method_cfg: dict, seed: int = 0):

@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import Bounded
 
+from conftest import write_toy_expert
 from mope.config import CONF_DIR, compose
 from mope.errors import CheckpointError, ConfigError, DatasetError, LockError, TrainingError
 from mope.run import run
@@ -31,22 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def toy_expert(tmp_path_factory):
     """A hand-set toy "expert" (action = tanh(-2 d)): it drives to the target, no training."""
-    from mope.experts.checkpoint import save_policy
-    from mope.experts.sac import make_actor
-
-    spec = Bounded(-1.0, 1.0, shape=(1,))
-    actor = make_actor(4, spec, [2])
-    mlp = actor.module[0].module[0]
-    with torch.no_grad():
-        for p in mlp.parameters():
-            p.zero_()
-        mlp[0].weight[0, 0], mlp[0].weight[1, 0] = 1.0, -1.0
-        mlp[2].weight[0, 0], mlp[2].weight[0, 1] = -2.0, 2.0
-        mlp[2].bias[1] = -5.0
-    path = tmp_path_factory.mktemp("toy_expert") / "policy.pt"
-    save_policy(path, actor, obs_dim=4, action_low=spec.space.low, action_high=spec.space.high, hidden=[2],
-                activation="relu", config={}, frames=0)
-    return path
+    return write_toy_expert(tmp_path_factory.mktemp("toy_expert") / "policy.pt")
 
 
 def toy(root: Path, expert: Path, *overrides: str, data: Path | None = None):
