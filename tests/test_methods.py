@@ -540,3 +540,32 @@ def test_joint_from_scratch_reinitialises_before_each_task_and_trains_on_the_uni
             after_task0 = after_task0 or [p.detach().clone() for p in policy.parameters()]
             replay.add_to_history(t)
         assert isinstance(source, UnionSource) and len(source.sources) == 2
+
+
+def test_mope_classify_gate_loss_targets_the_earliest_expert_within_the_margin():
+    """classify: −log w of each row's lowest-error expert; with a margin, ties go to the older one."""
+    batch, output = _mope_batch()
+    # per-expert errors: row 0: 0.01 (expert 0) vs 0.5 (expert 1); row 1: 1.0 vs 0.08
+    method = make_method("mope", schedule="split", loss="classify")
+    method._task = 1
+    w = output["gate_weights"]
+    hand = -(torch.log(w[0, 0]) + torch.log(w[1, 1])) / 2
+    assert float(method._gate_loss(batch, output, None)) == pytest.approx(float(hand))
+    lenient = make_method("mope", schedule="split", loss="classify", gate_margin=1.0)
+    hand = -(torch.log(w[0, 0]) + torch.log(w[1, 0])) / 2  # within 1.0 of the best: the older expert
+    assert float(lenient._gate_loss(batch, output, None)) == pytest.approx(float(hand))
+    with pytest.raises(ConfigError, match="method.loss"):
+        make_method("mope", schedule="joint", loss="classify").loss(batch, output, None)
+
+
+def test_gate_with_hidden_layers_grows_only_its_softmax_layer():
+    policy = make_policy("mope", OBS, ACT, hidden_sizes=[8], gate_hidden=[16])
+    net = policy.module
+    body = [p.detach().clone() for p in net.gate.body.parameters()]
+    net.add_expert()
+    assert net.gate.linear.in_features == 16 and net.gate.linear.out_features == 2
+    assert all(torch.equal(a, b) for a, b in zip(body, net.gate.body.parameters()))
+    out = policy(TensorDict({"observation": torch.randn(5, OBS)}, [5]))
+    assert torch.allclose(out["gate_weights"].sum(-1), torch.ones(5))
+    with pytest.raises(ConfigError, match="gate_hidden"):
+        make_policy("mope", OBS, ACT, gate_input="actions", gate_hidden=[16])

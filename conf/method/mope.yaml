@@ -21,8 +21,12 @@ schedule: split
 column_data: current
 gate_phase: 0.3
 # The gate's loss (and the joint schedule's loss): weighted (eq. 13: sum_m w_m ||h_m - y||^2 on
-# detached experts) | mixed (authors' code: ||sum_m w_m h_m - y||^2).
+# detached experts) | mixed (authors' code: ||sum_m w_m h_m - y||^2) | classify (split/phased:
+# cross-entropy against each row's lowest-error expert, eq. 13's minimiser as a classifier).
 loss: weighted
+# classify: a row goes to the earliest expert within this imitation error of the best (ties to the
+# older, trained experts).
+gate_margin: 0.0
 # Re-initialise the gate before each new task (the authors' code builds a new gate per task).
 reset_gate: false
 # Weight beta of beta * mean gate entropy (eqs. 16-17): > 0 sparser, < 0 smoother, 0 off.

@@ -10,6 +10,8 @@ num_experts: 1
 gate_input: state
 # Initial gate probability of an added expert; null gives it an equal share 1/M.
 new_expert_prior: null
+# Hidden ReLU widths of the gate before its softmax layer ([]: the paper's linear gate; state input only).
+gate_hidden: []
 squash: tanh
 # squashed (each expert squashed, then mixed) | raw (authors' code: linear outputs mixed, then squashed)
 mix: squashed

@@ -31,7 +31,7 @@ from mope.config import check_choice, require
 from mope.modules import least_squares_output_update, unwrap
 from mope.replay.buffers import DataSource
 
-MOPE_LOSSES = ("weighted", "mixed")
+MOPE_LOSSES = ("weighted", "mixed", "classify")
 SCHEDULES = ("joint", "split", "phased")
 COLUMN_DATA = ("current", "all")
 
@@ -42,11 +42,16 @@ class MoPE(PEN):
     Args:
         loss: the loss of the ``joint`` schedule and the gate's loss of the others:
             ``weighted``: ``Σ_m ω_m ||h_m − y||²`` (eq. 13) | ``mixed``: ``||Σ_m ω_m h_m − y||²``
-            (the authors' code).
+            (the authors' code) | ``classify`` (``split`` / ``phased`` only): ``−log ω_{m*}`` with
+            ``m*`` each row's lowest-error expert, i.e. eq. 13's minimiser learnt as a classifier,
+            whose gradient does not vanish where the softmax has saturated on the wrong expert.
         schedule: ``joint`` | ``split`` | ``phased`` (see the module docstring).
         column_data: ``split`` / ``phased``: the rows the new column imitates: ``current`` (the
             task's own rows) | ``all`` (the whole batch, history included, as PEN).
         gate_phase: ``phased``: the share of a task's steps that train the gate (the last ones).
+        gate_margin: ``classify`` only: a row's target is the earliest expert whose imitation
+            error is within this of the lowest, so a new expert takes a state from an older one
+            only where it is clearly better.
         reset_gate: re-initialise the gate before every task after the first (zero weights,
             equal old shares, ``policy.new_expert_prior`` for the new expert), as the authors'
             code builds a new gate per task.
@@ -71,6 +76,7 @@ class MoPE(PEN):
         column_data: str = "current",
         gate_phase: float = 0.3,
         reset_gate: bool = False,
+        gate_margin: float = 0.0,
         entropy_weight: float = 0.0,
         least_squares: bool = False,
         least_squares_samples: int = 4096,
@@ -85,6 +91,9 @@ class MoPE(PEN):
                 f"got {gate_phase!r}; the gate's share of a task's steps must be in (0, 1)")
         self.gate_phase = float(gate_phase)
         self.reset_gate = bool(reset_gate)
+        require(isinstance(gate_margin, (int, float)) and gate_margin >= 0, "method.gate_margin",
+                f"got {gate_margin!r}; it must be a number >= 0 (an imitation error)")
+        self.gate_margin = float(gate_margin)
         require(isinstance(entropy_weight, (int, float)) and not isinstance(entropy_weight, bool),
                 "method.entropy_weight", f"got {entropy_weight!r}; give a number (> 0 sparser, < 0 smoother, 0 off)")
         self.entropy_weight = float(entropy_weight)
@@ -124,6 +133,8 @@ class MoPE(PEN):
         phase = self._last_phase = self.phase(weights.shape[-1])
         self._step += 1
         if phase == "all":
+            require(self.loss_kind != "classify", "method.loss",
+                    "classify trains the gate alone: use it with method.schedule=split or phased")
             if self.loss_kind == "mixed":
                 return super().loss(batch, output, policy)
             per_expert = self.imitation_error(experts, batch)  # [B, M]
@@ -144,8 +155,16 @@ class MoPE(PEN):
         return error.mean()
 
     def _gate_loss(self, batch, output, policy) -> torch.Tensor:
-        """The gate's loss on the experts' detached outputs (eq. 13 or the mixture's MSE)."""
+        """The gate's loss on the experts' detached outputs (eq. 13, the mixture's MSE, or the
+        cross-entropy of the gate against each row's lowest-error expert)."""
         weights, experts = output.get("gate_weights"), output.get("expert_actions").detach()
+        if self.loss_kind == "classify":
+            error = self.imitation_error(experts, batch)
+            # The earliest expert within `gate_margin` of the lowest error: ties go to the older,
+            # trained experts (the paper's conservative selection).
+            near = error <= error.min(-1, keepdim=True).values + self.gate_margin
+            best = near.to(torch.int8).argmax(-1, keepdim=True)
+            return -weights.clamp_min(1e-12).log().gather(-1, best).mean()
         if self.loss_kind == "weighted":
             return (weights * self.imitation_error(experts, batch)).sum(-1).mean()
         mixed = unwrap(policy).mix_experts(weights, experts, output.get("expert_outputs").detach())

@@ -32,6 +32,8 @@ class Gate(nn.Module):
         gate_input: ``state`` | ``actions`` | ``both``.
         new_expert_prior: the gate probability an added expert starts with (on the bias part of
             the logits); ``None`` gives it an equal share, ``1 / num_experts``.
+        hidden_sizes: ReLU layers on the state before the softmax layer (``()``: linear, eq. 11);
+            only the softmax layer grows with the experts.
     """
 
     def __init__(
@@ -41,9 +43,21 @@ class Gate(nn.Module):
         num_experts: int = 1,
         gate_input: str = "state",
         new_expert_prior: float | None = None,
+        hidden_sizes: Sequence[int] = (),
     ) -> None:
         super().__init__()
         self.gate_input = check_choice(gate_input, GATE_INPUTS, "policy.gate_input")
+        hidden = [int(h) for h in hidden_sizes]
+        require(not hidden or self.gate_input == "state", "policy.gate_hidden",
+                "a gate with hidden layers reads the state only: set policy.gate_input=state")
+        layers: list[nn.Module] = []
+        width = obs_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        #: State features the gate's last (growing) layer reads: empty for the paper's linear gate.
+        self.body = nn.Sequential(*layers)
+        self.feature_dim = width
         require(
             new_expert_prior is None or 0.0 < new_expert_prior < 1.0,
             "policy.new_expert_prior",
@@ -59,7 +73,7 @@ class Gate(nn.Module):
     def _in_features(self, num_experts: int) -> int:
         reads_state = self.gate_input in ("state", "both")
         reads_actions = self.gate_input in ("actions", "both")
-        return self.obs_dim * reads_state + self.action_dim * num_experts * reads_actions
+        return self.feature_dim * reads_state + self.action_dim * num_experts * reads_actions
 
     @property
     def num_experts(self) -> int:
@@ -98,7 +112,7 @@ class Gate(nn.Module):
     def forward(self, observation: torch.Tensor, expert_actions: torch.Tensor) -> torch.Tensor:
         """Returns gate weights ``[..., num_experts]`` summing to 1."""
         if self.gate_input == "state":
-            x = observation
+            x = self.body(observation)
         else:
             acts = expert_actions.flatten(-2)
             x = acts if self.gate_input == "actions" else torch.cat([observation, acts], -1)
@@ -125,6 +139,8 @@ class MoPE(PEN):
             authors' code): the experts' linear outputs are mixed, then the mixture is squashed;
             ``expert_actions`` are still each expert's squashed output (what eq. 13 compares).
         new_expert_prior: see :class:`Gate`.
+        gate_hidden: hidden widths of the gate before its softmax layer (``[]``: the paper's linear
+            gate on the state).
     """
 
     out_keys = ("action", "gate_weights", "expert_actions", "expert_outputs")
@@ -139,10 +155,11 @@ class MoPE(PEN):
         squash: str = "tanh",
         new_expert_prior: float | None = None,
         mix: str = "squashed",
+        gate_hidden: Sequence[int] = (),
     ) -> None:
         super().__init__(obs_dim, action_dim, hidden_sizes, num_experts, squash)
         self.mix = check_choice(mix, MIXES, "policy.mix")
-        self.gate = Gate(obs_dim, action_dim, num_experts, gate_input, new_expert_prior)
+        self.gate = Gate(obs_dim, action_dim, num_experts, gate_input, new_expert_prior, gate_hidden)
 
     def add_expert(self) -> int:
         """Adds a column (zero output) and a gate output; returns the new expert's index."""
