@@ -37,6 +37,7 @@ def run(seed, policy_kw, method_kw, name="mope", steps=600, history=200):
         policy = method.before_task(t, policy)
         fit_task(policy, method, method.train_data(t, cur, replay.history if len(replay.history) else None), steps=steps, batch_size=128, lr=1e-3)
         method.after_task(t, policy, cur); replay.add_to_history(t)
+        policy.eval()
         with torch.no_grad():
             for j in range(3):
                 out = forward(policy, test[j])
@@ -46,6 +47,7 @@ def run(seed, policy_kw, method_kw, name="mope", steps=600, history=200):
                     am = out["gate_weights"].argmax(-1)
                     route[t, j] = float((am >= j).float().mean()) if j <= t else np.nan
                     own[t, j] = float((am == j).float().mean()) if j <= t else np.nan
+        policy.train()
     return R, route, own
 
 variants = {
@@ -58,6 +60,10 @@ variants = {
   "mope phased mixed h=.5": ("mope", {}, {"schedule": "phased", "loss": "mixed", "history_ratio": 0.5}),
   "mope split weighted h=.5 prior.02": ("mope", {"new_expert_prior": 0.02}, {"schedule": "split", "history_ratio": 0.5}),
   "mope split weighted uniform": ("mope", {}, {"schedule": "split"}),
+  "mope split classify uniform": ("mope", {}, {"schedule": "split", "loss": "classify"}),
+  "mope split classify h=.5": ("mope", {}, {"schedule": "split", "loss": "classify", "history_ratio": 0.5}),
+  "mope split classify uniform top1": ("mope", {"routing": "top1"}, {"schedule": "split", "loss": "classify"}),
+  "mope split weighted uniform top1": ("mope", {"routing": "top1"}, {"schedule": "split"}),
 }
 def main():
     sel = sys.argv[1:] or list(variants)

@@ -12,6 +12,8 @@ gate_input: state
 new_expert_prior: null
 # Hidden ReLU widths of the gate before its softmax layer ([]: the paper's linear gate; state input only).
 gate_hidden: []
+# How the gate acts at test time: soft (eq. 12's mixture) | top1 (the largest-weight expert alone).
+routing: soft
 squash: tanh
 # squashed (each expert squashed, then mixed) | raw (authors' code: linear outputs mixed, then squashed)
 mix: squashed

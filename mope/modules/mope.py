@@ -20,6 +20,8 @@ from mope.modules.squash import squash_derivative
 GATE_INPUTS = ("state", "actions", "both")
 #: Where the squash sits relative to the mixture (see :class:`MoPE`).
 MIXES = ("squashed", "raw")
+#: How the gate's weights act at test time: ``soft`` (the convex mixture, eq. 12) or ``top1``.
+ROUTINGS = ("soft", "top1")
 
 
 class Gate(nn.Module):
@@ -141,6 +143,8 @@ class MoPE(PEN):
         new_expert_prior: see :class:`Gate`.
         gate_hidden: hidden widths of the gate before its softmax layer (``[]``: the paper's linear
             gate on the state).
+        routing: ``soft`` (eq. 12's mixture) | ``top1``: in eval mode only the expert with the
+            largest gate weight acts (its one-hot weights are what ``gate_weights`` reports).
     """
 
     out_keys = ("action", "gate_weights", "expert_actions", "expert_outputs")
@@ -156,9 +160,11 @@ class MoPE(PEN):
         new_expert_prior: float | None = None,
         mix: str = "squashed",
         gate_hidden: Sequence[int] = (),
+        routing: str = "soft",
     ) -> None:
         super().__init__(obs_dim, action_dim, hidden_sizes, num_experts, squash)
         self.mix = check_choice(mix, MIXES, "policy.mix")
+        self.routing = check_choice(routing, ROUTINGS, "policy.routing")
         self.gate = Gate(obs_dim, action_dim, num_experts, gate_input, new_expert_prior, gate_hidden)
 
     def add_expert(self) -> int:
@@ -170,6 +176,10 @@ class MoPE(PEN):
         raw = self.columns(observation)
         expert_actions = self._squash(raw)
         weights = self.gate(observation, expert_actions if self.mix == "squashed" else raw)
+        if self.routing == "top1" and not self.training:
+            # Acting (eval mode): the expert with the largest weight acts alone; training keeps the
+            # soft weights, whose gradients the gate needs.
+            weights = torch.nn.functional.one_hot(weights.argmax(-1), weights.shape[-1]).to(weights.dtype)
         return self.mix_experts(weights, expert_actions, raw), weights, expert_actions, raw
 
     def mix_experts(self, weights: torch.Tensor, expert_actions: torch.Tensor, expert_outputs: torch.Tensor) -> torch.Tensor:
