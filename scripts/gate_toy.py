@@ -50,20 +50,24 @@ def run(seed, policy_kw, method_kw, name="mope", steps=600, history=200):
         policy.train()
     return R, route, own
 
-variants = {
-  "pen": ("pen", {}, {}),
-  "mope joint/weighted (old default)": ("mope", {}, {}),
-  "mope joint/mixed actions-gate raw-mix": ("mope", {"gate_input": "actions", "mix": "raw"}, {"loss": "mixed"}),
-  "mope split weighted h=.5": ("mope", {}, {"schedule": "split", "history_ratio": 0.5}),
+variants = {  # every MoPE option spelled out, so a later change of the defaults leaves each row as named
+  "pen": ("pen", {}, {"history_ratio": None}),
+  "mope joint/weighted (old default)": ("mope", {}, {"schedule": "joint", "loss": "weighted", "history_ratio": None}),
+  "mope joint/mixed actions-gate raw-mix": ("mope", {"gate_input": "actions", "mix": "raw"},
+                                            {"schedule": "joint", "loss": "mixed", "history_ratio": None}),
+  "mope split weighted h=.5": ("mope", {}, {"schedule": "split", "loss": "weighted", "history_ratio": 0.5}),
   "mope split mixed h=.5": ("mope", {}, {"schedule": "split", "loss": "mixed", "history_ratio": 0.5}),
-  "mope phased weighted h=.5": ("mope", {}, {"schedule": "phased", "history_ratio": 0.5}),
+  "mope phased weighted h=.5": ("mope", {}, {"schedule": "phased", "loss": "weighted", "history_ratio": 0.5}),
   "mope phased mixed h=.5": ("mope", {}, {"schedule": "phased", "loss": "mixed", "history_ratio": 0.5}),
-  "mope split weighted h=.5 prior.02": ("mope", {"new_expert_prior": 0.02}, {"schedule": "split", "history_ratio": 0.5}),
-  "mope split weighted uniform": ("mope", {}, {"schedule": "split"}),
-  "mope split classify uniform": ("mope", {}, {"schedule": "split", "loss": "classify"}),
+  "mope split weighted h=.5 prior.02": ("mope", {"new_expert_prior": 0.02},
+                                        {"schedule": "split", "loss": "weighted", "history_ratio": 0.5}),
+  "mope split weighted uniform": ("mope", {}, {"schedule": "split", "loss": "weighted", "history_ratio": None}),
+  "mope split classify uniform": ("mope", {}, {"schedule": "split", "loss": "classify", "history_ratio": None}),
   "mope split classify h=.5": ("mope", {}, {"schedule": "split", "loss": "classify", "history_ratio": 0.5}),
-  "mope split classify uniform top1": ("mope", {"routing": "top1"}, {"schedule": "split", "loss": "classify"}),
-  "mope split weighted uniform top1": ("mope", {"routing": "top1"}, {"schedule": "split"}),
+  "mope split classify uniform top1": ("mope", {"routing": "top1"},
+                                       {"schedule": "split", "loss": "classify", "history_ratio": None}),
+  "mope split weighted uniform top1": ("mope", {"routing": "top1"},
+                                       {"schedule": "split", "loss": "weighted", "history_ratio": None}),
 }
 def main():
     sel = sys.argv[1:] or list(variants)

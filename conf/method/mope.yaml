@@ -23,7 +23,7 @@ gate_phase: 0.3
 # The gate's loss (and the joint schedule's loss): weighted (eq. 13: sum_m w_m ||h_m - y||^2 on
 # detached experts) | mixed (authors' code: ||sum_m w_m h_m - y||^2) | classify (split/phased:
 # cross-entropy against each row's lowest-error expert, eq. 13's minimiser as a classifier).
-loss: weighted
+loss: classify
 # classify: a row goes to the earliest expert within this imitation error of the best (ties to the
 # older, trained experts).
 gate_margin: 0.0

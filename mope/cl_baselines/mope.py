@@ -71,7 +71,7 @@ class MoPE(PEN):
 
     def __init__(
         self,
-        loss: str = "weighted",
+        loss: str = "classify",
         schedule: str = "split",
         column_data: str = "current",
         gate_phase: float = 0.3,

@@ -24,7 +24,7 @@ class PEN(Method):
 
     default_policy = "pen"
 
-    def __init__(self, history_ratio: float | None = 0.5, seed: int | None = None, **kwargs) -> None:
+    def __init__(self, history_ratio: float | None = None, seed: int | None = None, **kwargs) -> None:
         super().__init__(**kwargs)
         self.history_ratio, self.seed = history_ratio, seed
 
