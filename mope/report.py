@@ -80,7 +80,8 @@ class Run:
         """The method's name; OWL's oracle-head reference row is ``owl (oracle)``."""
         name = str(self.data.get("label") or self.data.get("method", "?"))
         ident = (self.data.get("identity") or {}).get("method") or {}
-        return f"{name} (oracle)" if ident.get("head_selection") == "oracle" else name
+        oracle = ident.get("head_selection") == "oracle" and "oracle" not in name
+        return f"{name} (oracle)" if oracle else name
 
     @property
     def seed(self) -> Any:
