@@ -14,10 +14,11 @@ What trains on what is the method's ``schedule``:
 - ``phased``: the same two losses one after the other: the column phase first (the gate does
   not move), then ``gate_phase`` of the steps for the gate alone, on experts that no longer move.
 
-With ``split`` / ``phased`` the gate learns to route: old-task states to the frozen experts that
-learned them, new-task states to the new column. ``gate_loss`` is ``weighted`` (eq. 13 on detached
-experts: the gate moves weight to the expert with the lowest error on each state) or ``mixed``
-(the MSE of the mixture, as the authors' code).
+With ``split`` / ``phased`` the gate's loss (``loss``) is ``classify`` (default: cross-entropy
+against each row's lowest-error expert), ``weighted`` (eq. 13 on the detached experts) or ``mixed``
+(the MSE of the mixture, as the authors' code). On MetaDrive eq. 13 still collapsed the gate onto
+one expert: a new column starts as the worst expert everywhere, eq. 13 drives its weight to ~0 and
+its gradient (∝ the weight) vanishes there; the cross-entropy's does not (docs/results.md).
 """
 
 from __future__ import annotations
@@ -86,6 +87,8 @@ class MoPE(PEN):
         super().__init__(**kwargs)
         self.loss_kind = check_choice(loss, MOPE_LOSSES, "method.loss")
         self.schedule = check_choice(schedule, SCHEDULES, "method.schedule")
+        require(not (self.loss_kind == "classify" and self.schedule == "joint"), "method.loss",
+                "classify trains the gate alone: use it with method.schedule=split or phased")
         self.column_data = check_choice(column_data, COLUMN_DATA, "method.column_data")
         require(isinstance(gate_phase, (int, float)) and 0.0 < gate_phase < 1.0, "method.gate_phase",
                 f"got {gate_phase!r}; the gate's share of a task's steps must be in (0, 1)")
@@ -133,8 +136,6 @@ class MoPE(PEN):
         phase = self._last_phase = self.phase(weights.shape[-1])
         self._step += 1
         if phase == "all":
-            require(self.loss_kind != "classify", "method.loss",
-                    "classify trains the gate alone: use it with method.schedule=split or phased")
             if self.loss_kind == "mixed":
                 return super().loss(batch, output, policy)
             per_expert = self.imitation_error(experts, batch)  # [B, M]

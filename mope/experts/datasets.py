@@ -30,11 +30,11 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torch import nn
 
 from mope.config import require, to_container
 from mope.errors import DatasetError
 from mope.experts.checkpoint import config_hash, file_sha256, load_policy, load_policy_info
+from mope.experts.sac import ExpertPolicy  # noqa: F401 (its former home: tests and callers import it here)
 
 FORMAT = "mope-expert-dataset-v1"
 #: Per-transition keys and their trailing shapes (``obs`` / ``act`` stand for the dims in meta.json).
@@ -161,24 +161,6 @@ def dataset_path(cfg: DictConfig, scenario: str | None = None) -> Path:
 
 
 # -------------------------------------------------------------------------------------- collect
-class ExpertPolicy(nn.Module):
-    """The expert's deterministic action (the label), optionally executed with Gaussian noise."""
-
-    def __init__(self, actor, noise_std: float):
-        super().__init__()
-        self.net = actor.module[0].module
-        prob = actor.module[-1]
-        self.dist_class, self.dist_kwargs = prob.distribution_class, dict(prob.distribution_kwargs)
-        self.noise_std = float(noise_std)
-
-    def forward(self, obs: torch.Tensor):
-        loc, scale = self.net(obs)
-        mean = self.dist_class(loc, scale, **self.dist_kwargs).deterministic_sample
-        low, high = self.dist_kwargs["low"], self.dist_kwargs["high"]
-        executed = mean if self.noise_std == 0 else torch.clamp(mean + self.noise_std * torch.randn_like(mean), low, high)
-        return executed, mean, loc, scale
-
-
 @torch.no_grad()
 def collect(cfg: DictConfig, out_dir: Path) -> dict:
     """Rolls out ``cfg.dataset.expert`` on ``cfg.scenario`` and writes the dataset to ``out_dir``.

@@ -37,7 +37,7 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
     env = make_gym_env(scenario_from_config(cfg), backend=backend, split="train", env_cfg=env_cfg)
     if policy_path is not None:
         from mope.experts.checkpoint import load_policy
-        from mope.experts.datasets import ExpertPolicy
+        from mope.experts.sac import ExpertPolicy
 
         net = ExpertPolicy(load_policy(policy_path)[0], noise_std=0.0).eval()
 

@@ -29,7 +29,7 @@ class ExpertActor:
     """The expert's deterministic (mean) action for a batch of observations."""
 
     def __init__(self, actor):
-        from mope.experts.datasets import ExpertPolicy
+        from mope.experts.sac import ExpertPolicy
 
         self.net = ExpertPolicy(actor, noise_std=0.0).eval()
 

@@ -259,3 +259,21 @@ class SACUpdater:
         self.optimizer.step()
         self.target_updater.step()
         return {k: v.detach() for k, v in out.items()}
+
+
+class ExpertPolicy(nn.Module):
+    """The expert's deterministic action (the label), optionally executed with Gaussian noise."""
+
+    def __init__(self, actor, noise_std: float):
+        super().__init__()
+        self.net = actor.module[0].module
+        prob = actor.module[-1]
+        self.dist_class, self.dist_kwargs = prob.distribution_class, dict(prob.distribution_kwargs)
+        self.noise_std = float(noise_std)
+
+    def forward(self, obs: torch.Tensor):
+        loc, scale = self.net(obs)
+        mean = self.dist_class(loc, scale, **self.dist_kwargs).deterministic_sample
+        low, high = self.dist_kwargs["low"], self.dist_kwargs["high"]
+        executed = mean if self.noise_std == 0 else torch.clamp(mean + self.noise_std * torch.randn_like(mean), low, high)
+        return executed, mean, loc, scale
