@@ -20,7 +20,8 @@ import time
 import torch
 from tensordict import TensorDict
 
-from mope.cl_baselines import METHODS, fit_task, make_method
+from mope.cl_baselines import fit_task
+from mope.methods import make_method, method_classes
 from mope.modules import make_policy
 from mope.replay import ContinualReplay
 
@@ -38,7 +39,7 @@ def training_throughput(name: str, hidden: list[int], steps: int, batch_size: in
     """Samples/s of ``fit_task`` on the second task (so replay, penalties and a second expert
     count): the best of ``rounds`` timed calls, which filters out other load on the machine."""
     torch.manual_seed(0)
-    method = make_method(name, **({"seed": 0} if name in ("joint", "er", "owl", "pen", "mope") else {}))
+    method = make_method(name, seed=0)
     policy = make_policy(method.policy_name, OBS, ACT, hidden_sizes=hidden)
     replay = ContinualReplay(history_size=n // 2, seed=0)
     for task in range(2):
@@ -96,10 +97,10 @@ def main() -> None:
     print(f"\n## Training throughput (task 2 of 2, hidden {hidden}, batch {args.batch_size})")
     print(f"{'method':<10}{'policy':<8}{'samples/s':>12}{'vs finetune (MLP)':>20}")
     base = None
-    for name in METHODS:
+    for name, cls in method_classes().items():
         rate = training_throughput(name, hidden, args.train_steps, args.batch_size, n=4096)
         base = base or rate
-        print(f"{name:<10}{METHODS[name].default_policy:<8}{rate:>12.0f}{rate / base:>19.2f}x")
+        print(f"{name:<10}{cls.default_policy:<8}{rate:>12.0f}{rate / base:>19.2f}x")
 
     print(f"\n## Batch-1 action latency (median of {args.repeats}, Method.act on a TensorDict)")
     mlp = action_latency(make_policy("mlp", OBS, ACT, hidden_sizes=hidden), args.repeats)

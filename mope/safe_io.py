@@ -6,9 +6,10 @@ mope reads back (checkpoints, aggregated datasets, the SAC replay buffer) is wri
 tensors and plain containers only, and read with torch's restricted unpickler, which refuses
 anything else; a refused or damaged file raises :class:`~mope.errors.CheckpointError` naming it.
 
-A few values of mope's state are not plain (numpy arrays and generators, OWL's bandit): :func:`encode`
-turns them into tagged plain dicts and :func:`decode` rebuilds them, and only the classes of
-:data:`DECODABLE` can be rebuilt (by setting their attributes, never by calling code from the file).
+A few values of mope's state are not plain (numpy arrays, numpy and torch generators): :func:`encode`
+turns them into tagged plain dicts and :func:`decode` rebuilds them. Objects are not saved: a
+method's ``state_dict`` gives plain data (OWL's bandit is its :meth:`ExpWeights.state_dict`), so
+this module knows no class of the methods it checkpoints.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import pickle
 import re
 import zipfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -29,22 +30,12 @@ from mope.io import atomic_write
 _TAG = "__mope__"
 
 
-def _decodable() -> dict[str, type]:
-    from mope.cl_baselines.owl import ExpWeights
-
-    return {"ExpWeights": ExpWeights}
-
-
-#: Classes :func:`decode` may rebuild, by name (their instance attributes are encoded as plain values).
-DECODABLE: Callable[[], dict[str, type]] = _decodable
-
-
 def encode(obj: Any, where: str = "state") -> Any:
     """``obj`` as tensors and plain containers (what ``weights_only=True`` loads).
 
     Args:
         obj: tensors, numbers, strings, ``None``, lists / tuples / dicts of them, numpy arrays,
-            numpy scalars and generators, torch generators, and instances of :data:`DECODABLE`.
+            numpy scalars and generators, torch generators.
         where: the value's path, for the error message.
 
     Raises:
@@ -71,8 +62,6 @@ def encode(obj: Any, where: str = "state") -> Any:
             raise TypeError(f"{where}: a dict key {_TAG!r} is reserved")
         return {k: encode(v, f"{where}.{k}") for k, v in obj.items()}
     name = type(obj).__name__
-    if DECODABLE().get(name) is type(obj):
-        return {_TAG: "object", "class": name, "state": encode(vars(obj), f"{where}.{name}")}
     raise TypeError(f"{where}: a {type(obj).__module__}.{name} cannot be saved as plain data; "
                     "keep tensors / numbers / strings / containers in checkpointed state")
 
@@ -101,13 +90,6 @@ def decode(obj: Any) -> Any:
         return gen
     if tag == "tensordict":
         return tensordict_from_plain(obj)
-    if tag == "object":
-        cls = DECODABLE().get(obj["class"])
-        if cls is None:
-            raise CheckpointError(f"unknown saved class {obj['class']!r}")
-        inst = cls.__new__(cls)
-        vars(inst).update(decode(obj["state"]))
-        return inst
     raise CheckpointError(f"unknown saved value tag {tag!r}")
 
 

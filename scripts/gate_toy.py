@@ -14,7 +14,8 @@ share (argmax = the task's own expert).
 import sys, json, itertools
 import numpy as np, torch
 from tensordict import TensorDict
-from mope.cl_baselines import make_method, fit_task
+from mope.cl_baselines import fit_task
+from mope.methods import make_method
 from mope.cl_baselines.train import forward
 from mope.modules import make_policy
 from mope.replay import ContinualReplay

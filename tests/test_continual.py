@@ -74,7 +74,7 @@ def test_bad_continual_config_names_the_key(tmp_path, random_experts, override, 
 
 
 def test_policy_actor_records_gates_and_feeds_the_method():
-    from mope.cl_baselines import make_method
+    from mope.methods import make_method
     from mope.modules import make_policy
 
     policy = make_policy("mope", 8, 2, hidden_sizes=[4])

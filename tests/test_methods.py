@@ -12,18 +12,17 @@ from tensordict import TensorDict
 
 from mope import metrics
 from mope.cl_baselines import (
-    METHODS,
     ExpWeights,
     Method,
     diagonal_fisher,
     fit_task,
     gate_entropy,
     imitation_error,
-    make_method,
     train_until_within_tolerance,
 )
 from mope.cl_baselines.train import forward
 from mope.config import ConfigError, compose
+from mope.methods import make_method, method_classes
 from mope.modules import make_policy
 from mope.replay import ContinualReplay, UnionSource, make_task_buffer
 from mope.replay.synthetic import cluster_stream
@@ -293,18 +292,24 @@ def test_joint_trains_on_every_task_so_far():
     assert isinstance(source, UnionSource) and source.sources == buffers
 
 
-def test_registry_and_method_configs():
-    assert set(METHODS) == {"finetune", "joint", "er", "ewc", "owl", "pen", "mope"}
+def test_every_method_config_composes_and_instantiates_its_class():
+    classes = method_classes()
+    assert set(classes) == {"finetune", "joint", "er", "ewc", "owl", "pen", "mope"}
     with pytest.raises(ConfigError, match="method.name"):
         make_method("lwf")
     with pytest.raises(ConfigError, match="method.loss"):
         make_method("mope", loss="l1")
-    for name in METHODS:
-        cfg = compose([f"method={name}"])
-        method = instantiate(cfg.method)
-        assert isinstance(method, METHODS[name]) and isinstance(method, Method)
+    for name, cls in classes.items():
+        cfg = compose([f"method={name}", "seed=7"])
+        # the loop's call (mope.continual.make_method): _target_ is the class itself
+        method = instantiate(cfg.method, policy=cfg.policy.name)
+        assert type(method) is cls and isinstance(method, Method)
+        assert cfg.method._target_ == f"{cls.__module__}.{cls.__qualname__}"
+        assert method.name == name and repr(method).startswith(f"{cls.__name__}(name={name!r}")
+        # the shared entry (conf/method/common/imitation.yaml) reached every method
+        assert (method.imitation, method.target_key, method.seed) == ("mse", "action", 7)
         # the method's config picks its network through the defaults list
-        assert cfg.policy.name == method.policy_name == METHODS[name].default_policy
+        assert cfg.policy.name == method.policy_name == cls.default_policy
         policy = instantiate(cfg.policy)(obs_dim=OBS, action_dim=ACT)
         method.before_task(0, policy)
 

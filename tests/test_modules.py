@@ -9,11 +9,11 @@ import torch
 from hydra.utils import instantiate
 from tensordict import TensorDict
 
-from mope.cl_baselines import make_method
+from mope.methods import make_method
 from mope.cl_baselines.train import fit_task
 from mope.config import ConfigError, compose
 from mope.modules import (
-    MoPE,
+    MoPENet,
     ProgressiveColumns,
     least_squares_output_update,
     make_policy,
@@ -101,7 +101,7 @@ def test_frozen_column_is_bit_identical_and_gets_no_gradient():
 @pytest.mark.parametrize("gate_input", ["state", "actions", "both"])
 def test_gate_weights_sum_to_one_and_gate_grows_keeping_old_rows(gate_input):
     torch.manual_seed(0)
-    net = MoPE(OBS, ACT, hidden_sizes=[8], num_experts=2, gate_input=gate_input)
+    net = MoPENet(OBS, ACT, hidden_sizes=[8], num_experts=2, gate_input=gate_input)
     with torch.no_grad():
         net.gate.linear.weight.normal_()
         net.gate.linear.bias.normal_()
@@ -120,12 +120,12 @@ def test_gate_weights_sum_to_one_and_gate_grows_keeping_old_rows(gate_input):
 
 
 def test_new_expert_prior_sets_its_initial_share():
-    net = MoPE(OBS, ACT, hidden_sizes=[8], num_experts=2, new_expert_prior=0.1)
+    net = MoPENet(OBS, ACT, hidden_sizes=[8], num_experts=2, new_expert_prior=0.1)
     net.add_expert()
     _, weights, _, _ = net(torch.rand(4, OBS))
     torch.testing.assert_close(weights[:, -1], torch.full((4,), 0.1))
     with pytest.raises(ConfigError, match="new_expert_prior"):
-        MoPE(OBS, ACT, new_expert_prior=1.5)
+        MoPENet(OBS, ACT, new_expert_prior=1.5)
 
 
 @pytest.mark.parametrize("name", ["mlp", "pen", "mope", "owl"])
@@ -175,7 +175,7 @@ def test_multihead_heads_are_selected_by_index():
 
 def test_least_squares_update_reaches_the_least_squares_optimum():
     torch.manual_seed(0)
-    net = MoPE(OBS, ACT, hidden_sizes=[32], squash="none")
+    net = MoPENet(OBS, ACT, hidden_sizes=[32], squash="none")
     obs = torch.rand(200, OBS)
     target = torch.randn(200, ACT) * 0.3
     mse = least_squares_output_update(net, obs, target, ridge=1e-8)
@@ -189,7 +189,7 @@ def test_least_squares_update_reaches_the_least_squares_optimum():
 
 
 def test_least_squares_update_refuses_a_frozen_expert():
-    net = MoPE(OBS, ACT, hidden_sizes=[8])
+    net = MoPENet(OBS, ACT, hidden_sizes=[8])
     net.freeze()
     with pytest.raises(ConfigError, match="frozen"):
         least_squares_output_update(net, torch.rand(4, OBS), torch.zeros(4, ACT))

@@ -186,18 +186,26 @@ def test_safe_io_round_trips_method_state_and_refuses_unknown_objects(tmp_path):
     import numpy as np
 
     from mope import safe_io
-    from mope.cl_baselines.owl import ExpWeights
+    from mope.cl_baselines.owl import OWL, ExpWeights
 
-    bandit = ExpWeights(3, seed=4)
-    bandit.update(1.0)
-    state = {"bandit": bandit, "arr": np.arange(5.0), "gen": np.random.default_rng(2), "t": (1, {"a": torch.ones(2)})}
+    owl = OWL(seed=4)
+    owl.bandit = ExpWeights(3, seed=4)
+    owl.bandit.update(1.0)
+    state = {"method": owl.state_dict(), "arr": np.arange(5.0), "gen": np.random.default_rng(2),
+             "t": (1, {"a": torch.ones(2)})}
     safe_io.save(tmp_path / "s.pt", state)
     back = safe_io.load(tmp_path / "s.pt")
-    assert isinstance(back["bandit"], ExpWeights) and np.array_equal(back["bandit"].log_weights, bandit.log_weights)
+    restored = OWL()
+    restored.load_state_dict(back["method"])
+    assert isinstance(restored.bandit, ExpWeights)
+    assert np.array_equal(restored.bandit.log_weights, owl.bandit.log_weights) and restored.seed == 4
     # its generator state came back too
-    assert [back["bandit"].sample() for _ in range(20)] == [bandit.sample() for _ in range(20)]
+    assert [restored.bandit.sample() for _ in range(20)] == [owl.bandit.sample() for _ in range(20)]
     assert back["gen"].random() == state["gen"].random() and np.array_equal(back["arr"], state["arr"])
     assert torch.equal(back["t"][1]["a"], torch.ones(2))
+    # objects are not saved, not even a method's own classes: state_dict gives plain data
+    with pytest.raises(TypeError, match=r"checkpoint\.b: a mope\.cl_baselines\.owl\.ExpWeights"):
+        safe_io.save(tmp_path / "obj.pt", {"b": owl.bandit})
     with pytest.raises(TypeError, match=r"checkpoint\.x: a pathlib"):
         safe_io.save(tmp_path / "bad.pt", {"x": Path(".")})
 
@@ -246,7 +254,8 @@ def test_a_nan_row_in_a_dataset_is_refused_naming_the_file(tmp_path):
 
 
 def test_a_nan_loss_stops_training_naming_the_step_and_the_key():
-    from mope.cl_baselines import fit_task, make_method
+    from mope.cl_baselines import fit_task
+    from mope.methods import make_method
     from mope.modules import make_policy
     from mope.replay import make_task_buffer
 

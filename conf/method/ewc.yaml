@@ -1,17 +1,12 @@
 # Elastic weight consolidation: loss_ewc = lambda/2 sum_k F_k (theta - theta*_k)^2.
 defaults:
+  - common/imitation@_here_
+  - _self_
   # The network this method trains (`policy=<name>` on the command line replaces it).
   - override /policy@_global_.policy: mlp
-  - _self_
 
-_target_: mope.cl_baselines.make_method
+_target_: mope.cl_baselines.ewc.EWC
 name: ewc
-# Imitation loss: mse (eq. 5) | kl (needs action_loc / action_scale in the data).
-imitation: mse
-# Batch key of the expert action (the mse target).
-target_key: action
-# kl only: action_loc / action_scale are the expert's Gaussian before its tanh (as the datasets store it).
-expert_pre_tanh: true
 ewc_lambda: 100.0
 # States of each finished task the diagonal Fisher averages over.
 fisher_samples: 1024

@@ -1,18 +1,14 @@
 # MoPE (Algorithm 1): new column + gate output per task, old columns frozen, trained on W~_i.
 defaults:
+  - common/imitation@_here_
+  - common/history@_here_
+  - _self_
   # The network this method trains (`policy=<name>` on the command line replaces it).
   - override /policy@_global_.policy: mope
-  - _self_
 
-_target_: mope.cl_baselines.make_method
+_target_: mope.mope_method.MoPE
 name: mope
-# Imitation loss: mse (eq. 5) | kl (needs action_loc / action_scale in the data).
-imitation: mse
-# Batch key of the expert action (the mse target).
-target_key: action
-# kl only: action_loc / action_scale are the expert's Gaussian before its tanh (as the datasets store it).
-expert_pre_tanh: true
-# What trains on what (mope/cl_baselines/mope.py): joint (one loss through gate and new column on
+# What trains on what (mope/mope_method.py): joint (one loss through gate and new column on
 # every batch: the gate collapses onto the newest expert) | split (the new column imitates the
 # current task's rows; the gate learns on every row from the experts' detached outputs) | phased
 # (the column first, then the gate alone for the last `gate_phase` of the steps).
@@ -31,8 +27,6 @@ gate_margin: 0.0
 reset_gate: false
 # Weight beta of beta * mean gate entropy (eqs. 16-17): > 0 sparser, < 0 smoother, 0 off.
 entropy_weight: 0.0
-# Share of every batch drawn from the history: the shared replay.history_share (null: the union, uniformly).
-history_ratio: ${replay.history_share}
 # Eq. 14: least-squares step on the new expert's output layer at the end of each task.
 least_squares: false
 least_squares_samples: 4096
@@ -41,4 +35,3 @@ ridge: 1.0e-3
 tolerance: null
 tolerance_max_steps: 0
 tolerance_check_every: 100
-seed: ${seed}

@@ -36,12 +36,18 @@ class Method:
             ``None`` switches it off.
         tolerance_max_steps: cap on those extra steps.
         tolerance_check_every: steps between two checks of the output difference.
+        seed: seeds the method's own draws (the split of each batch, OWL's bandit); task ``i``
+            draws from ``seed + i`` (``None``: the global RNG).
+        name: the method's name (``conf/method/<name>.yaml`` sets it; default: the class's
+            :attr:`default_name`).
+        policy: the ``conf/policy`` network it trains (the loop passes ``cfg.policy.name``;
+            default: :attr:`default_policy`).
     """
 
     #: The ``conf/policy`` network this method trains unless the config names another.
     default_policy = "mlp"
-    #: Seeds a method's own random draws (subclasses that draw take it as an option).
-    seed: int | None = None
+    #: The method's name when none is given (the lower-cased class name).
+    default_name: str | None = None
 
     def __init__(
         self,
@@ -51,14 +57,19 @@ class Method:
         tolerance: float | None = None,
         tolerance_max_steps: int = 0,
         tolerance_check_every: int = 100,
+        seed: int | None = None,
+        name: str | None = None,
+        policy: str | None = None,
     ) -> None:
+        self.seed = None if seed is None else int(seed)
         self.imitation = check_choice(imitation, IMITATION_LOSSES, "method.imitation")
         self.target_key = target_key
         self.expert_pre_tanh = bool(expert_pre_tanh)
         self.tolerance = tolerance
         self.tolerance_max_steps = int(tolerance_max_steps)
         self.tolerance_check_every = int(tolerance_check_every)
-        self.policy_name = self.default_policy
+        self.name = str(name or self.default_name or type(self).__name__.lower())
+        self.policy_name = str(policy or self.default_policy)
 
     # --- training -----------------------------------------------------------------------
     def before_task(self, task_id: int, policy: nn.Module) -> nn.Module:
@@ -144,4 +155,4 @@ class Method:
         vars(self).update(state)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(policy={self.policy_name!r}, imitation={self.imitation!r})"
+        return f"{type(self).__name__}(name={self.name!r}, policy={self.policy_name!r}, imitation={self.imitation!r})"

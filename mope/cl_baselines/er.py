@@ -12,13 +12,12 @@ class ER(Method):
     Args:
         history_ratio: the fraction of each batch drawn from the history (``None``: sample the
             union of the current data and the history uniformly).
-        seed: seeds the per-batch split when ``history_ratio`` is ``None``.
         **kwargs: see :class:`~mope.cl_baselines.base.Method`.
     """
 
-    def __init__(self, history_ratio: float | None = 0.5, seed: int | None = None, **kwargs) -> None:
+    def __init__(self, history_ratio: float | None = 0.5, **kwargs) -> None:
         super().__init__(**kwargs)
-        self.history_ratio, self.seed = history_ratio, seed
+        self.history_ratio = history_ratio
 
     def train_data(self, task_id: int, current: DataSource, history: DataSource | None) -> DataSource:
         return MixedSource(current, history, self.history_ratio, seed=self._task_seed(task_id))

@@ -12,7 +12,6 @@ class Joint(Method):
     """Trains task ``i`` on the union W_0 ∪ … ∪ W_i, sampled uniformly.
 
     Args:
-        seed: seeds the split of each batch across tasks (``None``: the global RNG).
         from_scratch: re-initialise the policy before every task, so that the policy after task i
             is trained on W_0 ∪ … ∪ W_i from scratch with the task's budget (the imitation
             ceiling's "joint BC"); ``False`` continues from the previous task's weights.
@@ -21,9 +20,8 @@ class Joint(Method):
 
     data_attributes = ("_seen",)
 
-    def __init__(self, seed: int | None = None, from_scratch: bool = False, **kwargs) -> None:
+    def __init__(self, from_scratch: bool = False, **kwargs) -> None:
         super().__init__(**kwargs)
-        self.seed = seed
         self.from_scratch = bool(from_scratch)
         self._seen: dict[int, DataSource] = {}
 

@@ -15,10 +15,10 @@ from torch import nn
 
 from mope.cl_baselines.ewc import EWC
 from mope.config import check_choice, require
-
-HEAD_SELECTIONS = ("bandit", "oracle")
 from mope.modules import unwrap
 from mope.replay.buffers import DataSource
+
+HEAD_SELECTIONS = ("bandit", "oracle")
 
 
 class ExpWeights:
@@ -73,6 +73,18 @@ class ExpWeights:
         self.choices.append(self.arm)
         return self.arm
 
+    def state_dict(self) -> dict:
+        """The bandit as plain data (numbers, lists, an ndarray, the generator): what a checkpoint
+        holds (:mod:`mope.safe_io` encodes the ndarray and the generator)."""
+        return dict(vars(self))
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> "ExpWeights":
+        """The bandit :meth:`state_dict` described, its draws continuing where they stopped."""
+        bandit = cls.__new__(cls)
+        vars(bandit).update(state)
+        return bandit
+
     def update(self, feedback: float, arm: int | None = None) -> None:
         """Credits ``arm`` (default: the last sampled) with ``feedback`` (higher is better)."""
         self.feedback = (self.feedback + [float(feedback)])[-self.window :]
@@ -109,7 +121,6 @@ class OWL(EWC):
         bandit_decay: float = 0.9,
         bandit_epsilon: float = 0.1,
         bandit_window: int = 5,
-        seed: int | None = None,
         head_selection: str = "bandit",
         **kwargs,
     ) -> None:
@@ -117,7 +128,6 @@ class OWL(EWC):
         self.head_selection = check_choice(head_selection, HEAD_SELECTIONS, "method.head_selection")
         self._oracle_head: int | None = None
         self.bandit_cfg = dict(lr=bandit_lr, decay=bandit_decay, epsilon=bandit_epsilon, window=bandit_window)
-        self.seed = seed
         self.bandit: ExpWeights | None = None
         self._arms: dict[int, int] = {}  # running episode slot -> its head
         self._streams = 0
@@ -181,3 +191,16 @@ class OWL(EWC):
     def after_task(self, task_id: int, policy: nn.Module, data: DataSource) -> None:
         unwrap(policy).set_head(task_id)  # the Fisher is of the task's own head
         super().after_task(task_id, policy, data)
+
+    def state_dict(self) -> dict:
+        """EWC's state plus the bandit, as plain data (``bandit``: its :meth:`ExpWeights.state_dict`)."""
+        state = super().state_dict()
+        if self.bandit is not None:
+            state["bandit"] = self.bandit.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        state = dict(state)
+        if isinstance(state.get("bandit"), dict):
+            state["bandit"] = ExpWeights.from_state_dict(state["bandit"])
+        super().load_state_dict(state)

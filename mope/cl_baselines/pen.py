@@ -18,15 +18,14 @@ class PEN(Method):
     Args:
         history_ratio: the history's share of each batch (``None``: sample the union uniformly);
             the config sets it from ``replay.history_share``, shared with ER and MoPE.
-        seed: seeds the per-batch split when ``history_ratio`` is ``None``.
         **kwargs: see :class:`~mope.cl_baselines.base.Method`.
     """
 
     default_policy = "pen"
 
-    def __init__(self, history_ratio: float | None = None, seed: int | None = None, **kwargs) -> None:
+    def __init__(self, history_ratio: float | None = None, **kwargs) -> None:
         super().__init__(**kwargs)
-        self.history_ratio, self.seed = history_ratio, seed
+        self.history_ratio = history_ratio
 
     def before_task(self, task_id: int, policy: nn.Module) -> nn.Module:
         net = unwrap(policy)

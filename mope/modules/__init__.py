@@ -17,14 +17,14 @@ from torch import nn
 
 from mope.config import check_choice
 from mope.modules.mlp import MLPPolicyNet, MultiHeadNet
-from mope.modules.mope import Gate, MoPE, least_squares_output_update
-from mope.modules.progressive import PEN, ProgressiveColumns
+from mope.modules.mope_net import Gate, MoPENet, least_squares_output_update
+from mope.modules.progressive import PENNet, ProgressiveColumns
 
 #: Network classes by the name a ``conf/policy/*.yaml`` gives.
 NETWORKS: dict[str, type[nn.Module]] = {
     "mlp": MLPPolicyNet,
-    "pen": PEN,
-    "mope": MoPE,
+    "pen": PENNet,
+    "mope": MoPENet,
     "owl": MultiHeadNet,
 }
 
@@ -60,9 +60,9 @@ __all__ = [
     "NETWORKS",
     "Gate",
     "MLPPolicyNet",
-    "MoPE",
+    "MoPENet",
     "MultiHeadNet",
-    "PEN",
+    "PENNet",
     "ProgressiveColumns",
     "as_policy",
     "least_squares_output_update",

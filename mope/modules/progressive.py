@@ -111,7 +111,7 @@ class ProgressiveColumns(nn.Module):
         return y
 
 
-class PEN(nn.Module):
+class PENNet(nn.Module):
     """Progressive expert network: the columns with no gate; the newest column acts (Fig. 5 ablation).
 
     Args:

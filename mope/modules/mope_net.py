@@ -14,11 +14,11 @@ import torch
 from torch import nn
 
 from mope.config import check_choice, require
-from mope.modules.progressive import PEN
+from mope.modules.progressive import PENNet
 from mope.modules.squash import squash_derivative
 
 GATE_INPUTS = ("state", "actions", "both")
-#: Where the squash sits relative to the mixture (see :class:`MoPE`).
+#: Where the squash sits relative to the mixture (see :class:`MoPENet`).
 MIXES = ("squashed", "raw")
 #: How the gate's weights act at test time: ``soft`` (the convex mixture, eq. 12) or ``top1``.
 ROUTINGS = ("soft", "top1")
@@ -121,9 +121,9 @@ class Gate(nn.Module):
         return torch.softmax(self.linear(x), -1)
 
 
-class MoPE(PEN):
-    """Progressive columns whose squashed actions are mixed by a softmax gate (eq. 12): PEN's
-    columns plus the gate (PEN's ``freeze`` leaves the gate trainable).
+class MoPENet(PENNet):
+    """Progressive columns whose squashed actions are mixed by a softmax gate (eq. 12): PENNet's
+    columns plus the gate (PENNet's ``freeze`` leaves the gate trainable).
 
     ``forward`` returns ``(action, gate_weights, expert_actions, expert_outputs)``; as a policy it
     writes them to ``action``, ``gate_weights``, ``expert_actions`` (each expert's squashed action,
@@ -192,7 +192,7 @@ class MoPE(PEN):
 
 @torch.no_grad()
 def least_squares_output_update(
-    net: MoPE,
+    net: MoPENet,
     observation: torch.Tensor,
     target: torch.Tensor,
     expert: int = -1,
