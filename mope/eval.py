@@ -20,6 +20,7 @@ from typing import Any, Iterable, Protocol, Sequence
 
 import numpy as np
 
+from mope.envs.factory import ensure_standard_start_method
 from mope.envs.layout import OUTCOME_KEYS, SEGMENT_KEY
 from mope.envs.scenarios import ScenarioSpec
 
@@ -57,19 +58,6 @@ class Actor(Protocol):
     # Optional: ``observe_segment(slot, segment)``. An actor that defines it is told, before every
     # ``act``, the env's ``segment`` info (mope.envs.layout.SEGMENT_KEY) of the episode in ``slot``,
     # e.g. to route the state to the expert of that part of the route.
-
-
-def ensure_standard_start_method() -> None:
-    """Makes the process-wide start method one that child processes know.
-
-    A spawned child re-applies its parent's global start method. Inside a joblib (loky) worker,
-    which Hydra's joblib launcher runs sweep jobs in, that method is ``loky``: a plain
-    ``multiprocessing`` child cannot set it and dies at start-up ("cannot find context for
-    'loky'"). This sets ``spawn`` there and leaves a standard method alone.
-    """
-    current = mp.get_start_method(allow_none=True)
-    if current is not None and current not in mp.get_all_start_methods():
-        mp.set_start_method("spawn", force=True)
 
 
 class _EnvHolder:

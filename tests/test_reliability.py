@@ -473,9 +473,9 @@ def test_a_corrupt_checkpoint_or_results_file_is_named_with_what_to_do(tmp_path,
 
 # ---------------------------------------------------------------------- 6. one-line errors at start-up
 def test_a_wrong_size_expert_fails_collection_on_highway_at_start_up(tmp_path, toy_expert, monkeypatch):
-    import mope.experts.trainer
+    import mope.envs.factory
 
-    monkeypatch.setattr(mope.experts.trainer, "make_isolated_env", lambda *a, **k: pytest.fail("a simulator started"))
+    monkeypatch.setattr(mope.envs.factory, "make_isolated_env", lambda *a, **k: pytest.fail("a simulator started"))
     cfg = compose(["stage=collect", "env=highway", "~logger", f"dataset.root={tmp_path}", f"dataset.expert={toy_expert}",
                    f"+run_dir={tmp_path / 'hydra'}"])
     with pytest.raises(ConfigError, match=rf"`dataset\.expert`: {toy_expert} reads 4-dim observations.*env=highway has 259"):

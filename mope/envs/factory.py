@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import multiprocessing as mp
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -95,15 +96,64 @@ class EnvFactory:
         )
 
 
-def make_env_factory(cfg: Any, scenario: str | None = None, split: str = "train", seed: int | None = None) -> EnvFactory:
-    """An :class:`EnvFactory` from a composed top-level config (``cfg.env``, ``cfg.scenarios``)."""
+def make_env_factory(cfg: Any, scenario: str | None = None, split: str = "train", seed: int | None = None):
+    """A picklable zero-argument env factory from a composed top-level config (``cfg.env``,
+    ``cfg.scenarios``): an :class:`EnvFactory` for the driving backends, a
+    :class:`~mope.envs.toy.ToyEnvFactory` for ``env=toy`` (the scenario is ignored there)."""
     from mope.envs.scenarios import scenario_from_config
 
-    spec = scenario_from_config(cfg, scenario)
     env_cfg = to_container(cfg.env)
-    backend = check_choice(env_cfg.get("backend"), BACKENDS, "env.backend")
-    return EnvFactory(scenario=spec.to_dict(), backend=backend, split=split,
-                      env_cfg={k: v for k, v in env_cfg.items() if k != "backend"}, seed=seed)
+    backend = check_choice(env_cfg.get("backend"), (*BACKENDS, "toy"), "env.backend")
+    options = {k: v for k, v in env_cfg.items() if k != "backend"}
+    if backend == "toy":
+        from mope.envs.toy import ToyEnvFactory
+
+        return ToyEnvFactory(params=options, split=split, seed=seed)
+    spec = scenario_from_config(cfg, scenario)
+    return EnvFactory(scenario=spec.to_dict(), backend=backend, split=split, env_cfg=options, seed=seed)
+
+
+def ensure_standard_start_method() -> None:
+    """Makes the process-wide start method one that child processes know.
+
+    A spawned child re-applies its parent's global start method. Inside a joblib (loky) worker,
+    which Hydra's joblib launcher runs sweep jobs in, that method is ``loky``: a plain
+    ``multiprocessing`` child cannot set it and dies at start-up ("cannot find context for
+    'loky'"). This sets ``spawn`` there and leaves a standard method alone.
+    """
+    current = mp.get_start_method(allow_none=True)
+    if current is not None and current not in mp.get_all_start_methods():
+        mp.set_start_method("spawn", force=True)
+
+
+def episode_cap(cfg: Any, scenario: str | None = None) -> int:
+    """The longest possible episode (env steps) of the configured task: the scenario's horizon
+    (``env.horizon`` on the toy env)."""
+    if cfg.env.backend == "toy":
+        return int(cfg.env.horizon)
+    from mope.envs.scenarios import scenario_from_config
+
+    return scenario_from_config(cfg, scenario).horizon
+
+
+def make_isolated_env(cfg: Any, split: str, seed: int, scenario: str | None = None):
+    """An env for evaluation or data collection. MetaDrive allows one engine per process, so a
+    MetaDrive env runs in a worker process (a one-env ``ParallelEnv``); the others in process."""
+    factory = make_env_factory(cfg, scenario, split=split, seed=seed)
+    if cfg.env.backend == "metadrive":
+        from torchrl.envs import ParallelEnv
+
+        ensure_standard_start_method()
+        return ParallelEnv(1, factory, mp_start_method="spawn")
+    return factory()
+
+
+def task_identity(cfg: Any, scenario: str | None = None) -> dict:
+    """What defines the task of an expert or a dataset: the env options and (on the driving
+    backends) the scenario spec."""
+    if cfg.env.backend == "toy":
+        return to_container(cfg.env)
+    return {"env": to_container(cfg.env), "scenario": to_container(cfg.scenarios[scenario or cfg.scenario])}
 
 
 def make_torchrl_env(

@@ -67,7 +67,7 @@ def check_dataset_config(ds: Any) -> None:
 
 def _identity(cfg: DictConfig, expert_sha: str) -> dict:
     """What determines a dataset (its folder key): collection options, task, expert and seed."""
-    from mope.experts.trainer import task_identity
+    from mope.envs.factory import task_identity
 
     ds = {k: v for k, v in to_container(cfg.dataset).items() if k not in ("root", "expert")}
     return {"dataset": ds, "scenario": cfg.scenario, "task": task_identity(cfg), "expert_sha256": expert_sha,
@@ -179,7 +179,7 @@ def collect(cfg: DictConfig, out_dir: Path) -> dict:
 
 
 def _collect(cfg: DictConfig, out_dir: Path, expert_path: Path) -> dict:
-    from mope.experts.trainer import episode_cap, make_isolated_env
+    from mope.envs.factory import episode_cap, make_isolated_env
 
     ds = cfg.dataset
     expert_sha = file_sha256(expert_path)

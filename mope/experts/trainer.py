@@ -32,6 +32,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
 from mope.config import ConfigError, check_choice, require, to_container
+from mope.envs.factory import episode_cap, make_env_factory, make_isolated_env, task_identity
 from mope.io import atomic_write_text
 from mope.experts.checkpoint import (atomic_torch_save, changed_keys, config_hash, publish_dir,
                                     recover_published, save_policy)
@@ -101,45 +102,8 @@ def check_expert_config(ex: Any) -> None:
 
 # ------------------------------------------------------------------------------------------- envs
 def make_expert_env_factory(cfg: DictConfig, split: str = "train", seed: int | None = None, scenario: str | None = None):
-    """A picklable env factory for ``cfg.env.backend`` (the driving backends, or the ``toy`` task)."""
-    env_cfg = to_container(cfg.env)
-    if env_cfg.get("backend") == "toy":
-        from mope.envs.toy import ToyEnvFactory
-
-        return ToyEnvFactory(params={k: v for k, v in env_cfg.items() if k != "backend"}, split=split, seed=seed)
-    from mope.envs.factory import make_env_factory
-
+    """The picklable env factory of the expert's task (:func:`mope.envs.factory.make_env_factory`)."""
     return make_env_factory(cfg, scenario, split=split, seed=seed)
-
-
-def episode_cap(cfg: DictConfig, scenario: str | None = None) -> int:
-    """The longest possible episode (env steps) of the configured task."""
-    if cfg.env.backend == "toy":
-        return int(cfg.env.horizon)
-    from mope.envs.scenarios import scenario_from_config
-
-    return scenario_from_config(cfg, scenario).horizon
-
-
-def make_isolated_env(cfg: DictConfig, split: str, seed: int, scenario: str | None = None):
-    """An env for evaluation or data collection. MetaDrive allows one engine per process, so a
-    MetaDrive env runs in a worker process (a one-env ``ParallelEnv``)."""
-    factory = make_expert_env_factory(cfg, split=split, seed=seed, scenario=scenario)
-    if cfg.env.backend == "metadrive":
-        from torchrl.envs import ParallelEnv
-
-        from mope.eval import ensure_standard_start_method
-
-        ensure_standard_start_method()
-        return ParallelEnv(1, factory, mp_start_method="spawn")
-    return factory()
-
-
-def task_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
-    """What defines the task: the env options and (for the driving backends) the scenario spec."""
-    if cfg.env.backend == "toy":
-        return to_container(cfg.env)
-    return {"env": to_container(cfg.env), "scenario": to_container(cfg.scenarios[scenario or cfg.scenario])}
 
 
 def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
@@ -265,6 +229,250 @@ class _Means:
         return out
 
 
+class ExpertTraining:
+    """One SAC expert's run, in named steps: build the networks (``__init__``), :meth:`resume` from
+    the checkpoint, :meth:`seed_demonstrations`, then :meth:`train` (collect → replay → updates →
+    log / evaluate / checkpoint per batch) and :meth:`finish`. :func:`train_expert` runs them in order.
+
+    Args:
+        cfg: the composed top-level config (``expert``, ``env``, ``scenarios``, ``scenario``, ``seed``).
+        run_dir: Hydra's run folder (a pointer to the expert folder is written there).
+    """
+
+    def __init__(self, cfg: DictConfig, run_dir: Path) -> None:
+        ex = self.ex = cfg.expert
+        check_expert_config(ex)
+        self.cfg, self.run_dir = cfg, Path(run_dir)
+        self.out_dir = Path(ex.out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.identity = expert_identity(cfg)
+        self.ident_hash = config_hash(self.identity)
+        self.seed = int(cfg.seed)
+
+        self.obs_dim, self.action_spec = env_specs(cfg)
+        self.actor = make_actor(self.obs_dim, self.action_spec, list(ex.hidden), ex.activation)
+        if ex.get("init_policy"):
+            warm_start_actor(self.actor, ex.init_policy, self.obs_dim, list(ex.hidden))
+        qvalue = make_qvalue(self.obs_dim, int(self.action_spec.shape[-1]), list(ex.hidden), ex.activation)
+        self.loss, target_updater = make_loss(self.actor, qvalue, self.action_spec, ex)
+        self.optimizer = make_optimizer(self.loss, ex)
+        self.updater = SACUpdater(self.loss, self.actor, target_updater, self.optimizer, ex["update"])
+        self.rb = make_replay_buffer(ex)
+
+        self.counters = dict(frames=0, updates=0, episodes=0, utd_carry=0.0, pending_updates=0,
+                             next_eval=int(ex.eval.every_frames), next_checkpoint=int(ex.checkpoint_every_frames),
+                             next_log=int(ex.log_every_frames))
+        self.window: deque = deque(maxlen=int(ex.train_window))
+        self.eval_history: list[dict] = []
+        self.rng_state = None
+        self.saved: dict | None = None
+        self.ckpt_dir = self.out_dir / "checkpoint"
+        self.logger = None
+        self.means = _Means()
+        self.total = int(ex.frames)
+        self.cap = episode_cap(cfg)
+        self.eval_env = None
+        self.critic_pretrain = int(ex.get("critic_pretrain_updates", 0))
+        self.bc_weight = float(ex.demonstrations.get("bc_weight", 0.0))
+        self.bc_decay = int(ex.demonstrations.get("bc_decay_updates", 0))
+
+    # --- start ----------------------------------------------------------------------------
+    def resume(self) -> None:
+        """Restores networks, optimiser, replay buffer, counters and RNG from ``checkpoint/``, if
+        there is one of this very expert (else a :class:`ConfigError` names the changed keys)."""
+        recover_published(self.ckpt_dir)
+        if not (self.ckpt_dir / STATE_FILE).is_file():
+            return
+        state = torch.load(self.ckpt_dir / STATE_FILE, map_location="cpu", weights_only=True)
+        if state["identity_hash"] != self.ident_hash:
+            changed = [_config_key(k, self.cfg) for k in changed_keys(json.loads(state["identity"]), self.identity)]
+            raise ConfigError(
+                f"config key `expert.out_dir`: {self.out_dir} holds a checkpoint of a different expert "
+                f"(changed: {', '.join(changed)}); set expert.out_dir to a new folder, restore those values, "
+                f"or delete {self.ckpt_dir} to start over")
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        load_buffer(self.rb, self.ckpt_dir / "buffer")  # tensors only (weights_only); never unpickles
+        self.counters.update({k: state["counters"][k] for k in self.counters})
+        self.window.extend(tuple(r) for r in state["window"])
+        self.eval_history = json.loads(state["eval_history"])
+        self.rng_state = state["torch_rng"]
+        self.saved = state
+        print(f"resuming the {self.cfg.scenario} expert from {self.ckpt_dir} at {self.counters['frames']} frames")
+
+    def seed_demonstrations(self) -> None:
+        """Scripted (or ``init_policy``) demonstrations into the replay buffer on a fresh run, and
+        as the BC term's pairs when ``expert.demonstrations.bc_weight`` > 0. The same seed drives
+        the same episodes, so a resumed run rebuilds the BC pairs exactly."""
+        ex = self.ex
+        episodes = int(ex.demonstrations.episodes)
+        if episodes <= 0 or not (self.rng_state is None or self.bc_weight > 0):
+            return
+        by_actor = ex.demonstrations.get("source", "scripted") == "init_policy"
+        demos, stats = scripted_demonstrations(self.cfg, episodes, self.seed + 10_000_019,
+                                               policy_path=ex.init_policy if by_actor else None)
+        if self.rng_state is None:
+            self.rb.extend(demos)
+            print(f"replay buffer seeded with {stats['frames']} {'actor' if by_actor else 'scripted'} frames "
+                  f"({episodes} episodes, success {stats['success']:.2f})")
+        if self.bc_weight > 0:
+            self.updater.set_demonstrations(demos.get("observation"), demos.get("action"), self.bc_weight,
+                                            int(ex.batch_size), self.seed + 7)
+            if self.rng_state is not None:
+                self.updater.load_bc_state(self.saved.get("bc_rng"))
+
+    # --- outputs --------------------------------------------------------------------------
+    def log(self, values: dict[str, float], step: int) -> None:
+        if self.logger is not None:
+            for k, v in values.items():
+                self.logger.log_scalar(k, v, step=step)
+
+    def save_checkpoint(self, pending: int) -> None:
+        """Writes ``checkpoint/`` (as ``checkpoint.tmp/``, renamed into place) and ``policy.pt``;
+        ``pending``: the updates due for the batch just stored, run first on resume."""
+        tmp = self.out_dir / "checkpoint.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        save_buffer(self.rb, tmp / "buffer")
+        atomic_torch_save({
+            "identity_hash": self.ident_hash, "identity": json.dumps(self.identity, sort_keys=True),
+            "loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "counters": {**self.counters, "pending_updates": int(pending)}, "window": [list(r) for r in self.window],
+            "eval_history": json.dumps(self.eval_history), "torch_rng": torch.get_rng_state(),
+            **({"bc_rng": self.updater.bc_state()} if self.updater.bc is not None else {}),
+        }, tmp / STATE_FILE)
+        publish_dir(tmp, self.ckpt_dir)
+        self.write_policy()
+
+    def write_policy(self, name: str = "policy.pt", metrics: dict | None = None) -> None:
+        """The actor as a small policy file ``out_dir/name`` (with its evaluation, if any)."""
+        history = self.eval_history
+        if metrics is None and history and history[-1]["frames"] == self.counters["frames"]:
+            metrics = history[-1]  # only an evaluation of this very actor
+        save_policy(self.out_dir / name, self.actor, obs_dim=self.obs_dim, action_low=self.action_spec.space.low,
+                    action_high=self.action_spec.space.high, hidden=list(self.ex.hidden), activation=self.ex.activation,
+                    config=self.identity, frames=self.counters["frames"], eval_metrics=metrics)
+
+    # --- learning -------------------------------------------------------------------------
+    def run_updates(self, n: int) -> None:
+        """``n`` SAC updates (critic only during ``critic_pretrain_updates``; the BC weight decays)."""
+        for _ in range(n):
+            self.updater.critic_only = self.counters["updates"] < self.critic_pretrain
+            if self.updater.bc is not None and self.bc_decay > 0:
+                done = max(0, self.counters["updates"] - self.critic_pretrain)
+                self.updater.bc["weight"] = self.bc_weight * max(0.0, 1.0 - done / self.bc_decay)
+            self.means.add(self.updater.update(self.rb.sample()))
+            self.counters["updates"] += 1
+
+    def run_eval(self) -> None:
+        """Held-out evaluation of the actor; keeps ``policy_best.pt`` and a snapshot per evaluation."""
+        from tqdm.auto import tqdm
+
+        if self.eval_env is None:
+            return
+        ex, history = self.ex, self.eval_history
+        metrics = evaluate(self.actor, self.eval_env, int(ex.eval.episodes), self.seed, self.cap)
+        history.append({"frames": self.counters["frames"], **metrics})
+        self.log(metrics, self.counters["frames"])
+        # SAC's held-out success swings between evaluations: keep the best actor so far as well
+        # (policy_best.pt; ties go to the higher return, then to the later one).
+        # A run resumed from before this file existed starts it at its next evaluation.
+        key = lambda h: (h.get("eval/success", 0.0), h.get("eval/return", 0.0))  # noqa: E731
+        best = self.out_dir / "policy_best.pt"
+        if not best.is_file() or all(key(history[-1]) >= key(h) for h in history):
+            self.write_policy(best.name, history[-1])
+        if ex.eval.get("keep_snapshots", True):
+            # A few evaluation episodes cannot rank actors reliably: every evaluated actor is kept
+            # (~0.5 MB each) so that `stage=expert_select` can rank them on many episodes.
+            self.write_policy(f"snapshots/policy_{self.counters['frames']:08d}.pt", history[-1])
+        tqdm.write(f"[{self.cfg.scenario}] frames {self.counters['frames']}: "
+                   + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
+
+    def store_batch(self, batch: TensorDictBase) -> int:
+        """Puts a collected batch into the replay buffer and the episode window; returns the
+        number of updates it earns (``utd_ratio`` per frame, after the warm-up)."""
+        ex, counters = self.ex, self.counters
+        n = batch.numel()
+        counters["frames"] += n
+        self.rb.extend(select_batch(batch))
+        nxt = batch.get("next").reshape(-1)
+        done = nxt.get("done").reshape(-1)
+        for i in done.nonzero().flatten().tolist():
+            self.window.append((float(nxt.get("episode_reward")[i].reshape(-1)[0]), float(nxt.get("success")[i])))
+            counters["episodes"] += 1
+        n_updates = 0
+        if counters["frames"] >= int(ex.warmup_frames) and len(self.rb) >= int(ex.batch_size):
+            counters["utd_carry"] += float(ex.utd_ratio) * n
+            n_updates = int(counters["utd_carry"])
+            counters["utd_carry"] -= n_updates
+        return n_updates
+
+    def log_training(self, start_frames: int, t0: float, bar) -> None:
+        """The ``train/*`` means since the last log line, to the logger and the progress bar."""
+        stats = {f"train/{k}": v for k, v in self.means.pop().items()}
+        if self.window:
+            stats["train/return"] = sum(r for r, _ in self.window) / len(self.window)
+            stats["train/success"] = sum(s for _, s in self.window) / len(self.window)
+        stats["train/fps"] = (self.counters["frames"] - start_frames) / (time.perf_counter() - t0)
+        stats["train/episodes"] = self.counters["episodes"]
+        self.log(stats, self.counters["frames"])
+        bar.set_postfix({k.split("/")[1]: round(v, 3) for k, v in stats.items()
+                         if k in ("train/return", "train/success", "train/alpha", "train/fps")})
+
+    def train(self) -> None:
+        """Collects and learns up to ``expert.frames``, then evaluates and checkpoints the end."""
+        from tqdm.auto import tqdm
+
+        ex, counters = self.ex, self.counters
+        start_frames = counters["frames"]
+        self.eval_env = make_isolated_env(self.cfg, "eval", self.seed) if int(ex.eval.episodes) > 0 else None
+        random_frames = 0 if ex.get("init_policy") else max(0, int(ex.warmup_frames) - start_frames)
+        collector = make_collector(self.cfg, self.actor, self.total - start_frames, random_frames,
+                                   self.seed + start_frames)
+        if self.rng_state is not None:
+            torch.set_rng_state(self.rng_state)
+        self.run_updates(counters["pending_updates"])
+        counters["pending_updates"] = 0
+        t0 = time.perf_counter()
+        bar = tqdm(total=self.total, initial=start_frames, desc=f"expert {self.cfg.scenario}", unit="frame",
+                   disable=not ex.progress_bar, dynamic_ncols=True,
+                   mininterval=0.1 if sys.stderr.isatty() else 30.0)  # a log file gets a line every 30 s
+        try:
+            for batch in collector:
+                n_updates = self.store_batch(batch)
+                if counters["frames"] >= counters["next_checkpoint"]:
+                    counters["next_checkpoint"] += int(ex.checkpoint_every_frames)
+                    self.save_checkpoint(pending=n_updates)
+                self.run_updates(n_updates)
+                collector.update_policy_weights_()
+                bar.update(batch.numel())
+                if counters["frames"] >= counters["next_log"]:
+                    counters["next_log"] += int(ex.log_every_frames)
+                    self.log_training(start_frames, t0, bar)
+                if counters["frames"] >= counters["next_eval"]:
+                    counters["next_eval"] += int(ex.eval.every_frames)
+                    self.run_eval()
+                if counters["frames"] >= self.total:
+                    break
+            if not self.eval_history or self.eval_history[-1]["frames"] != counters["frames"]:
+                self.run_eval()
+            self.save_checkpoint(pending=0)
+        finally:
+            bar.close()
+            collector.shutdown()
+            if self.eval_env is not None and not self.eval_env.is_closed:
+                self.eval_env.close()
+
+    def finish(self) -> dict:
+        """Writes ``expert.json`` into the run folder; returns its record."""
+        if self.counters["frames"] >= self.total and not (self.out_dir / "policy.pt").is_file():
+            self.write_policy()
+        result = {"out_dir": str(self.out_dir), "frames": self.counters["frames"], "updates": self.counters["updates"],
+                  "eval": self.eval_history[-1] if self.eval_history else {}}
+        atomic_write_text(self.run_dir / "expert.json", json.dumps(result, indent=2))
+        return result
+
+
 def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
     """Trains (or resumes) the SAC expert of ``cfg.scenario`` on ``cfg.env``.
 
@@ -275,197 +483,12 @@ def train_expert(cfg: DictConfig, run_dir: Path) -> dict:
     Returns:
         ``{"out_dir", "frames", "updates", "eval"}`` with the latest evaluation.
     """
-    from tqdm.auto import tqdm
-
     from mope.logging import make_logger
 
-    ex = cfg.expert
-    check_expert_config(ex)
-    out_dir = Path(ex.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    identity = expert_identity(cfg)
-    ident_hash = config_hash(identity)
-    seed = int(cfg.seed)
-
-    obs_dim, action_spec = env_specs(cfg)
-    actor = make_actor(obs_dim, action_spec, list(ex.hidden), ex.activation)
-    if ex.get("init_policy"):
-        warm_start_actor(actor, ex.init_policy, obs_dim, list(ex.hidden))
-    qvalue = make_qvalue(obs_dim, int(action_spec.shape[-1]), list(ex.hidden), ex.activation)
-    loss, target_updater = make_loss(actor, qvalue, action_spec, ex)
-    optimizer = make_optimizer(loss, ex)
-    updater = SACUpdater(loss, actor, target_updater, optimizer, ex["update"])
-    rb = make_replay_buffer(ex)
-
-    counters = dict(frames=0, updates=0, episodes=0, utd_carry=0.0, pending_updates=0,
-                    next_eval=int(ex.eval.every_frames), next_checkpoint=int(ex.checkpoint_every_frames),
-                    next_log=int(ex.log_every_frames))
-    window: deque = deque(maxlen=int(ex.train_window))
-    eval_history: list[dict] = []
-    rng_state = None
-    ckpt_dir = out_dir / "checkpoint"
-    recover_published(ckpt_dir)
-    if (ckpt_dir / STATE_FILE).is_file():
-        state = torch.load(ckpt_dir / STATE_FILE, map_location="cpu", weights_only=True)
-        if state["identity_hash"] != ident_hash:
-            changed = [_config_key(k, cfg) for k in changed_keys(json.loads(state["identity"]), identity)]
-            raise ConfigError(
-                f"config key `expert.out_dir`: {out_dir} holds a checkpoint of a different expert "
-                f"(changed: {', '.join(changed)}); set expert.out_dir to a new folder, restore those values, "
-                f"or delete {ckpt_dir} to start over")
-        loss.load_state_dict(state["loss"])
-        optimizer.load_state_dict(state["optimizer"])
-        load_buffer(rb, ckpt_dir / "buffer")  # tensors only (weights_only); never unpickles
-        counters.update({k: state["counters"][k] for k in counters})
-        window.extend(tuple(r) for r in state["window"])
-        eval_history = json.loads(state["eval_history"])
-        rng_state = state["torch_rng"]
-        print(f"resuming the {cfg.scenario} expert from {ckpt_dir} at {counters['frames']} frames")
-
-    logger = make_logger(cfg, out_dir, exp_name="logs")
-    demo_episodes = int(ex.demonstrations.episodes)
-    bc_weight = float(ex.demonstrations.get("bc_weight", 0.0))
-    if demo_episodes > 0 and (rng_state is None or bc_weight > 0):
-        # The same seed drives the same episodes, so a resumed run rebuilds the BC pairs exactly.
-        by_actor = ex.demonstrations.get("source", "scripted") == "init_policy"
-        demos, demo_stats = scripted_demonstrations(cfg, demo_episodes, seed + 10_000_019,
-                                                    policy_path=ex.init_policy if by_actor else None)
-        if rng_state is None:
-            rb.extend(demos)
-            print(f"replay buffer seeded with {demo_stats['frames']} {'actor' if by_actor else 'scripted'} frames "
-                  f"({demo_episodes} episodes, success {demo_stats['success']:.2f})")
-        if bc_weight > 0:
-            updater.set_demonstrations(demos.get("observation"), demos.get("action"), bc_weight,
-                                       int(ex.batch_size), seed + 7)
-            if rng_state is not None:
-                updater.load_bc_state(state.get("bc_rng"))
-
-    def log(values: dict[str, float], step: int) -> None:
-        if logger is not None:
-            for k, v in values.items():
-                logger.log_scalar(k, v, step=step)
-
-    def save_checkpoint(pending: int) -> None:
-        tmp = out_dir / "checkpoint.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        save_buffer(rb, tmp / "buffer")
-        atomic_torch_save({
-            "identity_hash": ident_hash, "identity": json.dumps(identity, sort_keys=True),
-            "loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
-            "counters": {**counters, "pending_updates": int(pending)}, "window": [list(r) for r in window],
-            "eval_history": json.dumps(eval_history), "torch_rng": torch.get_rng_state(),
-            **({"bc_rng": updater.bc_state()} if updater.bc is not None else {}),
-        }, tmp / STATE_FILE)
-        publish_dir(tmp, ckpt_dir)
-        write_policy()
-
-    def write_policy(name: str = "policy.pt", metrics: dict | None = None) -> None:
-        if metrics is None and eval_history and eval_history[-1]["frames"] == counters["frames"]:
-            metrics = eval_history[-1]  # only an evaluation of this very actor
-        save_policy(out_dir / name, actor, obs_dim=obs_dim, action_low=action_spec.space.low,
-                    action_high=action_spec.space.high, hidden=list(ex.hidden), activation=ex.activation,
-                    config=identity, frames=counters["frames"], eval_metrics=metrics)
-
-    means = _Means()
-
-    critic_pretrain = int(ex.get("critic_pretrain_updates", 0))
-
-    bc_decay = int(ex.demonstrations.get("bc_decay_updates", 0))
-
-    def run_updates(n: int) -> None:
-        for _ in range(n):
-            updater.critic_only = counters["updates"] < critic_pretrain
-            if updater.bc is not None and bc_decay > 0:
-                done = max(0, counters["updates"] - critic_pretrain)
-                updater.bc["weight"] = bc_weight * max(0.0, 1.0 - done / bc_decay)
-            means.add(updater.update(rb.sample()))
-            counters["updates"] += 1
-
-    total = int(ex.frames)
-    eval_env = None
-    cap = episode_cap(cfg)
-
-    def run_eval() -> None:
-        if eval_env is None:
-            return
-        metrics = evaluate(actor, eval_env, int(ex.eval.episodes), seed, cap)
-        eval_history.append({"frames": counters["frames"], **metrics})
-        log(metrics, counters["frames"])
-        # SAC's held-out success swings between evaluations: keep the best actor so far as well
-        # (policy_best.pt; ties go to the higher return, then to the later one).
-        # A run resumed from before this file existed starts it at its next evaluation.
-        key = lambda h: (h.get("eval/success", 0.0), h.get("eval/return", 0.0))  # noqa: E731
-        best = out_dir / "policy_best.pt"
-        if not best.is_file() or all(key(eval_history[-1]) >= key(h) for h in eval_history):
-            write_policy(best.name, eval_history[-1])
-        if ex.eval.get("keep_snapshots", True):
-            # A few evaluation episodes cannot rank actors reliably: every evaluated actor is kept
-            # (~0.5 MB each) so that `stage=expert_select` can rank them on many episodes.
-            write_policy(f"snapshots/policy_{counters['frames']:08d}.pt", eval_history[-1])
-        tqdm.write(f"[{cfg.scenario}] frames {counters['frames']}: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
-
-    start_frames = counters["frames"]
-    if start_frames < total:
-        eval_env = make_isolated_env(cfg, "eval", seed) if int(ex.eval.episodes) > 0 else None
-        random_frames = 0 if ex.get("init_policy") else max(0, int(ex.warmup_frames) - start_frames)
-        collector = make_collector(cfg, actor, total - start_frames, random_frames, seed + start_frames)
-        if rng_state is not None:
-            torch.set_rng_state(rng_state)
-        run_updates(counters["pending_updates"])
-        counters["pending_updates"] = 0
-        t0 = time.perf_counter()
-        bar = tqdm(total=total, initial=start_frames, desc=f"expert {cfg.scenario}", unit="frame",
-                   disable=not ex.progress_bar, dynamic_ncols=True,
-                   mininterval=0.1 if sys.stderr.isatty() else 30.0)  # a log file gets a line every 30 s
-        try:
-            for batch in collector:
-                n = batch.numel()
-                counters["frames"] += n
-                rb.extend(select_batch(batch))
-                nxt = batch.get("next").reshape(-1)
-                done = nxt.get("done").reshape(-1)
-                for i in done.nonzero().flatten().tolist():
-                    window.append((float(nxt.get("episode_reward")[i].reshape(-1)[0]), float(nxt.get("success")[i])))
-                    counters["episodes"] += 1
-                n_updates = 0
-                if counters["frames"] >= int(ex.warmup_frames) and len(rb) >= int(ex.batch_size):
-                    counters["utd_carry"] += float(ex.utd_ratio) * n
-                    n_updates = int(counters["utd_carry"])
-                    counters["utd_carry"] -= n_updates
-                if counters["frames"] >= counters["next_checkpoint"]:
-                    counters["next_checkpoint"] += int(ex.checkpoint_every_frames)
-                    save_checkpoint(pending=n_updates)
-                run_updates(n_updates)
-                collector.update_policy_weights_()
-                bar.update(n)
-                if counters["frames"] >= counters["next_log"]:
-                    counters["next_log"] += int(ex.log_every_frames)
-                    stats = {f"train/{k}": v for k, v in means.pop().items()}
-                    if window:
-                        stats["train/return"] = sum(r for r, _ in window) / len(window)
-                        stats["train/success"] = sum(s for _, s in window) / len(window)
-                    stats["train/fps"] = (counters["frames"] - start_frames) / (time.perf_counter() - t0)
-                    stats["train/episodes"] = counters["episodes"]
-                    log(stats, counters["frames"])
-                    bar.set_postfix({k.split("/")[1]: round(v, 3) for k, v in stats.items()
-                                     if k in ("train/return", "train/success", "train/alpha", "train/fps")})
-                if counters["frames"] >= counters["next_eval"]:
-                    counters["next_eval"] += int(ex.eval.every_frames)
-                    run_eval()
-                if counters["frames"] >= total:
-                    break
-            if not eval_history or eval_history[-1]["frames"] != counters["frames"]:
-                run_eval()
-            save_checkpoint(pending=0)
-        finally:
-            bar.close()
-            collector.shutdown()
-            if eval_env is not None and not eval_env.is_closed:
-                eval_env.close()
-    elif not (out_dir / "policy.pt").is_file():
-        write_policy()
-    result = {"out_dir": str(out_dir), "frames": counters["frames"], "updates": counters["updates"],
-              "eval": eval_history[-1] if eval_history else {}}
-    atomic_write_text(Path(run_dir) / "expert.json", json.dumps(result, indent=2))
-    return result
+    run = ExpertTraining(cfg, run_dir)
+    run.resume()
+    run.logger = make_logger(cfg, run.out_dir, exp_name="logs")
+    run.seed_demonstrations()
+    if run.counters["frames"] < run.total:
+        run.train()
+    return run.finish()
