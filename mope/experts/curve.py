@@ -15,6 +15,8 @@ import argparse
 import csv
 from pathlib import Path
 
+from mope.plotting import figure, label_axes, write_png
+
 TAGS = ("eval/success", "eval/crash", "eval/out_of_road", "eval/return", "train/success")
 
 
@@ -50,11 +52,7 @@ def write_curve(out_dir: Path, dest: Path, gap: float = 600.0) -> dict:
         for tag in TAGS:
             for s, v, _ in scalars.get(tag, []):
                 w.writerow([tag, s, f"{v:.6g}"])
-    from matplotlib.figure import Figure
-
-    from mope.report import label_axes
-
-    fig = Figure(figsize=(7, 3.6), dpi=110)
+    fig = figure(7, 3.6, layout=None, dpi=110)
     ax = fig.add_subplot(1, 1, 1)
     styles = {"eval/success": ("C2", "-o"), "eval/crash": ("C3", "-"), "eval/out_of_road": ("C1", "-"),
               "train/success": ("C0", ":")}
@@ -66,7 +64,7 @@ def write_curve(out_dir: Path, dest: Path, gap: float = 600.0) -> dict:
     ax.legend(fontsize=7, loc="upper left")
     ax.set_title(f"{Path(out_dir).name}: held-out evaluations during training (few episodes each)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(dest / "learning_curve.png")
+    write_png(dest / "learning_curve.png", fig)
     any_tag = scalars.get("train/fps") or scalars.get("train/success") or next(iter(scalars.values()))
     frames = max(s for s, _, _ in any_tag)
     return {"frames": frames, "wall_time_s": active_wall_time(any_tag, gap)}

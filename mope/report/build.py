@@ -1,0 +1,147 @@
+"""The report's orchestration: every run under a folder into Table 1, the figures and ``report.md``.
+
+:func:`make_report` finds the runs (:mod:`mope.report.runs`), groups them by setting, computes the
+statistics, tables and gate records, draws the figures, and writes each file into the output folder
+through a temporary sibling and a rename. It is the only module of the package that writes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from mope.io import atomic_write_text
+from mope.plotting import write_png
+from mope.report.ceiling import ceiling_markdown
+from mope.report.figures import (DPI, plot_final_success, plot_gates, plot_iterations, plot_mope_vs_pen,
+                                 plot_success_matrices)
+from mope.report.gates import gate_records, routing_markdown
+from mope.report.runs import Collection, Run, find_runs, group_by_setting, scenarios_of
+from mope.report.stats import Row, iteration_stats, table_rows
+from mope.report.tables import (PAPER_SCENARIOS, csv_text, forgetting_markdown, setting_title, slug, table_csv_rows,
+                                table_markdown)
+from mope.results import RESULTS_FILE
+
+
+@dataclass
+class Report:
+    """What :func:`make_report` wrote and found."""
+
+    out: Path
+    files: list[Path]
+    tables: dict[tuple[str, str, str], list[Row]]
+    collection: Collection
+    notes: list[str]
+    #: Table 1 of every setting, as Markdown.
+    table: str
+
+
+def unfinished_runs(found: Collection) -> list[tuple[Path, str]]:
+    """Every unfinished run: its path, and how far it got."""
+    runs = [(r.path, f"{r.method}, seed {r.seed}: {r.unfinished_reason}") for r in found.unfinished]
+    return runs + [(p, f"started, 0 tasks done (no {RESULTS_FILE} yet)") for p in found.started]
+
+
+def make_report(folder: str | Path, out: str | Path | None = None, confidence: float = 0.95) -> Report:
+    """Builds Table 1 and the figures of every run under ``folder`` into ``out``.
+
+    Args:
+        folder: searched recursively for ``results.json``.
+        out: output folder (default ``<folder>/report``); only this folder is written.
+        confidence: level of the Student-t intervals over seeds.
+
+    Returns:
+        The written files, the table rows per setting, the runs found and the notes (skipped figures).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder} is not a folder; pass a sweep or experiment folder, e.g. "
+                                "runs/continual/scenario_adaptation")
+    out = Path(out) if out is not None else folder / "report"
+    found = find_runs(folder, exclude=[out])
+    out.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+    notes: list[str] = []
+    tables: dict[tuple[str, str, str], list[Row]] = {}
+    md = [f"# mope report: `{folder}`", "",
+          f"{len(found.finished)} finished runs, {len(found.unfinished) + len(found.started)} unfinished, "
+          f"{len(found.skipped)} skipped.", ""]
+    table_md, csv_records, gate_csv = [], [], []
+
+    for setting, by_method in group_by_setting(found.finished).items():
+        scenarios = scenarios_of(by_method)
+        tasks = next(iter(by_method.values()))[0].tasks
+        title = setting_title(setting, tasks)
+        name = slug(*setting)
+        rows = table_rows(by_method, scenarios, confidence)
+        tables[setting] = rows
+        table = table_markdown(rows, scenarios, confidence,
+                               paper_setting=setting[1] == "metadrive" and tuple(tasks) == PAPER_SCENARIOS)
+        table_md.append(f"## {title}\n\n{table}")
+        csv_records += table_csv_rows(setting, rows, scenarios, confidence)
+        md += [f"## {title}", "", table]
+
+        figs = [(f"fig3_{name}.png", "Fig. 3: final success", lambda: plot_final_success(rows, scenarios, title)),
+                (f"success_matrices_{name}.png", "Success matrices",
+                 lambda: plot_success_matrices(by_method, scenarios, title))]
+        if "mope" in by_method and "pen" in by_method:
+            figs.append((f"fig5_{name}.png", "Fig. 5: MoPE vs PEN", lambda: plot_mope_vs_pen(by_method, scenarios, title)))
+        else:
+            notes.append(f"Fig. 5 skipped for {title}: it needs finished mope and pen runs "
+                         f"(found: {', '.join(by_method)})")
+        mope_runs = [r for r in by_method.get("mope", []) if r.data.get("gates")]
+        records = [rec for m, runs in by_method.items() for rec in gate_records(m, runs, scenarios, tasks)]
+        gate_csv += [{"experiment": setting[0], "backend": setting[1], "order": setting[2], **rec} for rec in records]
+        if records:
+            md += ["### Routing after the last task", "",
+                   "Mean over seeds. `routing acc.`: share of the scenario's evaluation steps whose largest gate "
+                   "weight is on an expert trained on that scenario's task or later; `own expert`: on the expert "
+                   "added for that very task. Every phase is in `gates.csv`.", "", routing_markdown(records, tasks)]
+        if "mope" in by_method or "pen" in by_method:
+            md += ["### No forgetting by design: R[j, j] against R[T−1, j]", "",
+                   forgetting_markdown(by_method, tasks, scenarios, confidence=confidence)]
+        if mope_runs:
+            figs.append((f"fig6_{name}.png", "Fig. 6: MoPE gate weights", lambda: plot_gates(mope_runs, scenarios, title)))
+        else:
+            notes.append(f"Fig. 6 skipped for {title}: no finished mope run with gate weights")
+        for fname, caption, make in figs:
+            files.append(write_png(out / fname, make(), dpi=DPI))
+            md += [f"### {caption}", "", f"![{caption}]({fname})", ""]
+
+    ceiling = [r for r in found.finished if r.setting[0] == "imitation_ceiling"]
+    if ceiling:
+        text = ceiling_markdown(ceiling, confidence)
+        files.append(atomic_write_text(out / "imitation_ceiling.md", f"# The imitation ceiling (`{folder}`)\n\n{text}"))
+        md += ["## The imitation ceiling", "", text]
+
+    by_exp: dict[tuple[str, str], list[Run]] = {}
+    for run in found.iterations:
+        by_exp.setdefault(run.setting[:2], []).append(run)
+    for (experiment, backend), runs in sorted(by_exp.items()):
+        if not iteration_stats(runs, confidence):
+            notes.append(f"Fig. 4 skipped for {experiment} · {backend}: its `iterations` entries have no "
+                         "`iteration` / `success` values")
+            continue
+        fname = f"fig4_{slug(experiment, backend)}.png"
+        files.append(write_png(out / fname, plot_iterations(runs, f"{experiment} · {backend}", confidence), dpi=DPI))
+        md += [f"## Fig. 4: case generalization ({experiment} · {backend})", "", f"![Fig. 4]({fname})", ""]
+    if not by_exp:
+        notes.append("Fig. 4 skipped: no run has an `iterations` list (case-generalization runs)")
+    notes.append("Fig. 7 (failure renders) is not produced by the report")
+
+    if not found.finished:
+        notes.insert(0, "No finished run: Table 1 and Figs. 3, 5, 6 are empty")
+    table_text = "\n".join(table_md) if table_md else "No finished run.\n"
+    files.append(atomic_write_text(out / "table1.md", f"# Table 1 (`{folder}`)\n\n{table_text}"))
+    files.append(atomic_write_text(out / "table1.csv", csv_text(csv_records)))
+    if gate_csv:
+        files.append(atomic_write_text(out / "gates.csv", csv_text(gate_csv)))
+
+    md += ["## Unfinished runs", ""]
+    md += [f"- `{p}`: {how}" for p, how in unfinished_runs(found)] or ["None."]
+    md += ["", "## Skipped results files", ""]
+    md += [f"- `{p}`: {why}" for p, why in found.skipped] or ["None."]
+    md += ["", "## Notes", ""] + [f"- {n}" for n in notes] + [""]
+    markdown = "\n".join(md)
+    files.append(atomic_write_text(out / "report.md", markdown))
+    return Report(out, files, tables, found, notes, table_text)

@@ -1,0 +1,56 @@
+"""The imitation ceiling (``+experiment=imitation_ceiling``): behaviour cloning against the expert it clones.
+
+Per backend and scenario, the shipped expert's held-out success (its ``eval.json``) beside one-task
+and joint BC, with their ratios to the expert.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Sequence
+
+from mope.report.runs import Run
+from mope.report.stats import DASH, Stat, final_success
+
+#: The repository's shipped experts (``experts/<backend>/<scenario>/eval.json``).
+SHIPPED_EXPERTS = Path(__file__).resolve().parents[2] / "experts"
+
+
+def expert_eval(backend: str, scenario: str, root: Path = SHIPPED_EXPERTS) -> dict | None:
+    """The shipped expert's ``eval.json`` (``None`` where there is none)."""
+    path = Path(root) / backend / scenario / "eval.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def ceiling_markdown(runs: Sequence[Run], confidence: float = 0.95, experts_root: Path = SHIPPED_EXPERTS) -> str:
+    """The imitation ceiling (``+experiment=imitation_ceiling``): per backend and scenario, the shipped
+    expert's held-out success beside one-task BC (runs whose stream is that scenario alone) and joint
+    BC (the last row of runs on a stream of several scenarios), with their ratios to the expert."""
+    lines = []
+    for backend in sorted({r.setting[1] for r in runs}):
+        mine = [r for r in runs if r.setting[1] == backend]
+        scenarios = list(dict.fromkeys(s for r in mine for s in r.tasks))
+        lines += [f"**{backend}**", "",
+                  "| scenario | expert (episodes, seeds) | one-task BC | one-task / expert | joint BC | joint / expert |",
+                  "|---|---|---|---:|---|---:|"]
+        for s in scenarios:
+            one = Stat.of([100 * final_success(r, s) for r in mine if r.tasks == [s]], confidence)
+            joint = Stat.of([100 * final_success(r, s) for r in mine if len(r.tasks) > 1 and s in r.tasks], confidence)
+            ev = expert_eval(backend, s, experts_root)
+            if ev is None:
+                expert_txt, ratio = DASH, lambda st: DASH  # noqa: E731
+            else:
+                e = 100 * float(ev["success"])
+                seeds = ev.get("eval_seeds")
+                expert_txt = f"{e:.1f} ({ev.get('episodes', '?')}, {seeds[0]}–{seeds[1] - 1})" if seeds else f"{e:.1f}"
+                ratio = lambda st, e=e: DASH if st.n == 0 or e == 0 else f"{st.mean / e:.2f}"  # noqa: E731
+            lines.append(f"| {s} | {expert_txt} | {one.text(1)} | {ratio(one)} | {joint.text(1)} | {ratio(joint)} |")
+        episodes = sorted({int(r.data.get("final_eval_episodes") or r.data.get("eval_episodes") or 0) for r in mine})
+        offsets = sorted({int(r.data.get("eval_offset") or 0) for r in mine})
+        lines += ["", f"BC: mean ± {int(confidence * 100)} % interval over seeds, {episodes} final episodes per cell "
+                      f"from held-out seed offset {offsets}.", ""]
+    return "\n".join(lines) + "\n"

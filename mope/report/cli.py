@@ -1,0 +1,50 @@
+"""``python -m mope.report <folder> [--out DIR]``: the paper's tables and figures from finished runs.
+
+The command line of :func:`mope.report.build.make_report`: prints Table 1, the unfinished and
+skipped runs, the notes and the files written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from mope.report.build import make_report, unfinished_runs
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs the report from the command line.
+
+    Args:
+        argv: the arguments (``None``: ``sys.argv[1:]``).
+
+    Returns:
+        The exit status: 0, or 2 when the folder does not exist.
+    """
+    parser = argparse.ArgumentParser(prog="python -m mope.report", description=__doc__.split("\n\n")[0])
+    parser.add_argument("folder", type=Path, help="folder searched recursively for results.json")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default: <folder>/report)")
+    parser.add_argument("--confidence", type=float, default=0.95, help="level of the intervals over seeds")
+    args = parser.parse_args(argv)
+    try:
+        rep = make_report(args.folder, args.out, args.confidence)
+    except FileNotFoundError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(rep.table)
+    c = rep.collection
+    unfinished = unfinished_runs(c)
+    if unfinished:
+        print(f"unfinished runs ({len(unfinished)}):")
+        for p, how in unfinished:
+            print(f"  {p}: {how}")
+    for p, why in c.skipped:
+        print(f"skipped {p}: {why}")
+    for n in rep.notes:
+        print(f"note: {n}")
+    print("written:")
+    for f in rep.files:
+        print(f"  {f}")
+    return 0

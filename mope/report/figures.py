@@ -1,0 +1,158 @@
+"""The report's figures: final success, success matrices, MoPE against PEN, gate weights, iterations.
+
+They are the paper's Figs. 3, 5, 6 and 4(b), and every method's success matrix, as bare matplotlib figures.
+
+Each ``plot_*`` returns a figure and writes nothing; :func:`mope.report.build.make_report` saves it with
+:func:`mope.plotting.write_png` at :data:`DPI`. The primitives (figure, colours, axis style) are
+:mod:`mope.plotting`'s.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from mope.plotting import colors, figure, label_axes
+from mope.report.gates import gate_phases
+from mope.report.runs import Run
+from mope.report.stats import Row, Stat, iteration_stats, mean_matrix
+
+#: Resolution of the report's PNGs.
+DPI = 120
+
+
+def _err(stats: Sequence[Stat]) -> np.ndarray:
+    """Error-bar half-widths of ``stats`` (0 where a single seed leaves the interval undefined)."""
+    return np.array([0.0 if not np.isfinite(s.half) else s.half for s in stats])
+
+
+def plot_final_success(rows: Sequence[Row], scenarios: Sequence[str], title: str):
+    """Fig. 3: final success per scenario, one bar per method, interval bars."""
+    fig = figure(max(6.0, 1.2 + 0.5 * len(rows) * len(scenarios)), 3.8)
+    ax = fig.add_subplot()
+    width = 0.8 / max(1, len(rows))
+    x = np.arange(len(scenarios))
+    for k, (row, color) in enumerate(zip(rows, colors(len(rows)))):
+        stats = [row.success[s] for s in scenarios]
+        ax.bar(x + (k - (len(rows) - 1) / 2) * width, [s.mean for s in stats], width, yerr=_err(stats),
+               capsize=3, color=color, label=f"{row.method} (n={len(row.seeds)})")
+    ax.set_xticks(x, scenarios)
+    ax.set_ylabel("final success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(f"Fig. 3: final success\n{title}", fontsize=9)
+    fig.legend(fontsize=7, loc="outside right upper")
+    ax.grid(axis="y", alpha=0.3)
+    return fig
+
+
+def plot_success_matrices(runs_by_method: dict[str, list[Run]], scenarios: Sequence[str], title: str):
+    """Every method's success matrix ``R[t, j]`` (mean over seeds) as an annotated heatmap."""
+    methods = list(runs_by_method)
+    cols = min(4, len(methods))
+    nrows = math.ceil(len(methods) / cols)
+    fig = figure(3.2 * cols, 2.8 * nrows + 0.4)
+    for k, method in enumerate(methods):
+        runs = runs_by_method[method]
+        mean, _, _ = mean_matrix(runs)
+        names = runs[0].eval_scenarios
+        M = np.full((mean.shape[0], len(scenarios)), np.nan)
+        for j, s in enumerate(scenarios):
+            if s in names:
+                M[:, j] = mean[:, names.index(s)]
+        ax = fig.add_subplot(nrows, cols, k + 1)
+        ax.imshow(M, vmin=0, vmax=1, cmap="viridis", aspect="auto")
+        for (t, j), v in np.ndenumerate(M):
+            if np.isfinite(v):
+                ax.text(j, t, f"{v:.2f}", ha="center", va="center", fontsize=8, color="white" if v < 0.6 else "black")
+        ax.set_xticks(range(len(scenarios)), scenarios, fontsize=7)
+        ax.set_yticks(range(M.shape[0]), [f"after {t}: {n}" for t, n in enumerate(runs[0].tasks)], fontsize=7)
+        ax.set_title(f"{method} (n={len(runs)})", fontsize=9)
+    fig.suptitle(f"success R[t, j], mean over seeds\n{title}", fontsize=9)
+    return fig
+
+
+def plot_mope_vs_pen(runs_by_method: dict[str, list[Run]], scenarios: Sequence[str], title: str,
+                     methods: Sequence[str] = ("mope", "pen"), confidence: float = 0.95):
+    """Fig. 5: success on each scenario after each task, MoPE against PEN, interval bars."""
+    fig = figure(3.0 * len(scenarios), 3.2)
+    tasks = runs_by_method[methods[0]][0].tasks
+    for j, s in enumerate(scenarios):
+        ax = fig.add_subplot(1, len(scenarios), j + 1)
+        for method, color in zip(methods, colors(len(methods))):
+            runs = runs_by_method[method]
+            stats = []
+            for t in range(len(tasks)):
+                vals = [100 * r.success()[t, r.eval_scenarios.index(s)] for r in runs if s in r.eval_scenarios]
+                stats.append(Stat.of(vals, confidence))
+            ax.errorbar(range(len(tasks)), [st.mean for st in stats], yerr=_err(stats), marker="o", capsize=3,
+                        color=color, label=f"{method} (n={len(runs)})")
+        ax.set_xticks(range(len(tasks)), [f"{t}: {n}" for t, n in enumerate(tasks)], fontsize=7)
+        ax.set_xlabel("after task", fontsize=8)
+        ax.set_ylim(-2, 102)
+        ax.set_title(s, fontsize=9)
+        ax.grid(alpha=0.3)
+        if j == 0:
+            ax.set_ylabel("success (%)")
+            fig.legend(fontsize=7, loc="outside right upper")
+    fig.suptitle(f"Fig. 5: MoPE vs PEN, success after each task\n{title}", fontsize=9)
+    return fig
+
+
+
+def plot_gates(runs: Sequence[Run], scenarios: Sequence[str], title: str):
+    """Fig. 6: per phase, stacked mean gate weights of the experts on each scenario, and the gate entropy."""
+    phases = gate_phases(runs, scenarios)
+    tasks = runs[0].tasks
+    K = max((len(w) for p in phases for w in p["weights"].values()), default=1)
+    palette = colors(K)
+    fig = figure(2.5 + 3.0 * len(phases), 3.6)
+    axes = []
+    for p_idx, phase in enumerate(phases):
+        ax = fig.add_subplot(1, len(phases), p_idx + 1, sharey=axes[0] if axes else None)
+        axes.append(ax)
+        names = [s for s in scenarios if s in phase["weights"]]
+        x = np.arange(len(names))
+        bottom = np.zeros(len(names))
+        for k in range(K):
+            w = np.array([phase["weights"][s][k] if k < len(phase["weights"][s]) else 0.0 for s in names])
+            label = f"expert {k}" + (f" ({tasks[k]})" if k < len(tasks) else "")
+            ax.bar(x, w, 0.6, bottom=bottom, color=palette[k], label=label if p_idx == len(phases) - 1 else None)
+            bottom += w
+        ax.set_ylim(0, 1.05)
+        ax.set_xticks(x, names, fontsize=7, rotation=20, ha="right")
+        t = phase["after_task"]
+        ax.set_title(f"after task {t}" + (f": {tasks[t]}" if t < len(tasks) else ""), fontsize=8)
+        if p_idx == 0:
+            ax.set_ylabel("mean gate weight")
+        ent = ax.twinx()
+        ent.plot(x, [phase["entropy"][s] for s in names], "kD", ms=5, label="gate entropy")
+        ent.set_ylim(0, max(np.log(max(K, 2)), 1e-3) * 1.05)
+        if p_idx == len(phases) - 1:
+            ent.set_ylabel("gate entropy (nats)", fontsize=8)
+            h1, l1 = ax.get_legend_handles_labels()
+            h2, l2 = ent.get_legend_handles_labels()
+            fig.legend(h1 + h2, l1 + l2, fontsize=7, loc="outside right upper")
+        else:
+            ent.set_yticklabels([])
+    fig.suptitle(f"Fig. 6: MoPE mean gate weight of each expert per phase (n={len(runs)})\n{title}", fontsize=9)
+    return fig
+
+
+
+def plot_iterations(runs: Sequence[Run], title: str, confidence: float = 0.95):
+    """Fig. 4(b): success per case-generalization iteration, one line per method, interval bars."""
+    stats = iteration_stats(runs, confidence)
+    fig = figure(5.0, 3.4)
+    ax = fig.add_subplot()
+    for (method, its), color in zip(stats.items(), colors(len(stats))):
+        ks = list(its)
+        ax.errorbar(ks, [its[k].mean for k in ks], yerr=_err([its[k] for k in ks]), marker="o", capsize=3,
+                    color=color, label=method)
+    label_axes(ax, "iteration", "success (%)", (-2, 102))
+    ax.set_xticks(sorted({k for its in stats.values() for k in its}))  # iterations are whole numbers
+    fig.legend(fontsize=7, loc="outside right upper")
+    ax.set_title(f"Fig. 4: success per case-generalization iteration\n{title}", fontsize=9)
+    return fig
+

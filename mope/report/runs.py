@@ -1,0 +1,195 @@
+"""The runs a report reads: every ``results.json`` under a folder, sorted into finished, unfinished and skipped.
+
+:func:`find_runs` never raises for a broken or half-written run: it lists it, with the reason, so the
+report can say what it left out. :class:`Run` is one results record; its properties are the only
+place that knows the record's fields (:mod:`mope.results` names its format and file).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from mope.results import FORMAT, RESULTS_FILE
+
+#: Row order of the tables and figures (methods not listed follow, sorted).
+METHOD_ORDER = ("finetune", "joint", "er", "ewc", "owl", "owl (oracle)", "pen", "mope")
+
+
+@dataclass
+class Run:
+    """One ``results.json``: a continual run (finished or not) and/or case-generalization iterations."""
+
+    path: Path
+    data: dict
+
+    @property
+    def setting(self) -> tuple[str, str, str]:
+        """(experiment, backend, task order): runs of one setting share a table."""
+        d = self.data
+        return str(d.get("experiment", "default")), str(d.get("backend", "?")), str(d.get("task_order", "custom"))
+
+    @property
+    def method(self) -> str:
+        """The method's name; OWL's oracle-head reference row is ``owl (oracle)``."""
+        name = str(self.data.get("label") or self.data.get("method", "?"))
+        ident = (self.data.get("identity") or {}).get("method") or {}
+        oracle = ident.get("head_selection") == "oracle" and "oracle" not in name
+        return f"{name} (oracle)" if oracle else name
+
+    @property
+    def seed(self) -> Any:
+        return self.data.get("seed")
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.data.get("tasks") or [])
+
+    @property
+    def eval_scenarios(self) -> list[str]:
+        return list(self.data.get("eval_scenarios") or [])
+
+    def success(self) -> np.ndarray:
+        """``R[t, j]`` as floats (``nan`` where a row is missing)."""
+        return float_matrix((self.data.get("matrices") or {}).get("success"), len(self.tasks), len(self.eval_scenarios))
+
+    @property
+    def tasks_done(self) -> int:
+        """Leading rows of the success matrix with every entry present."""
+        done = 0
+        for row in self.success():
+            if np.isnan(row).any():
+                break
+            done += 1
+        return done
+
+    @property
+    def is_continual(self) -> bool:
+        return self.data.get("format") == FORMAT
+
+    @property
+    def finished(self) -> bool:
+        return self.unfinished_reason is None
+
+    @property
+    def unfinished_reason(self) -> str | None:
+        """Why the run does not count yet (``None``: it is finished)."""
+        if not self.tasks:
+            return "no tasks listed"
+        if self.tasks_done < len(self.tasks):
+            return f"{self.tasks_done}/{len(self.tasks)} tasks done"
+        if self.data.get("complete") is not True:
+            return f"{self.tasks_done}/{len(self.tasks)} tasks done, but not marked complete"
+        return None
+
+
+@dataclass
+class Collection:
+    """What :func:`find_runs` found under a folder."""
+
+    finished: list[Run] = field(default_factory=list)
+    unfinished: list[Run] = field(default_factory=list)
+    #: Runs with an ``iterations`` list (Fig. 4), finished or not.
+    iterations: list[Run] = field(default_factory=list)
+    #: (path, why) of results files that could not be used.
+    skipped: list[tuple[Path, str]] = field(default_factory=list)
+    #: Run folders the loop has started (``checkpoints/``) that have no results.json yet.
+    started: list[Path] = field(default_factory=list)
+
+
+def float_matrix(rows, T: int, J: int) -> np.ndarray:
+    """A results matrix as a ``(T, J)`` float array.
+
+    Args:
+        rows: the stored rows (``None`` for a row or entry not evaluated yet; extra entries are cut).
+        T, J: the number of tasks and of evaluation scenarios.
+
+    Returns:
+        The matrix, ``nan`` where an entry is missing or not a number.
+    """
+    out = np.full((T, J), np.nan)
+    for t, row in enumerate(rows or []):
+        if t >= T or row is None:
+            continue
+        for j, x in enumerate(row[:J]):
+            if isinstance(x, (int, float)) and not isinstance(x, bool):
+                out[t, j] = float(x)
+    return out
+
+
+def find_runs(folder: str | Path, exclude: Iterable[str | Path] = ()) -> Collection:
+    """Reads every ``results.json`` under ``folder``; never raises for a broken or half-written run.
+
+    Args:
+        folder: where to search, recursively.
+        exclude: folders to leave out (the report's own output folder).
+
+    Returns:
+        The runs, sorted by setting, method and seed; duplicates of a (setting, method, seed)
+        after the first are skipped.
+    """
+    folder = Path(folder)
+    excluded = [Path(e).resolve() for e in exclude]
+    found = Collection()
+    seen: dict[tuple, Path] = {}
+    for path in sorted(folder.rglob(RESULTS_FILE)):
+        if any(path.resolve().is_relative_to(e) for e in excluded):
+            continue
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            found.skipped.append((path, f"not readable as JSON ({exc})"))
+            continue
+        if not isinstance(data, dict):
+            found.skipped.append((path, "not a JSON object"))
+            continue
+        run = Run(path, data)
+        has_iterations = isinstance(data.get("iterations"), list) and bool(data["iterations"])
+        if has_iterations:
+            found.iterations.append(run)
+        if not run.is_continual:
+            if not has_iterations:
+                found.skipped.append((path, f"format {data.get('format')!r}, not {FORMAT!r}"))
+            continue
+        if not run.finished:
+            found.unfinished.append(run)
+            continue
+        key = (*run.setting, run.method, run.seed)
+        if key in seen:
+            found.skipped.append((path, f"same experiment/backend/order/method/seed as {seen[key]}"))
+            continue
+        seen[key] = path
+        found.finished.append(run)
+    for ckpt in sorted(folder.rglob("checkpoints")):
+        if ckpt.is_dir() and not (ckpt.parent / RESULTS_FILE).exists() and not any(
+                ckpt.resolve().is_relative_to(e) for e in excluded):
+            found.started.append(ckpt.parent)
+    found.finished.sort(key=lambda r: (r.setting, method_rank(r.method), str(r.seed)))
+    return found
+
+
+def method_rank(method: str) -> tuple[int, str]:
+    """Sort key: the paper's method order, then the rest by name."""
+    return (METHOD_ORDER.index(method), "") if method in METHOD_ORDER else (len(METHOD_ORDER), method)
+
+
+def group_by_setting(runs: Sequence[Run]) -> dict[tuple[str, str, str], dict[str, list[Run]]]:
+    """``{(experiment, backend, order): {method: [runs over seeds]}}``, in method order."""
+    out: dict[tuple[str, str, str], dict[str, list[Run]]] = {}
+    for run in runs:
+        out.setdefault(run.setting, {}).setdefault(run.method, []).append(run)
+    return {s: dict(sorted(m.items(), key=lambda kv: method_rank(kv[0]))) for s, m in sorted(out.items())}
+
+
+def scenarios_of(runs_by_method: dict[str, list[Run]]) -> list[str]:
+    """The evaluation scenarios of a setting, in the order the runs list them."""
+    names: list[str] = []
+    for runs in runs_by_method.values():
+        for run in runs:
+            names += [n for n in run.eval_scenarios if n not in names]
+    return names
+

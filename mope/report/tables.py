@@ -1,0 +1,130 @@
+"""The report's tables: Table 1 beside the paper's numbers (Markdown and CSV records), and R[j, j] against R[T−1, j].
+
+Each function turns statistics (:mod:`mope.report.stats`) into text; the files are written by
+:func:`mope.report.build.make_report`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import re
+from typing import Sequence
+
+import numpy as np
+
+from mope.report.runs import Run
+from mope.report.stats import CL_COLUMNS, DASH, Row, Stat
+
+#: The paper's Table 1 (final success, %, MetaDrive, stream intersection → circular → roundabout).
+PAPER_TABLE1: dict[str, dict[str, float]] = {
+    "er": {"intersection": 89.56, "circular": 99.01, "roundabout": 79.43},
+    "ewc": {"intersection": 95.56, "circular": 93.04, "roundabout": 15.49},
+    "owl": {"intersection": 96.84, "circular": 98.7, "roundabout": 55.49},
+    "mope": {"intersection": 96.44, "circular": 99.43, "roundabout": 84.17},
+}
+#: The paper's stream: a scenario named here gets a ``paper`` column beside ours.
+PAPER_SCENARIOS = ("intersection", "circular", "roundabout")
+
+
+def setting_title(setting: tuple[str, str, str], tasks: Sequence[str]) -> str:
+    """A setting's heading: ``experiment · backend · order (task → task → …)``."""
+    experiment, backend, order = setting
+    return f"{experiment} · {backend} · {order} ({' → '.join(tasks)})"
+
+
+def slug(*parts: str) -> str:
+    """A file-name-safe join of ``parts``."""
+    return "_".join(re.sub(r"[^A-Za-z0-9_.=-]+", "-", p).strip("-") for p in parts)
+
+
+def paper_value(method: str, scenario: str) -> float | None:
+    """The paper's Table 1 number (%) for ``method`` on ``scenario`` (``None`` where it has none)."""
+    return PAPER_TABLE1.get(method, {}).get(scenario)
+
+
+def table_markdown(rows: Sequence[Row], scenarios: Sequence[str], confidence: float = 0.95,
+                   paper_setting: bool = True) -> str:
+    """Table 1 as Markdown: ours (mean ± half-width) beside the paper's number for each scenario.
+
+    Args:
+        paper_setting: whether the runs are the paper's (MetaDrive, its task order); if not, the
+            note says that the paper's numbers are a reference only.
+    """
+    head = ["method", "seeds"]
+    for s in scenarios:
+        head += [s, "paper"] if s in PAPER_SCENARIOS else [s]
+    head += [title for _, title in CL_COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
+    for row in rows:
+        cells = [row.method, str(len(row.seeds))]
+        for s in scenarios:
+            cells.append(row.success[s].text())
+            if s in PAPER_SCENARIOS:
+                p = paper_value(row.method, s)
+                cells.append(DASH if p is None else f"{p:.2f}")
+        cells += [row.cl[k].text() for k, _ in CL_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    note = (f"Final success (%) after the last task on each evaluation scenario: mean ± half-width of the "
+            f"{confidence:.0%} Student-t interval over seeds ((n=1): one seed, no interval). `paper`: Table 1 of "
+            "the paper (MetaDrive, stream intersection → circular → roundabout). `average`: final success averaged "
+            "over the task scenarios; forgetting, BWT and FWT in percentage points (FWT: GEM's, against the "
+            "untrained policy).")
+    if not paper_setting:
+        note += " This setting (backend or task order) is not the paper's: its numbers are a reference only."
+    return "\n".join(lines) + "\n\n" + note + "\n"
+
+
+def table_csv_rows(setting: tuple[str, str, str], rows: Sequence[Row], scenarios: Sequence[str],
+                   confidence: float = 0.95) -> list[dict]:
+    """Table 1 as flat records (values in %, interval bounds at ``confidence``; empty where undefined)."""
+
+    def num(x: float | None) -> str:
+        return "" if x is None or not np.isfinite(x) else f"{x:.4f}"
+
+    out = []
+    for row in rows:
+        rec = {"experiment": setting[0], "backend": setting[1], "task_order": setting[2], "method": row.method,
+               "n_seeds": len(row.seeds), "seeds": " ".join(map(str, row.seeds)), "unit": "percent",
+               "confidence": confidence}
+        for s in scenarios:
+            st = row.success[s]
+            rec.update({f"{s}_mean": num(st.mean), f"{s}_ci_low": num(st.low), f"{s}_ci_high": num(st.high),
+                        f"{s}_paper": num(paper_value(row.method, s))})
+        for k, title in CL_COLUMNS:
+            st, name = row.cl[k], k.split("/")[1]
+            rec.update({f"{name}_mean": num(st.mean), f"{name}_ci_low": num(st.low), f"{name}_ci_high": num(st.high)})
+        out.append(rec)
+    return out
+
+
+def csv_text(records: Sequence[dict]) -> str:
+    """``records`` as CSV: the columns in order of first appearance, empty where a record lacks one."""
+    fields: list[str] = []
+    for rec in records:
+        fields += [k for k in rec if k not in fields]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, restval="")
+    w.writeheader()
+    w.writerows(records)
+    return buf.getvalue()
+
+
+def forgetting_markdown(runs_by_method: dict[str, list[Run]], tasks: Sequence[str], scenarios: Sequence[str],
+                        methods: Sequence[str] = ("mope", "pen"), confidence: float = 0.95) -> str:
+    """R[j, j] (right after task j) against R[T−1, j] (after the last task), in %, mean ± interval."""
+    lines = ["| method | scenario | R[j, j] | R[T−1, j] | R[T−1, j] − R[j, j] |", "|---|---|---|---|---|"]
+    for m in methods:
+        for j, s in enumerate(tasks):
+            if m not in runs_by_method or s not in scenarios:
+                continue
+            pairs = []
+            for r in runs_by_method[m]:
+                R = r.success()
+                col = r.eval_scenarios.index(s)
+                pairs.append((100 * R[j, col], 100 * R[-1, col]))
+            a, b = Stat.of([p[0] for p in pairs], confidence), Stat.of([p[1] for p in pairs], confidence)
+            d = Stat.of([p[1] - p[0] for p in pairs], confidence)
+            lines.append(f"| {m} | {s} | {a.text(1)} | {b.text(1)} | {d.text(1)} |")
+    return "\n".join(lines) + "\n"
+
