@@ -129,6 +129,7 @@ class DatasetSchema:
     noise_std: float = 0.0
     seed: int = 0
     max_episodes: int = 2000
+    progress_bar: bool = True
 
 
 @dataclass

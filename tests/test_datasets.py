@@ -204,3 +204,17 @@ def test_dart_collection_labels_the_clean_action_and_executes_the_noisy_one(tmp_
     same = (clean["episode"][1:] == clean["episode"][:-1]) & ~clean["done"][:-1, 0]
     torch.testing.assert_close(((dc[1:] - dc[:-1]) / cfg.env.max_move)[same], clean["action"][:-1, 0][same],
                                atol=1e-5, rtol=1e-5)
+
+
+def test_collection_says_what_it_collects_and_the_bar_is_not_part_of_the_key(tmp_path, toy_expert, capsys):
+    cfg = toy_cfg(tmp_path, toy_expert)
+    path = dataset_for(cfg)
+    out, err = capsys.readouterr()
+    assert f"collecting intersection on toy: 120 transitions from {toy_expert}" in out
+    assert f"collected intersection: 120 transitions" in out and str(path) in out
+    assert "collect intersection" in err and "120/120" in err  # the progress bar, on stderr
+    # the bar switched off is the same dataset (reused, with one line saying so), and draws no bar
+    quiet = toy_cfg(tmp_path, toy_expert, "dataset.progress_bar=false")
+    assert dataset_path(quiet) == path and dataset_for(quiet) == path
+    out, err = capsys.readouterr()
+    assert out.strip() == f"dataset of intersection: {path} (120 transitions, collected before)" and err == ""

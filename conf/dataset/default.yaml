@@ -17,3 +17,5 @@ noise_std: 0.0
 seed: 0
 # Give up after this many episodes even if `transitions` is not reached.
 max_episodes: 2000
+# A progress bar per dataset on stderr (a line every 30 s when stderr is a log file); not part of the dataset's key.
+progress_bar: true

@@ -23,6 +23,7 @@ import json
 import math
 import os
 import shutil
+import time
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +70,7 @@ def _identity(cfg: DictConfig, expert_sha: str) -> dict:
     """What determines a dataset (its folder key): collection options, task, expert and seed."""
     from mope.envs.factory import task_identity
 
-    ds = {k: v for k, v in to_container(cfg.dataset).items() if k not in ("root", "expert")}
+    ds = {k: v for k, v in to_container(cfg.dataset).items() if k not in ("root", "expert", "progress_bar")}
     return {"dataset": ds, "scenario": cfg.scenario, "task": task_identity(cfg), "expert_sha256": expert_sha,
             "seed": int(cfg.dataset.seed)}
 
@@ -179,6 +180,10 @@ def collect(cfg: DictConfig, out_dir: Path) -> dict:
 
 
 def _collect(cfg: DictConfig, out_dir: Path, expert_path: Path) -> dict:
+    import sys
+
+    from tqdm.auto import tqdm
+
     from mope.envs.factory import episode_cap, make_isolated_env
 
     ds = cfg.dataset
@@ -192,6 +197,11 @@ def _collect(cfg: DictConfig, out_dir: Path, expert_path: Path) -> dict:
     cap = episode_cap(cfg)
     target = int(ds.transitions)
     parts, kept, successes, episodes = [], 0, 0, 0
+    noise = f" (executed with noise std {ds.noise_std})" if ds.noise_std else ""
+    print(f"collecting {cfg.scenario} on {cfg.env.backend}: {target:,} transitions from {expert_path}{noise}", flush=True)
+    bar = tqdm(total=target, desc=f"collect {cfg.scenario}", unit="transition", dynamic_ncols=True,
+               disable=not ds.get("progress_bar", True),
+               mininterval=0.1 if sys.stderr.isatty() else 30.0)  # a log file gets a line every 30 s
     try:
         env.set_seed(int(cfg.dataset.seed))
         while kept < target and episodes < int(ds.max_episodes):
@@ -199,6 +209,7 @@ def _collect(cfg: DictConfig, out_dir: Path, expert_path: Path) -> dict:
             episodes += 1
             success = bool(td[-1].get(("next", "success")))
             successes += int(success)
+            bar.set_postfix(episodes=episodes, success=round(successes / episodes, 3), refresh=False)
             if ds.only_success and not success:
                 continue
             n = td.numel()
@@ -209,7 +220,9 @@ def _collect(cfg: DictConfig, out_dir: Path, expert_path: Path) -> dict:
                 success=torch.full((n,), success), episode=torch.full((n,), len(parts), dtype=torch.int64),
                 scenario=torch.full((n,), scenario_index, dtype=torch.int64), batch_size=[n]))
             kept += n
+            bar.update(min(n, target - bar.n))
     finally:
+        bar.close()
         env.close()
     if not parts:
         raise DatasetError(
@@ -346,12 +359,13 @@ def load_meta(path: str | Path) -> dict:
     return json.loads((Path(path) / "meta.json").read_text())
 
 
-def dataset_for(cfg: DictConfig, scenario: str | None = None) -> Path:
+def dataset_for(cfg: DictConfig, scenario: str | None = None, verbose: bool = True) -> Path:
     """The dataset folder of ``scenario``'s expert under this config: reused if present, else collected.
 
     Args:
         cfg: the composed top-level config (``dataset``, ``env``, ``scenarios``, ``seed``).
         scenario: the scenario name (default: ``cfg.scenario``).
+        verbose: print one line saying which dataset is used (collection always prints its own).
 
     Returns:
         The dataset folder, for :func:`load_dataset`.
@@ -360,10 +374,16 @@ def dataset_for(cfg: DictConfig, scenario: str | None = None) -> Path:
     check_dataset_config(cfg.dataset)
     path = dataset_path(cfg)
     if path.is_dir():
-        load_dataset(path)  # refuses a damaged one with a clear message
+        data = load_dataset(path)  # refuses a damaged one with a clear message
+        if verbose:
+            print(f"dataset of {cfg.scenario}: {path} ({data.numel():,} transitions, collected before)", flush=True)
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
-    collect(cfg, path)
+    t0 = time.perf_counter()
+    meta = collect(cfg, path)
+    print(f"collected {cfg.scenario}: {meta['sizes']['transitions']:,} transitions in {meta['sizes']['episodes']} "
+          f"episodes ({time.perf_counter() - t0:.0f} s; expert success {meta['success_rate']:.2f} over "
+          f"{meta['episodes_collected']} episodes) -> {path}", flush=True)
     return path
 
 
@@ -371,7 +391,7 @@ def run_collect(cfg: DictConfig, run_dir: Path) -> dict:
     """``stage=collect``: collect (or reuse) the dataset of ``cfg.scenario``'s expert."""
     path = dataset_path(cfg)
     reused = path.is_dir()
-    path = dataset_for(cfg)
+    path = dataset_for(cfg, verbose=False)
     meta = load_meta(path)
     verb = "reused" if reused else "collected"
     print(f"{verb} {path}: {meta['sizes']['transitions']} transitions, {meta['sizes']['episodes']} episodes; "
