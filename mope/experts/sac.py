@@ -59,6 +59,39 @@ def make_actor(obs_dim: int, action_spec: TensorSpec, hidden: list[int], activat
     )
 
 
+class ActorHead:
+    """The parts of a :func:`make_actor` policy as plain callables: the network
+    ``observation -> (loc, scale)`` and its tanh-Gaussian, so that code needing the distribution
+    or the deterministic (mean) action does not unwrap ``ProbabilisticActor`` by hand.
+
+    Args:
+        actor: a policy built by :func:`make_actor` (or loaded from a ``policy.pt``).
+    """
+
+    def __init__(self, actor: ProbabilisticActor):
+        self.net: nn.Module = actor.module[0].module  # observation -> (loc, scale)
+        prob = actor.module[-1]
+        self.dist_class = prob.distribution_class
+        self.dist_kwargs = dict(prob.distribution_kwargs)
+
+    def distribution(self, loc: torch.Tensor, scale: torch.Tensor):
+        """The action distribution (TanhNormal within the action bounds) of ``(loc, scale)``."""
+        return self.dist_class(loc, scale, **self.dist_kwargs)
+
+    def params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(loc, scale)`` of the Gaussian before the tanh."""
+        return self.net(obs)
+
+    def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """The actor's deterministic action: the distribution's ``deterministic_sample``."""
+        return self.distribution(*self.net(obs)).deterministic_sample
+
+
+def deterministic_action(actor: ProbabilisticActor, obs: torch.Tensor) -> torch.Tensor:
+    """The deterministic (mean) action of a :func:`make_actor` policy for observations ``obs``."""
+    return ActorHead(actor).deterministic_action(obs)
+
+
 def make_qvalue(obs_dim: int, act_dim: int, hidden: list[int], activation: str = "relu") -> ValueOperator:
     """One critic ``(observation, action) -> state_action_value``; ``SACLoss`` makes the twin."""
     return ValueOperator(
@@ -136,18 +169,14 @@ class FusedSACUpdate:
 
     def __init__(self, loss: SACLoss, actor: ProbabilisticActor):
         self.loss = loss
-        self.net = actor.module[0].module  # observation -> (loc, scale)
-        prob = actor.module[-1]
-        self.dist_class = prob.distribution_class
-        self.dist_kwargs = dict(prob.distribution_kwargs)
+        self.head = ActorHead(actor)
         qnet = loss.qvalue_network.module
         self.q_layers = _layers(loss.qvalue_network_params, qnet, ("module",))
         self.target_q_layers = _layers(loss.target_qvalue_network_params, qnet, ("module",))
         self.gamma = float(loss.value_estimator.gamma)
 
     def _sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        loc, scale = self.net(obs)
-        return compute_rsample_log_prob(self.dist_class(loc, scale, **self.dist_kwargs))
+        return compute_rsample_log_prob(self.head.distribution(*self.head.params(obs)))
 
     def _q(self, layers: list, obs_h: torch.Tensor, action: torch.Tensor, detach: bool = False) -> torch.Tensor:
         """The ensemble's Q values ``[E, B, 1]`` given the observation's share of the first layer.
@@ -230,9 +259,7 @@ class SACUpdater:
     def _bc_loss(self) -> torch.Tensor:
         bc = self.bc
         idx = torch.randint(bc["obs"].shape[0], (bc["batch"],), generator=bc["gen"])
-        net, prob = self.actor.module[0].module, self.actor.module[-1]
-        loc, scale = net(bc["obs"][idx])
-        mean = prob.distribution_class(loc, scale, **prob.distribution_kwargs).deterministic_sample
+        mean = ActorHead(self.actor).deterministic_action(bc["obs"][idx])
         return bc["weight"] * (mean - bc["act"][idx]).pow(2).sum(-1).mean()
 
     def compute(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
@@ -266,14 +293,13 @@ class ExpertPolicy(nn.Module):
 
     def __init__(self, actor, noise_std: float):
         super().__init__()
-        self.net = actor.module[0].module
-        prob = actor.module[-1]
-        self.dist_class, self.dist_kwargs = prob.distribution_class, dict(prob.distribution_kwargs)
+        self.head = ActorHead(actor)
+        self.net = self.head.net  # a registered submodule, so .eval() / .to() reach it
         self.noise_std = float(noise_std)
 
     def forward(self, obs: torch.Tensor):
-        loc, scale = self.net(obs)
-        mean = self.dist_class(loc, scale, **self.dist_kwargs).deterministic_sample
-        low, high = self.dist_kwargs["low"], self.dist_kwargs["high"]
+        loc, scale = self.head.params(obs)
+        mean = self.head.distribution(loc, scale).deterministic_sample
+        low, high = self.head.dist_kwargs["low"], self.head.dist_kwargs["high"]
         executed = mean if self.noise_std == 0 else torch.clamp(mean + self.noise_std * torch.randn_like(mean), low, high)
         return executed, mean, loc, scale
