@@ -10,6 +10,11 @@ import hydra
 from omegaconf import DictConfig
 
 
+from mope.schema import register_schemas
+
+register_schemas()  # the stage sections' schemas, as schema/<section> in Hydra's ConfigStore
+
+
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig):
     from mope.errors import MopeError

@@ -55,5 +55,9 @@ def compose(overrides: Sequence[str] = (), config_name: str = "config") -> DictC
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
+    from mope.schema import register_schemas
+
+    register_schemas()
+
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
         return hydra_compose(config_name=config_name, overrides=list(overrides), return_hydra_config=True)

@@ -1,4 +1,5 @@
-"""Typed schemas of the stage sections of the config, checked once at start-up (:func:`check_sections`).
+"""Typed schemas of the stage sections of the config, registered in Hydra's ConfigStore and
+checked once at start-up (:func:`check_sections`).
 
 Each section a stage reads (``continual``, ``expert``, ``dataset``, ``expert_eval``,
 ``expert_select``, ``case_generalization``, ``demo``) has a dataclass here listing every key it may
@@ -7,6 +8,15 @@ so an unknown key (``+continual.step_per_task=10``, a typo that would otherwise 
 value of the wrong type fails at once, as a :class:`~mope.errors.ConfigError` naming the key. The
 defaults live in the YAML files (``conf/``), not here: the dataclasses only say which keys exist and
 what they hold; the stages' own checks still judge the values (ranges, choices, files).
+
+:func:`register_schemas` stores each schema in Hydra's ConfigStore as ``schema/<section>`` (``train.py``
+and :func:`mope.config.compose` call it), and :func:`check_section` reads the schema from there, so the
+ConfigStore is the one registry of what a section may hold. A config of your own can also put a
+schema under its section, to have Hydra check it while composing::
+
+    defaults:
+      - /schema/continual@continual
+      - _self_
 """
 
 from __future__ import annotations
@@ -156,6 +166,31 @@ SECTIONS: dict[str, type] = {
 }
 
 
+#: The ConfigStore group the section schemas are stored under.
+SCHEMA_GROUP = "schema"
+
+
+def register_schemas() -> None:
+    """Stores every section schema in Hydra's ConfigStore as ``schema/<section>`` (idempotent)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    for name, schema in SECTIONS.items():
+        cs.store(group=SCHEMA_GROUP, name=name, node=schema, provider="mope")
+
+
+def section_schema(name: str) -> DictConfig:
+    """The registered schema of section ``name`` (from the ConfigStore; registered on first use)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    try:
+        return cs.load(f"{SCHEMA_GROUP}/{name}.yaml").node
+    except Exception:  # not registered yet in this process (a library caller, not train.py)
+        register_schemas()
+        return cs.load(f"{SCHEMA_GROUP}/{name}.yaml").node
+
+
 # ------------------------------------------------------------------------------------ checking
 def _key_of(section: str, exc: OmegaConfBaseException) -> str:
     key = getattr(exc, "full_key", None) or getattr(exc, "key", None) or ""
@@ -164,7 +199,7 @@ def _key_of(section: str, exc: OmegaConfBaseException) -> str:
 
 def check_section(name: str, node: Any) -> None:
     """Checks one section against its schema; raises :class:`ConfigError` naming the first bad key."""
-    schema = OmegaConf.structured(SECTIONS[name])
+    schema = section_schema(name)
     if not OmegaConf.is_dict(node) and not isinstance(node, dict):
         raise ConfigError(f"config key `{name}`: got {node!r}; it must be a section of keys")
     try:

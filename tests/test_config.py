@@ -130,3 +130,21 @@ def test_env_factory_builds_in_a_spawned_process():
     factory = make_env_factory(compose(["scenario=circular"]), seed=0)
     with mp.get_context("spawn").Pool(1) as pool:
         assert pool.apply(_rollout_in_worker, (factory,)) == (5, 259)
+
+
+def test_section_schemas_live_in_the_config_store_and_match_the_yaml():
+    from hydra.core.config_store import ConfigStore
+    from hydra.errors import ConfigCompositionException
+
+    from mope.schema import SECTIONS, section_schema
+
+    cfg = compose(["+experiment=case_generalization"])  # the only config with every section
+    for name, schema in SECTIONS.items():
+        node = ConfigStore.instance().load(f"schema/{name}.yaml").node
+        assert OmegaConf.get_type(node) is schema and section_schema(name) == node
+        # every key the YAML sets is one the schema names, and the other way round
+        assert set(cfg[name].keys()) == set(node.keys()), name
+    # a config that puts the schema under its section gets Hydra's own type check while composing
+    assert compose(["+schema@continual=continual"]).continual.steps_per_task == cfg.continual.steps_per_task
+    with pytest.raises(ConfigCompositionException, match="continual.steps_per_task=abc"):
+        compose(["+schema@continual=continual", "continual.steps_per_task=abc"])
