@@ -263,3 +263,24 @@ def test_bc_to_the_warm_start_actor_annealed(tmp_path, monkeypatch):
     assert all(w == 0.0 for w in weights[250:]) and len(weights) > 300
     with pytest.raises(ConfigError, match=r"expert\.demonstrations\.source"):
         run(toy_cfg(tmp_path / "c", *common, "expert.demonstrations.episodes=5", "expert.demonstrations.source=init_policy"))
+
+
+def test_buffer_file_round_trips_items_writer_and_the_buffers_own_generator(tmp_path):
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from mope.experts.buffer_io import load_buffer, save_buffer
+
+    def buffer():
+        return TensorDictReplayBuffer(storage=LazyTensorStorage(8), batch_size=3,
+                                      generator=torch.Generator().manual_seed(0))
+
+    rb = buffer()
+    rb.extend(TensorDict(x=torch.arange(11.0).unsqueeze(-1), batch_size=[11]))  # wraps round: cursor 3
+    rb.sample()  # moves the buffer's generator
+    save_buffer(rb, tmp_path / "buffer")
+    back = buffer()
+    load_buffer(back, tmp_path / "buffer")
+    assert len(back) == 8 and torch.equal(back.storage.get(torch.arange(8))["x"], rb.storage.get(torch.arange(8))["x"])
+    assert back.writer.state_dict() == rb.writer.state_dict()
+    assert torch.equal(back.sample()["x"], rb.sample()["x"])  # the same next draw: the generator came back

@@ -36,7 +36,7 @@ def save_buffer(rb, folder: str | Path) -> Path:
     state = {"format": FORMAT, "len": n,
              "data": None if data is None else {k: data.get(k).contiguous() for k in data.keys()},
              "writer": rb.writer.state_dict(),
-             "rng": None if getattr(rb, "_rng", None) is None else rb._rng.get_state()}
+             "rng": buffer_rng_state(rb)}
     return safe_io.save(folder / BUFFER_FILE, state, what=BUFFER_FILE)
 
 
@@ -66,8 +66,18 @@ def load_buffer(rb, folder: str | Path) -> None:
     if n:
         rb.storage.set(torch.arange(n), data)
     rb.writer.load_state_dict(writer)
-    if rng is not None and getattr(rb, "_rng", None) is not None:
-        rb._rng.set_state(rng)
+    if rng is not None and buffer_rng_state(rb) is not None:
+        gen = torch.Generator()
+        gen.set_state(rng)
+        rb.set_rng(gen)
+
+
+def buffer_rng_state(rb) -> torch.Tensor | None:
+    """The state of the buffer's own sampling generator (``None``: it samples from torch's global
+    RNG, as mope's SAC buffer does), read through the buffer's public ``state_dict`` (which holds
+    references to the storage, not copies)."""
+    rng = rb.state_dict().get("_rng")
+    return None if rng is None else rng[0]
 
 
 # ------------------------------------------------------------------- TorchRL's layout, no pickle
