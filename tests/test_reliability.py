@@ -22,6 +22,7 @@ from tensordict import TensorDict
 from conftest import write_toy_expert
 from mope.config import CONF_DIR, compose
 from mope.errors import CheckpointError, ConfigError, DatasetError, LockError, TrainingError
+from mope.methods import method_classes
 from mope.run import run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -419,7 +420,7 @@ def test_a_kill_between_checkpoint_and_results_resumes_to_the_unbroken_results(t
     assert on_disk["complete"] and all(x is not None for row in on_disk["matrices"]["success"] for x in row)
 
 
-@pytest.mark.parametrize("method", ["finetune", "joint", "er", "ewc", "owl", "pen", "mope"])
+@pytest.mark.parametrize("method", sorted(method_classes()))  # every conf/method/*.yaml, end to end on the toy env
 def test_every_method_resumes_from_its_tensor_only_checkpoint(tmp_path, toy_expert, method):
     """Each method's state (EWC's Fisher, OWL's bandit and heads, PEN / MoPE's grown columns) goes
     through the tensor-only checkpoint and back: a resume from task 0 equals the unbroken run."""
