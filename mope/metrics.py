@@ -4,10 +4,16 @@
 is task ``j``'s own scenario (extra columns, e.g. ``urban``, may follow and are ignored by the
 transfer and forgetting metrics). Definitions follow Continual World (Wołczyk et al. 2021) and
 GEM (Lopez-Paz & Ranzato 2017).
+
+:func:`cl_metrics` is what a stream loop records after each task (the matrix may still have
+unfinished rows); :func:`format_matrix` and :func:`matrix_csv` print and write the matrix.
 """
 
 from __future__ import annotations
 
+import csv
+import io
+import math
 from typing import Callable, Sequence
 
 import numpy as np
@@ -151,3 +157,71 @@ def bootstrap_confidence_interval(
         rng=np.random.default_rng(seed),
     )
     return point, float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+# ------------------------------------------------------------------- a stream loop's metrics and tables
+def cl_metrics(R: np.ndarray, tasks: Sequence[str], names: Sequence[str], R_init: np.ndarray | None) -> dict:
+    """Average final success, forgetting, BWT and (GEM) FWT over the task scenarios of a run's matrix.
+
+    Args:
+        R: the success matrix ``[tasks, scenarios]``; rows of unfinished tasks are all ``nan``.
+        tasks: the stream's task names (row ``t`` is after task ``tasks[t]``).
+        names: the evaluation scenarios (the columns of ``R``).
+        R_init: success per scenario before the first task (``None``: no FWT).
+
+    Returns:
+        ``{"cl/final_success", "cl/avg_success", "cl/forgetting", "cl/bwt"[, "cl/fwt"]}`` with ``None``
+        for an undefined value (``cl/final_success`` until the last task is done); ``{}`` when no task is
+        done or a task is not among the evaluation scenarios.
+    """
+    done = int(np.sum(~np.isnan(R).all(1)))
+    if done == 0 or any(t not in names for t in tasks):
+        return {}
+    cols = [list(names).index(t) for t in tasks]
+    Rt = R[:done][:, cols]
+    out = {"cl/final_success": final_success(Rt) if done == len(tasks) else float("nan"),
+           "cl/avg_success": float(np.nanmean(R[done - 1])),
+           "cl/forgetting": forgetting(Rt), "cl/bwt": backward_transfer(Rt)}
+    if R_init is not None and done > 1:
+        out["cl/fwt"] = forward_transfer_gem(Rt, R_init[cols][:done])
+    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
+
+
+def matrix_csv(names: Sequence[str], tasks: Sequence[str], R: np.ndarray) -> str:
+    """The matrix as CSV (``success_matrix.csv``): a header ``after_task,<scenario>…``, one row per
+    task, four decimals, an empty cell for ``nan``.
+
+    Args:
+        names: the column (evaluation scenario) names.
+        tasks: the row (task) names.
+        R: the matrix ``[tasks, scenarios]``.
+
+    Returns:
+        The CSV text.
+    """
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["after_task", *names])
+    for t, row in enumerate(R):
+        w.writerow([tasks[t], *("" if math.isnan(x) else f"{x:.4f}" for x in row)])
+    return buf.getvalue()
+
+
+def format_matrix(names: Sequence[str], tasks: Sequence[str], R: np.ndarray, title: str = "success") -> str:
+    """The matrix as an aligned text table (rows: after task t; columns: scenario j).
+
+    Args:
+        names: the column (evaluation scenario) names.
+        tasks: the row (task) names.
+        R: the matrix ``[tasks, scenarios]`` (``nan`` is printed as ``-``).
+        title: the matrix's name in the header.
+
+    Returns:
+        The table, one line per task after a header line.
+    """
+    width = max(12, *(len(n) + 2 for n in names))
+    lines = [f"{title + ' after task':<22}" + "".join(f"{n:>{width}}" for n in names)]
+    for t, row in enumerate(R):
+        cells = "".join(f"{'-':>{width}}" if math.isnan(x) else f"{x:>{width}.3f}" for x in row)
+        lines.append(f"{f'{t}: {tasks[t]}':<22}" + cells)
+    return "\n".join(lines)

@@ -93,3 +93,26 @@ def test_bootstrap_confidence_interval():
     wide = metrics.bootstrap_confidence_interval(values, confidence=0.99, n_resamples=2000)
     assert wide[1] <= low and wide[2] >= high
     assert metrics.bootstrap_confidence_interval([0.3, 0.3]) == (0.3, 0.3, 0.3)
+
+
+def test_cl_metrics_of_a_hand_matrix():
+    R = np.array([[0.9, 0.1, 0.0], [0.7, 0.8, 0.2], [0.5, 0.6, 0.9]])
+    m = metrics.cl_metrics(R, ["a", "b", "c"], ["a", "b", "c"], np.array([0.0, 0.1, 0.1]))
+    assert m["cl/final_success"] == pytest.approx((0.5 + 0.6 + 0.9) / 3)
+    assert m["cl/forgetting"] == pytest.approx(((0.9 - 0.5) + (0.8 - 0.6)) / 2)
+    assert m["cl/bwt"] == pytest.approx(-m["cl/forgetting"])
+    assert m["cl/fwt"] == pytest.approx(((0.1 - 0.1) + (0.2 - 0.1)) / 2)
+    text = metrics.format_matrix(["a", "b", "c"], ["a", "b", "c"], R)
+    assert "0: a" in text and "0.900" in text
+    csv = metrics.matrix_csv(["a", "b", "c"], ["a", "b", "c"], np.array([[0.9, np.nan, 0.0]]))
+    assert csv.splitlines() == ["after_task,a,b,c", "a,0.9000,,0.0000"]
+
+
+def test_cl_metrics_of_a_stream_still_running():
+    """Unfinished rows are nan: no final success yet, the rest over the finished tasks."""
+    R = np.array([[0.9, 0.1, 0.0], [0.7, 0.8, 0.2], [np.nan] * 3])
+    m = metrics.cl_metrics(R, ["a", "b", "c"], ["a", "b", "c"], None)
+    assert m["cl/final_success"] is None and "cl/fwt" not in m
+    assert m["cl/avg_success"] == pytest.approx((0.7 + 0.8 + 0.2) / 3)
+    assert m["cl/forgetting"] == pytest.approx(0.9 - 0.7)
+    assert metrics.cl_metrics(np.full((2, 2), np.nan), ["a", "b"], ["a", "b"], None) == {}
