@@ -14,35 +14,17 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-import torch
 from omegaconf import DictConfig
 
 from mope.config import require, to_container
 from mope.envs.scenarios import scenario_from_config
-from mope.eval import EpisodeResult, EpisodeRunner, eval_jobs, summarize
+from mope.eval import EpisodeRunner, eval_jobs, summarize
 from mope.experts.checkpoint import file_sha256, load_policy
+# ExpertActor lives with the labelers; it is imported from here too (expert selection, the benchmarks).
+from mope.experts.labelers import ExpertActor, RoutedLabeler, shipped_paths
 from mope.io import atomic_write_text
 
-
-class ExpertActor:
-    """The expert's deterministic (mean) action for a batch of observations."""
-
-    def __init__(self, actor):
-        from mope.experts.sac import ExpertPolicy
-
-        self.net = ExpertPolicy(actor, noise_std=0.0).eval()
-
-    @torch.no_grad()
-    def act(self, obs: np.ndarray, slots) -> np.ndarray:
-        _, mean, _, _ = self.net(torch.as_tensor(obs))
-        return mean.numpy()
-
-    def begin_episode(self, slot: int) -> None:
-        pass
-
-    def end_episode(self, slot: int, result: EpisodeResult) -> None:
-        pass
+__all__ = ["ExpertActor", "run_expert_eval"]
 
 
 def run_expert_eval(cfg: DictConfig, run_dir: Path) -> dict:
@@ -58,9 +40,7 @@ def run_expert_eval(cfg: DictConfig, run_dir: Path) -> dict:
     backend = env_cfg.pop("backend")
     if ev.get("policy") == "routed":
         # The shipped experts, each state driven by the expert of its route segment: the default
-        # case-generalization labeler (mope.case_generalization.RoutedLabeler).
-        from mope.case_generalization import RoutedLabeler, shipped_paths
-
+        # case-generalization labeler (mope.experts.labelers.RoutedLabeler).
         paths = shipped_paths(backend, ("intersection", "circular", "roundabout"), "expert_eval.policy")
         actor_ = RoutedLabeler(paths, key="expert_eval.policy")
         path, info, sha = "routed", {"frames": 0}, {k: file_sha256(v) for k, v in paths.items()}

@@ -1,0 +1,195 @@
+"""SAC experts as actors and as labelers of states.
+
+:class:`ExpertActor` drives with one expert's deterministic action (expert evaluation and selection,
+the benchmarks). A labeler gives dataset rows for states: :class:`Labeler` with one expert,
+:class:`RoutedLabeler` with the expert of each state's route segment (the case-generalization
+labeler, which ``stage=expert_eval expert_eval.policy=routed`` also evaluates); both also drive as
+an :class:`~mope.eval.Actor`. :func:`shipped_paths` finds the shipped experts of the scenario kinds.
+:func:`aggregate` labels the states of episodes into a dataset (case generalization's W_k).
+
+A library module: the stages that use it (:mod:`mope.case_generalization`,
+:mod:`mope.experts.evaluate`) import it, never the other way round.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from mope.config import ConfigError
+from mope.envs.scenarios import KINDS
+from mope.eval import EpisodeResult
+from mope.experts.checkpoint import load_policy
+
+#: ``source`` values of an aggregated dataset's rows: a state the policy visited, one the labeler visited.
+POLICY_STATE, LABELER_STATE = 0, 1
+
+
+class ExpertActor:
+    """The expert's deterministic (mean) action for a batch of observations.
+
+    Args:
+        actor: the SAC actor of a ``policy.pt`` (:func:`mope.experts.checkpoint.load_policy`).
+    """
+
+    def __init__(self, actor: nn.Module):
+        from mope.experts.sac import ExpertPolicy
+
+        self.net = ExpertPolicy(actor, noise_std=0.0).eval()
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, slots: Sequence[int]) -> np.ndarray:
+        """The expert's mean action for each row of ``obs``."""
+        _, mean, _, _ = self.net(torch.as_tensor(obs))
+        return mean.numpy()
+
+    def begin_episode(self, slot: int) -> None:
+        """Nothing to reset: the expert keeps no per-episode state."""
+
+    def end_episode(self, slot: int, result: EpisodeResult) -> None:
+        """Nothing to record."""
+
+
+class Labeler(ExpertActor):
+    """One expert that labels failure states (mean action and its pre-tanh Gaussian) and drives
+    failure seeds itself (as an :class:`~mope.eval.Actor`: its mean action)."""
+
+    def __init__(self, path: str | Path):
+        super().__init__(load_policy(path)[0])
+
+    @torch.no_grad()
+    def label(self, observations: torch.Tensor, segments: Sequence[str | None] | None = None) -> TensorDict:
+        """The dataset rows of ``observations`` ``[n, obs_dim]``: the labeler's mean ``action`` and
+        ``action_loc`` / ``action_scale``, the keys of an expert dataset (``segments`` is ignored)."""
+        obs = torch.as_tensor(observations, dtype=torch.float32)
+        _, mean, loc, scale = self.net(obs)
+        return TensorDict(observation=obs, action=mean, action_loc=loc, action_scale=scale, batch_size=[len(obs)])
+
+
+class RoutedLabeler:
+    """The scenario experts as one labeler: each state goes to the expert of the route segment it was
+    seen on (the env's ``segment`` info, :data:`mope.envs.layout.SEGMENT_KEY`: on ``urban``,
+    highway-env's layout of the seed, MetaDrive's block the ego drives on or towards).
+
+    This is the paper's "SAC experts label the failure states" with the experts that exist: one per
+    scenario kind. As an :class:`~mope.eval.Actor` it drives with the expert of the current segment.
+
+    Args:
+        paths: ``{segment kind: policy.pt}``, e.g. the shipped ``experts/<backend>/<kind>/policy.pt``.
+        key: the config key the paths came from (for error messages).
+    """
+
+    def __init__(self, paths: dict[str, str | Path], key: str = "case_generalization.labeler"):
+        if not paths:
+            raise ConfigError(f"config key `{key}`: the mapping is empty; give one policy.pt per segment kind")
+        self.key = key
+        self.paths = {str(k): str(v) for k, v in paths.items()}
+        self.experts = {k: ExpertActor(load_policy(v)[0]) for k, v in self.paths.items()}
+        self._segment: dict[int, str | None] = {}
+
+    def _expert(self, segment: str | None) -> ExpertActor:
+        if segment not in self.experts:
+            raise ConfigError(f"config key `{self.key}`: no expert for segment {segment!r} (experts for "
+                              f"{sorted(self.experts)}); add one, or use a single policy.pt for every state")
+        return self.experts[segment]
+
+    @torch.no_grad()
+    def label(self, observations: torch.Tensor, segments: Sequence[str | None] | None = None) -> TensorDict:
+        """As :meth:`Labeler.label`, each row labelled by the expert of its ``segments`` entry."""
+        obs = torch.as_tensor(observations, dtype=torch.float32)
+        if segments is None or len(segments) != len(obs):
+            raise ValueError(f"a routed labeler needs one segment per observation (got "
+                             f"{None if segments is None else len(segments)} for {len(obs)})")
+        out = {}
+        for kind in dict.fromkeys(segments):
+            rows = torch.as_tensor([i for i, s in enumerate(segments) if s == kind])
+            _, mean, loc, scale = self._expert(kind).net(obs[rows])
+            for name, v in (("action", mean), ("action_loc", loc), ("action_scale", scale)):
+                if name not in out:
+                    out[name] = torch.empty(len(obs), v.shape[-1], dtype=v.dtype)
+                out[name][rows] = v
+        return TensorDict(observation=obs, **out, batch_size=[len(obs)])
+
+    def observe_segment(self, slot: int, segment: str | None) -> None:
+        """The env's ``segment`` info of ``slot``'s current step (the runner calls this)."""
+        self._segment[slot] = segment
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, slots: Sequence[int]) -> np.ndarray:
+        """Each row's action by the expert of its slot's current segment."""
+        rows = [self._expert(self._segment.get(s)).act(obs[i : i + 1], [s]) for i, s in enumerate(slots)]
+        return np.concatenate(rows)
+
+    def begin_episode(self, slot: int) -> None:
+        """Forgets ``slot``'s segment (the new episode's first step reports it)."""
+        self._segment.pop(slot, None)
+
+    def end_episode(self, slot: int, result: EpisodeResult) -> None:
+        """Nothing to record."""
+
+
+def shipped_paths(backend: str, kinds: Iterable[str], key: str) -> dict[str, str]:
+    """The shipped experts of ``kinds``.
+
+    Args:
+        backend: the env backend (``highway``, ``metadrive``…).
+        kinds: the scenario kinds.
+        key: the config key that asked for them (for error messages).
+
+    Returns:
+        ``{kind: experts/<backend>/<kind>/policy.pt}``.
+
+    Raises:
+        ConfigError: naming ``key`` when one of them is missing.
+    """
+    from mope.experts.datasets import shipped_expert
+
+    paths = {k: shipped_expert(backend, k) for k in kinds}
+    for k, path in paths.items():
+        if not path.is_file():
+            raise ConfigError(f"config key `{key}`: the shipped {k} expert {path} is missing; train it "
+                              f"(`python train.py stage=expert scenario={k} env={backend}`, then `stage=expert_select`)")
+    return {k: str(v) for k, v in paths.items()}
+
+
+# ------------------------------------------------------------------------------ aggregation
+def segment_code(segment: str | None) -> int:
+    """An aggregated dataset's ``segment`` column: the index of the row's segment kind in :data:`mope.envs.scenarios.KINDS`
+    (-1: none reported)."""
+    return KINDS.index(segment) if segment in KINDS else -1
+
+
+def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeResult], labeler: Labeler | RoutedLabeler,
+              window: int | None = None) -> TensorDict:
+    """W_k of case generalization: the labelled states of the policy's failure episodes and of the labeler's own episodes on
+    the same seeds, with each row's ``seed``, ``source`` (:data:`POLICY_STATE` / :data:`LABELER_STATE`)
+    and ``segment`` (:func:`segment_code`: which kind's expert a routed labeler used).
+
+    Args:
+        failures: the policy's failure episodes (``record_observations=True``; a routed labeler
+            also reads their ``segments``).
+        labeler_runs: the labeler's episodes on the failure seeds (``record_observations=True``).
+        labeler: labels every state.
+        window: keep only the last ``window`` states of each failure episode (``None``: all).
+
+    Returns:
+        The rows (``observation``, ``action``, ``action_loc``, ``action_scale``, ``seed``, ``source``,
+        ``segment``), policy states first; empty when there are no episodes.
+    """
+    parts = []
+    for source, runs in ((POLICY_STATE, failures), (LABELER_STATE, labeler_runs)):
+        for r in runs:
+            keep = slice(None) if (window is None or source == LABELER_STATE) else slice(-window, None)
+            obs, segs = r.observations[keep], (None if r.segments is None else r.segments[keep])
+            td = labeler.label(torch.as_tensor(np.asarray(obs)), segs)
+            td.set("seed", torch.full((len(td),), r.scenario_seed, dtype=torch.int64))
+            td.set("source", torch.full((len(td),), source, dtype=torch.int64))
+            td.set("segment", torch.as_tensor([segment_code(x) for x in segs] if segs is not None else [-1] * len(td),
+                                              dtype=torch.int64))
+            parts.append(td)
+    return torch.cat(parts) if parts else TensorDict({}, batch_size=[0])
