@@ -6,7 +6,8 @@
 The recipe, in order:
 
 1. **Stream.** Train the method on the scenario-adaptation stream ``tasks.order`` with
-   :func:`mope.continual.run_continual` (results in ``<out>/stream``; it resumes by itself).
+   :func:`mope.continual.run_continual` (results in ``<out>/stream``; it resumes by itself):
+   :func:`run_stream`, in :func:`prepare`.
 2. **Iteration k = 0 … N** (``case_generalization.iterations`` = N): evaluate π_k closed-loop on
    ``urban``'s held-out eval seeds (Fig. 4's success at iteration k; iteration 0 is before any
    urban data). For k < N, play π_k on ``probe_episodes`` seeds drawn from urban's *train* seeds
@@ -16,11 +17,13 @@ The recipe, in order:
    and its pre-tanh Gaussian (``action_loc`` / ``action_scale``), and also drives the failure seeds
    itself; both sets of labelled states form the new task dataset W_{k+1}.
 4. **Learning.** The method learns W_{k+1} as the continual loop learns a task
-   (:func:`mope.continual.learn_task`: ``before_task`` — MoPE adds an expert —, W̃ with the
+   (:func:`mope.stream_steps.learn_task`: ``before_task`` — MoPE adds an expert —, W̃ with the
    reservoir of earlier data, ``fit_task``, ``after_task``, the reservoir update) → π_{k+1}.
+   Steps 2–4 are :func:`improve` and :func:`evaluate_iteration`; :func:`write_iteration` writes
+   the checkpoint, then the record (:class:`mope.results.Results`), after each iteration.
 
 The labeler (``case_generalization.labeler``) is, by default (``shipped``), the shipped SAC experts
-of the stream's scenario kinds routed by route segment (:class:`RoutedLabeler`): every state is
+of the stream's scenario kinds routed by route segment (:class:`~mope.experts.labelers.RoutedLabeler`): every state is
 labelled, and every step of the labeler's own drive is taken, by the expert of the part of the route
 it is on (the env's ``segment`` info: highway-env's urban seed is one layout, MetaDrive's urban route
 is three blocks and the segment is the block the ego drives on or towards). A single policy.pt path
@@ -39,33 +42,29 @@ Fig. 7, ``fig7/`` with top-down renders of iteration-0 failure cases under π_0 
 from __future__ import annotations
 
 import json
-import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
 from mope import safe_io
 from mope.config import ConfigError, require, to_container
-from mope.continual import (PolicyActor, _check_same_run, evaluate, learn_task, load_checkpoint, make_datasets,
-                            make_method, make_replay, output_dir, policy_state, replay_state, restore_data_state,
-                            restore_policy, run_continual, save_checkpoint, to_json)
-from mope.envs.scenarios import KINDS, ScenarioSpec, scenario_from_config
+from mope.continual import run_continual
+from mope.envs.scenarios import ScenarioSpec, scenario_from_config
 from mope.errors import CheckpointError
 from mope.eval import EpisodeResult, EpisodeRunner
-from mope.experts.evaluate import ExpertActor
-from mope.experts.checkpoint import file_sha256, load_policy
+from mope.experts.checkpoint import file_sha256
+from mope.experts.labelers import LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, aggregate, shipped_paths
 from mope.io import atomic_write, atomic_write_text
+from mope.results import (CHECKPOINTS_DIR, OUTCOMES, RESULTS_FILE, Checkpoints, Results, check_same_run,
+                          learner_identity, load_checkpoint, output_dir)
 from mope.seeding import seeded
+from mope.stream_state import make_method, make_replay, policy_state, replay_state, restore_data_state, restore_policy
+from mope.stream_steps import PolicyActor, evaluate, learn_task, make_datasets
 
-RESULTS = "results.json"
-#: What a case-generalization iteration records of its evaluation (the report's Fig. 4 reads ``success``).
-OUTCOMES = ("success", "crash", "out_of_road", "timeout", "route_completion", "return_")
-#: ``source`` values of W_k's rows.
-POLICY_STATE, LABELER_STATE = 0, 1
 #: The format of ``datasets/W_<k>.pt`` (tensors only, loaded with ``weights_only=True``).
 AGGREGATED_FORMAT = "mope-aggregated-dataset-v1"
 
@@ -134,94 +133,6 @@ def is_failure(result: EpisodeResult) -> bool:
     return bool(result.crash or result.out_of_road or result.timeout)
 
 
-class Labeler(ExpertActor):
-    """One expert that labels failure states (mean action and its pre-tanh Gaussian) and drives
-    failure seeds itself (as an :class:`~mope.eval.Actor`: its mean action)."""
-
-    def __init__(self, path: str | Path):
-        super().__init__(load_policy(path)[0])
-
-    @torch.no_grad()
-    def label(self, observations: torch.Tensor, segments: Sequence[str | None] | None = None) -> TensorDict:
-        """The dataset rows of ``observations`` ``[n, obs_dim]``: the labeler's mean ``action`` and
-        ``action_loc`` / ``action_scale``, the keys of an expert dataset (``segments`` is ignored)."""
-        obs = torch.as_tensor(observations, dtype=torch.float32)
-        _, mean, loc, scale = self.net(obs)
-        return TensorDict(observation=obs, action=mean, action_loc=loc, action_scale=scale, batch_size=[len(obs)])
-
-
-class RoutedLabeler:
-    """The scenario experts as one labeler: each state goes to the expert of the route segment it was
-    seen on (the env's ``segment`` info, :data:`mope.envs.layout.SEGMENT_KEY`: on ``urban``,
-    highway-env's layout of the seed, MetaDrive's block the ego drives on or towards).
-
-    This is the paper's "SAC experts label the failure states" with the experts that exist: one per
-    scenario kind. As an :class:`~mope.eval.Actor` it drives with the expert of the current segment.
-
-    Args:
-        paths: ``{segment kind: policy.pt}``, e.g. the shipped ``experts/<backend>/<kind>/policy.pt``.
-        key: the config key the paths came from (for error messages).
-    """
-
-    def __init__(self, paths: dict[str, str | Path], key: str = "case_generalization.labeler"):
-        if not paths:
-            raise ConfigError(f"config key `{key}`: the mapping is empty; give one policy.pt per segment kind")
-        self.key = key
-        self.paths = {str(k): str(v) for k, v in paths.items()}
-        self.experts = {k: ExpertActor(load_policy(v)[0]) for k, v in self.paths.items()}
-        self._segment: dict[int, str | None] = {}
-
-    def _expert(self, segment: str | None) -> ExpertActor:
-        if segment not in self.experts:
-            raise ConfigError(f"config key `{self.key}`: no expert for segment {segment!r} (experts for "
-                              f"{sorted(self.experts)}); add one, or use a single policy.pt for every state")
-        return self.experts[segment]
-
-    @torch.no_grad()
-    def label(self, observations: torch.Tensor, segments: Sequence[str | None] | None = None) -> TensorDict:
-        """As :meth:`Labeler.label`, each row labelled by the expert of its ``segments`` entry."""
-        obs = torch.as_tensor(observations, dtype=torch.float32)
-        if segments is None or len(segments) != len(obs):
-            raise ValueError(f"a routed labeler needs one segment per observation (got "
-                             f"{None if segments is None else len(segments)} for {len(obs)})")
-        out = {}
-        for kind in dict.fromkeys(segments):
-            rows = torch.as_tensor([i for i, s in enumerate(segments) if s == kind])
-            _, mean, loc, scale = self._expert(kind).net(obs[rows])
-            for name, v in (("action", mean), ("action_loc", loc), ("action_scale", scale)):
-                if name not in out:
-                    out[name] = torch.empty(len(obs), v.shape[-1], dtype=v.dtype)
-                out[name][rows] = v
-        return TensorDict(observation=obs, **out, batch_size=[len(obs)])
-
-    def observe_segment(self, slot: int, segment: str | None) -> None:
-        self._segment[slot] = segment
-
-    @torch.no_grad()
-    def act(self, obs: np.ndarray, slots) -> np.ndarray:
-        rows = [self._expert(self._segment.get(s)).act(obs[i : i + 1], [s]) for i, s in enumerate(slots)]
-        return np.concatenate(rows)
-
-    def begin_episode(self, slot: int) -> None:
-        self._segment.pop(slot, None)
-
-    def end_episode(self, slot: int, result: EpisodeResult) -> None:
-        pass
-
-
-def shipped_paths(backend: str, kinds, key: str) -> dict[str, str]:
-    """``{kind: experts/<backend>/<kind>/policy.pt}`` of the shipped experts; a missing one raises a
-    :class:`ConfigError` naming ``key``."""
-    from mope.experts.datasets import shipped_expert
-
-    paths = {k: shipped_expert(backend, k) for k in kinds}
-    for k, path in paths.items():
-        if not path.is_file():
-            raise ConfigError(f"config key `{key}`: the shipped {k} expert {path} is missing; train it "
-                              f"(`python train.py stage=expert scenario={k} env={backend}`, then `stage=expert_select`)")
-    return {k: str(v) for k, v in paths.items()}
-
-
 def labeler_paths(cfg: DictConfig) -> dict[str, str]:
     """``case_generalization.labeler`` as ``{segment kind or "*": policy.pt}``.
 
@@ -254,39 +165,6 @@ def make_labeler(cfg: DictConfig) -> Labeler | RoutedLabeler:
     """The labeler ``case_generalization.labeler`` names (see :func:`labeler_paths`)."""
     paths = labeler_paths(cfg)
     return Labeler(paths["*"]) if set(paths) == {"*"} else RoutedLabeler(paths)
-
-
-def segment_code(segment: str | None) -> int:
-    """W_k's ``segment`` column: the index of the row's segment kind in :data:`mope.envs.scenarios.KINDS`
-    (-1: none reported)."""
-    return KINDS.index(segment) if segment in KINDS else -1
-
-
-def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeResult], labeler: Labeler | RoutedLabeler,
-              window: int | None = None) -> TensorDict:
-    """W_k: the labelled states of the policy's failure episodes and of the labeler's own episodes on
-    the same seeds, with each row's ``seed``, ``source`` (:data:`POLICY_STATE` / :data:`LABELER_STATE`)
-    and ``segment`` (:func:`segment_code`: which kind's expert a routed labeler used).
-
-    Args:
-        failures: the policy's failure episodes (``record_observations=True``; a routed labeler
-            also reads their ``segments``).
-        labeler_runs: the labeler's episodes on the failure seeds (``record_observations=True``).
-        labeler: labels every state.
-        window: keep only the last ``window`` states of each failure episode (``None``: all).
-    """
-    parts = []
-    for source, runs in ((POLICY_STATE, failures), (LABELER_STATE, labeler_runs)):
-        for r in runs:
-            keep = slice(None) if (window is None or source == LABELER_STATE) else slice(-window, None)
-            obs, segs = r.observations[keep], (None if r.segments is None else r.segments[keep])
-            td = labeler.label(torch.as_tensor(np.asarray(obs)), segs)
-            td.set("seed", torch.full((len(td),), r.scenario_seed, dtype=torch.int64))
-            td.set("source", torch.full((len(td),), source, dtype=torch.int64))
-            td.set("segment", torch.as_tensor([segment_code(x) for x in segs] if segs is not None else [-1] * len(td),
-                                              dtype=torch.int64))
-            parts.append(td)
-    return torch.cat(parts) if parts else TensorDict({}, batch_size=[0])
 
 
 # ----------------------------------------------------------------------------------------- renders
@@ -345,154 +223,254 @@ def write_renders(out: Path, cases: Sequence[dict], before, after, method_before
 
 
 # -------------------------------------------------------------------------------------- the loop
-def _iteration_row(k: int, ev: dict, data_info: dict | None) -> dict:
+#: The keys of W_k that training reads (those of every expert dataset).
+_TRAIN_KEYS = ("observation", "action", "action_loc", "action_scale")
+
+
+def case_identity(cfg: DictConfig, spec: ScenarioSpec) -> dict[str, Any]:
+    """What decides a case-generalization run's results: the stream, the case scenario, the learner
+    (:func:`mope.results.learner_identity`), ``case_generalization`` (but ``renders``), the labeler's
+    files (by sha256), the env and the seed."""
+    cg = cfg.case_generalization
+    return {"stream": list(cfg.tasks.order), "scenario": spec.to_dict(), **learner_identity(cfg),
+            "case_generalization": {k: v for k, v in to_container(cg).items() if k not in ("renders",)},
+            "labeler_sha256": {k: file_sha256(v) for k, v in labeler_paths(cfg).items()},
+            "env": to_container(cfg.env), "seed": int(cfg.seed)}
+
+
+@dataclass
+class CaseRun:
+    """One case-generalization run: where it writes, the stream it started from, the labeler, the
+    learner and the iteration rows so far (``iterations[k]``: iteration k, Fig. 4)."""
+
+    cfg: DictConfig
+    out: Path
+    checkpoints: Checkpoints
+    spec: ScenarioSpec
+    backend: str
+    env_cfg: dict[str, Any]
+    identity: dict[str, Any]
+    #: The scenario-adaptation stream (``tasks.order``) and its results record.
+    stream_tasks: list[str]
+    stream: dict[str, Any]
+    #: The record's tasks: ``<scenario>_<k>`` for the iterations k = 1 … N that learn.
+    tasks: list[str]
+    #: Where the aggregated datasets ``W_<k>.pt`` go.
+    data_dir: Path
+    labeler: Labeler | RoutedLabeler
+    start: int
+    policy: Any
+    method: Any
+    replay: Any
+    grown: list[int]
+    obs_dim: int
+    action_dim: int
+    iterations: list[dict] = field(default_factory=list)
+
+    def results(self, complete: bool) -> Results:
+        """The results record as it stands: the iterations as a one-column stream (``initial`` is
+        iteration 0, row k−1 of each matrix is iteration k), plus the ``iterations`` list."""
+        cfg, cg, its, name = self.cfg, self.cfg.case_generalization, self.iterations, self.spec.name
+        succ = [it["success"] for it in its]
+        mats = {k: [[its[k_ + 1][k]] if k_ + 1 < len(its) else [None] for k_ in range(int(cg.iterations))]
+                for k in OUTCOMES}
+        gates = {name: [{"after_task": it["iteration"] - 1, "weights": it["gate_weights"],
+                         "entropy": it["gate_entropy"]} for it in its[1:] if "gate_weights" in it]}
+        return Results(
+            complete=complete, method=cfg.method.name, label=str(cfg.get("label") or cfg.method.name),
+            policy=cfg.policy.name, seed=int(cfg.seed), backend=self.backend, tasks=self.tasks,
+            task_order=cfg.tasks.get("name", "custom"), experiment=cfg.get("experiment_name", "default"),
+            eval_scenarios=[name], eval_episodes=int(cg.eval_episodes), matrices=mats,
+            initial={"success": succ[:1]} if succ else None, metrics={}, gates=gates if gates[name] else {},
+            task_stats=[it["train_stats"] for it in its[1:] if it.get("train_stats")], iterations=its,
+            stream={"results": str(self.out / "stream" / RESULTS_FILE), "tasks": self.stream_tasks,
+                    "final_success": (self.stream.get("matrices") or {}).get("success", [[]])[-1]},
+            identity=self.identity)
+
+
+def run_stream(cfg: DictConfig, out: Path, run_dir: Path) -> dict:
+    """Step 1: the scenario-adaptation stream in ``<out>/stream`` (:func:`mope.continual.run_continual`
+    resumes it, or returns at once when it is done).
+
+    Returns:
+        The stream's results record.
+    """
+    stream_cfg = cfg.copy()
+    OmegaConf.update(stream_cfg, "continual.out_dir", str(out / "stream"))
+    OmegaConf.update(stream_cfg, "experiment_name", f"{cfg.get('experiment_name', 'default')}_stream")
+    return run_continual(stream_cfg, run_dir)
+
+
+def prepare(cfg: DictConfig, run_dir: Path) -> CaseRun:
+    """The run folder and its identity check, the stream, the labeler and the learner at the first
+    unfinished iteration (from the stream's last checkpoint, or from ``iter_<start-1>.pt``).
+
+    The checkpoint holds the results record of its iteration, so a kill between it and results.json
+    (or a missing results.json) loses nothing.
+
+    Args:
+        cfg: a config :func:`check_config` accepted.
+        run_dir: the Hydra run folder.
+
+    Raises:
+        ConfigError: when the folder was written by a run with another config.
+        CheckpointError: when a checkpoint or aggregated dataset to resume from is unreadable.
+    """
+    N = int(cfg.case_generalization.iterations)
+    out = output_dir(cfg, run_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpts = Checkpoints(out / CHECKPOINTS_DIR, "iter")
+    ckpts.folder.mkdir(exist_ok=True)
+    spec = scenario_from_config(cfg, cfg.case_generalization.scenario)
+    env_cfg = to_container(cfg.env)
+    backend = env_cfg.pop("backend")
+    identity = case_identity(cfg, spec)
+    check_same_run(out, identity)
+
+    stream = run_stream(cfg, out, run_dir)
+    stream_tasks = list(cfg.tasks.order)
+    datasets = make_datasets(cfg, stream_tasks)
+    labeler = make_labeler(cfg)
+    method, replay = make_method(cfg), make_replay(cfg)
+    start = ckpts.last_finished(N + 1) + 1
+    if start == 0:
+        path = out / "stream" / CHECKPOINTS_DIR / f"task_{len(stream_tasks) - 1}.pt"
+        state = load_checkpoint(path)
+        iterations: list[dict] = []
+    else:
+        path = ckpts.path(start - 1)
+        state = ckpts.load(start - 1, identity)
+        iterations = Results.from_json(state["results"], f"checkpoint {path}").iterations[:start]
+        print(f"resuming {out} at iteration {start}")
+    policy = restore_policy(cfg, state["policy"], path)
+    method.load_state_dict(state["method"])
+    run = CaseRun(cfg=cfg, out=out, checkpoints=ckpts, spec=spec, backend=backend, env_cfg=env_cfg, identity=identity,
+                  stream_tasks=stream_tasks, stream=stream, tasks=[f"{spec.name}_{k}" for k in range(1, N + 1)],
+                  data_dir=out / "datasets", labeler=labeler, start=start, policy=policy, method=method, replay=replay,
+                  grown=list(state["policy"]["grown"]), obs_dim=state["policy"]["obs_dim"],
+                  action_dim=state["policy"]["action_dim"], iterations=iterations)
+    finished = list(enumerate(datasets))
+    for row in iterations:
+        if row.get("trained"):
+            w = load_aggregated(run.data_dir / f"W_{row['iteration']}.pt")
+            finished.append((len(stream_tasks) + row["iteration"] - 1, w.select(*_TRAIN_KEYS)))
+    restore_data_state(method, replay, finished, state.get("replay"))
+    return run
+
+
+def improve(run: CaseRun, runner: EpisodeRunner, k: int) -> dict:
+    """Steps 2–4 for iteration ``k`` ≥ 1: π_{k-1}'s failure cases on train seeds → W_k → π_k.
+
+    Probes π_{k-1} on :func:`probe_seeds`, lets the labeler drive the failure seeds, aggregates W_k
+    (saved as ``datasets/W_<k>.pt``) and, when it has rows, learns it as task ``T + k - 1``.
+
+    Returns:
+        The iteration row's data entries (probe seeds and success, failure cases, W_k's size and
+        sources, the labeler's success, ``train_stats`` when it trained).
+    """
+    cfg, cg, spec, c = run.cfg, run.cfg.case_generalization, run.spec, run.cfg.continual
+    T = len(run.stream_tasks)
+    seeds = probe_seeds(spec, int(cg.probe_episodes), int(cfg.seed), k)
+    run.method.begin_eval(run.policy)
+    run.policy.eval()
+    with seeded(cfg.seed, "eval", "probe", k):
+        probes = runner.run(PolicyActor(run.policy, run.method), [(spec, s) for s in seeds], record_observations=True,
+                            split="train", progress=c.progress, desc=f"probe {spec.name} {k}")
+    run.policy.train()
+    failures = [r for r in probes if is_failure(r)]
+    driven = runner.run(run.labeler, [(spec, r.scenario_seed) for r in failures], record_observations=True,
+                        split="train", progress=c.progress, desc=f"labeler {spec.name} {k}")
+    w = aggregate(failures, driven, run.labeler, cg.failure_window)
+    data_info = {"trained": len(w) > 0, "probe_seeds": seeds, "probe_success": float(np.mean([r.success for r in probes])),
+                 "failure_cases": len(failures),
+                 "failure_seeds": [r.scenario_seed for r in failures],
+                 "failures": [dict(seed=r.scenario_seed, length=r.length, crash=r.crash,
+                                   out_of_road=r.out_of_road, timeout=r.timeout) for r in failures],
+                 "dataset_size": len(w), "policy_states": int((w["source"] == POLICY_STATE).sum()) if len(w) else 0,
+                 "labeler_states": int((w["source"] == LABELER_STATE).sum()) if len(w) else 0,
+                 "labeler_success": float(np.mean([r.success for r in driven])) if driven else None}
+    if len(w):
+        save_aggregated(run.data_dir / f"W_{k}.pt", w)
+        run.policy, stats = learn_task(cfg, T + k - 1, w.select(*_TRAIN_KEYS), run.policy, run.method, run.replay)
+        run.grown.append(T + k - 1)
+        data_info["train_stats"] = {"task": run.tasks[k - 1], **{s: float(v) for s, v in stats.items()}}
+    return data_info
+
+
+def evaluate_iteration(run: CaseRun, runner: EpisodeRunner, k: int, data_info: dict | None) -> dict:
+    """π_k on the case scenario's held-out seeds: ``episodes_iter_<k>.json`` and the iteration's row.
+
+    Returns:
+        The row appended to ``run.iterations``.
+    """
+    cfg, spec = run.cfg, run.spec
+    with seeded(cfg.seed, "eval", "case", k):
+        ev = evaluate(run.policy, run.method, runner, [spec], int(cfg.case_generalization.eval_episodes),
+                      progress=cfg.continual.progress)[spec.name]
+    atomic_write_text(run.out / f"episodes_iter_{k}.json", json.dumps(ev["episodes_detail"]))
     row = {"iteration": k, **{key: ev[key] for key in OUTCOMES}, "episodes": ev["episodes"]}
     if "gate_weights" in ev:
         row["gate_weights"], row["gate_entropy"] = ev["gate_weights"], ev["gate_entropy"]
         row["gate_argmax_share"] = ev.get("gate_argmax_share")
     row.update(data_info or {"trained": False, "failure_cases": None, "dataset_size": None})
+    run.iterations.append(row)
     return row
 
 
-def _last_done(ckpt_dir: Path, n: int) -> int:
-    done = -1
-    for k in range(n + 1):
-        if not (ckpt_dir / f"iter_{k}.pt").is_file():
-            break
-        done = k
-    return done
+def write_iteration(run: CaseRun, k: int) -> None:
+    """Checkpoint ``iter_<k>.pt``, then ``results.json``.
+
+    Checkpoint first, then results: an iterations entry always has its checkpoint, and the checkpoint
+    holds the same record.
+    """
+    record = run.results(complete=False).to_json()
+    run.checkpoints.save(k, iteration=k, identity=json.dumps(run.identity),
+                         policy=policy_state(run.policy, run.grown, run.obs_dim, run.action_dim),
+                         method=run.method.state_dict(), replay=replay_state(run.replay), results=record)
+    atomic_write_text(run.out / RESULTS_FILE, record)
+
+
+def finish(run: CaseRun) -> dict:
+    """The complete record, with the Fig. 7 renders when ``case_generalization.renders`` > 0.
+
+    Returns:
+        The record (:meth:`Results.to_dict`), as ``results.json`` holds it.
+    """
+    cfg, cg, its = run.cfg, run.cfg.case_generalization, run.iterations
+    final = run.results(complete=True)
+    if int(cg.renders) > 0 and int(cg.iterations) > 0 and its[1].get("failures"):
+        first = run.checkpoints.load(0, run.identity)
+        before_method = make_method(cfg)
+        before_method.load_state_dict(first["method"])
+        before = restore_policy(cfg, first["policy"], run.checkpoints.path(0))
+        final.renders = write_renders(run.out, its[1]["failures"][: int(cg.renders)], before, run.policy,
+                                      before_method, run.method, run.spec, run.backend, run.env_cfg)
+    atomic_write_text(run.out / RESULTS_FILE, final.to_json())
+    print(f"\n{cfg.method.name} on {run.backend}, seed {cfg.seed}: {run.spec.name} success per iteration "
+          + ", ".join(f"{it['iteration']}: {it['success']:.2f}" for it in its))
+    print(f"results: {run.out / RESULTS_FILE}")
+    return final.to_dict()
 
 
 def run_case_generalization(cfg: DictConfig, run_dir: Path) -> dict:
-    """Runs the stream, then the urban iterations for ``cfg.method``; returns what ``results.json`` holds."""
+    """Runs the stream, then the urban iterations k = 0 … N for ``cfg.method`` (resuming where it stopped).
+
+    Args:
+        cfg: the composed config (``+experiment=case_generalization``).
+        run_dir: the Hydra run folder.
+
+    Returns:
+        What ``results.json`` holds (:class:`mope.results.Results` as a dict).
+    """
     check_config(cfg)
-    cg, c = cfg.case_generalization, cfg.continual
-    N = int(cg.iterations)
-    out = output_dir(cfg, run_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt_dir, data_dir = out / "checkpoints", out / "datasets"
-    ckpt_dir.mkdir(exist_ok=True)
-    spec = scenario_from_config(cfg, cg.scenario)
-    env_cfg = to_container(cfg.env)
-    backend = env_cfg.pop("backend")
-    stream_tasks = list(cfg.tasks.order)
-    T = len(stream_tasks)
-    tasks = [f"{spec.name}_{k}" for k in range(1, N + 1)]
-    identity = {"stream": stream_tasks, "scenario": spec.to_dict(), "method": to_container(cfg.method),
-                "policy": to_container(cfg.policy), "replay": to_container(cfg.replay),
-                "continual": {k: v for k, v in to_container(c).items() if k not in ("out_dir", "progress")},
-                "case_generalization": {k: v for k, v in to_container(cg).items() if k not in ("renders",)},
-                "labeler_sha256": {k: file_sha256(v) for k, v in labeler_paths(cfg).items()}, "env": to_container(cfg.env), "seed": int(cfg.seed)}
-    _check_same_run(out, identity)
-
-    # 1. The stream (its own folder; run_continual resumes it or returns at once when it is done).
-    stream_cfg = cfg.copy()
-    OmegaConf.update(stream_cfg, "continual.out_dir", str(out / "stream"))
-    OmegaConf.update(stream_cfg, "experiment_name", f"{cfg.get('experiment_name', 'default')}_stream")
-    stream = run_continual(stream_cfg, run_dir)
-    datasets = make_datasets(cfg, stream_tasks)
-    labeler = make_labeler(cfg)
-
-    method, replay = make_method(cfg), make_replay(cfg)
-    start = _last_done(ckpt_dir, N) + 1
-    if start == 0:
-        path = out / "stream" / "checkpoints" / f"task_{T - 1}.pt"
-        state = load_checkpoint(path)
-        iterations: list[dict] = []
-    else:
-        # The checkpoint holds the results record of its iteration: a kill between it and
-        # results.json (or a missing results.json) loses nothing.
-        path = ckpt_dir / f"iter_{start - 1}.pt"
-        state = load_checkpoint(path, identity)
-        iterations = json.loads(state["results"])["iterations"][:start]
-        print(f"resuming {out} at iteration {start}")
-    policy = restore_policy(cfg, state["policy"], path)
-    grown = list(state["policy"]["grown"])
-    obs_dim, action_dim = state["policy"]["obs_dim"], state["policy"]["action_dim"]
-    method.load_state_dict(state["method"])
-    finished = list(enumerate(datasets))
-    for row in iterations:
-        if row.get("trained"):
-            w = load_aggregated(data_dir / f"W_{row['iteration']}.pt")
-            finished.append((T + row["iteration"] - 1, w.select(*_TRAIN_KEYS)))
-    restore_data_state(method, replay, finished, state.get("replay"))
-
-    def results(complete: bool) -> dict:
-        succ = [it["success"] for it in iterations]
-        mats = {k: [[iterations[k_ + 1][k]] if k_ + 1 < len(iterations) else [None] for k_ in range(N)]
-                for k in OUTCOMES}
-        gates = {spec.name: [{"after_task": it["iteration"] - 1, "weights": it["gate_weights"],
-                              "entropy": it["gate_entropy"]} for it in iterations[1:] if "gate_weights" in it]}
-        return {
-            "format": "mope-continual-v1", "complete": complete, "method": cfg.method.name, "label": str(cfg.get("label") or cfg.method.name),
-            "policy": cfg.policy.name, "seed": int(cfg.seed), "backend": backend, "tasks": tasks,
-            "task_order": cfg.tasks.get("name", "custom"), "experiment": cfg.get("experiment_name", "default"),
-            "eval_scenarios": [spec.name], "eval_episodes": int(cg.eval_episodes), "matrices": mats,
-            "initial": {"success": succ[:1]} if succ else None, "metrics": {}, "gates": gates if gates[spec.name] else {},
-            "task_stats": [it["train_stats"] for it in iterations[1:] if it.get("train_stats")],
-            "iterations": iterations, "stream": {"results": str(out / "stream" / RESULTS), "tasks": stream_tasks,
-                                                 "final_success": (stream.get("matrices") or {}).get("success", [[]])[-1]},
-            "identity": identity,
-        }
-
-    with EpisodeRunner(backend, env_cfg, int(cg.num_workers)) as runner:
-        for k in range(start, N + 1):
-            data_info = None
-            if k > 0:
-                # π_{k-1}'s failure cases on train seeds → W_k → π_k.
-                seeds = probe_seeds(spec, int(cg.probe_episodes), int(cfg.seed), k)
-                method.begin_eval(policy)
-                policy.eval()
-                with seeded(cfg.seed, "eval", "probe", k):
-                    probes = runner.run(PolicyActor(policy, method), [(spec, s) for s in seeds], record_observations=True,
-                                        split="train", progress=c.progress, desc=f"probe {spec.name} {k}")
-                policy.train()
-                failures = [r for r in probes if is_failure(r)]
-                driven = runner.run(labeler, [(spec, r.scenario_seed) for r in failures], record_observations=True,
-                                    split="train", progress=c.progress, desc=f"labeler {spec.name} {k}")
-                w = aggregate(failures, driven, labeler, cg.failure_window)
-                data_info = {"trained": len(w) > 0, "probe_seeds": seeds, "probe_success": float(np.mean([r.success for r in probes])),
-                             "failure_cases": len(failures),
-                             "failure_seeds": [r.scenario_seed for r in failures],
-                             "failures": [dict(seed=r.scenario_seed, length=r.length, crash=r.crash,
-                                               out_of_road=r.out_of_road, timeout=r.timeout) for r in failures],
-                             "dataset_size": len(w), "policy_states": int((w["source"] == POLICY_STATE).sum()) if len(w) else 0,
-                             "labeler_states": int((w["source"] == LABELER_STATE).sum()) if len(w) else 0,
-                             "labeler_success": float(np.mean([r.success for r in driven])) if driven else None}
-                if len(w):
-                    save_aggregated(data_dir / f"W_{k}.pt", w)
-                    policy, stats = learn_task(cfg, T + k - 1, w.select(*_TRAIN_KEYS), policy, method, replay)
-                    grown.append(T + k - 1)
-                    data_info["train_stats"] = {"task": tasks[k - 1], **{s: float(v) for s, v in stats.items()}}
-            with seeded(cfg.seed, "eval", "case", k):
-                ev = evaluate(policy, method, runner, [spec], int(cg.eval_episodes), progress=c.progress)[spec.name]
-            atomic_write_text(out / f"episodes_iter_{k}.json", json.dumps(ev["episodes_detail"]))
-            iterations.append(_iteration_row(k, ev, data_info))
-            # Checkpoint first, then results: an iterations entry always has its checkpoint, and
-            # the checkpoint holds the same record.
-            record = to_json(results(complete=False), indent=1)
-            save_checkpoint(ckpt_dir / f"iter_{k}.pt", iteration=k, identity=json.dumps(identity),
-                            policy=policy_state(policy, grown, obs_dim, action_dim), method=method.state_dict(),
-                            replay=replay_state(replay), results=record)
-            atomic_write_text(out / RESULTS, record)
-            print(f"iteration {k}: {spec.name} success {ev['success']:.2f} over {ev['episodes']} held-out episodes"
+    run = prepare(cfg, run_dir)
+    cg = cfg.case_generalization
+    with EpisodeRunner(run.backend, run.env_cfg, int(cg.num_workers)) as runner:
+        for k in range(run.start, int(cg.iterations) + 1):
+            data_info = improve(run, runner, k) if k > 0 else None
+            row = evaluate_iteration(run, runner, k, data_info)
+            write_iteration(run, k)
+            print(f"iteration {k}: {run.spec.name} success {row['success']:.2f} over {row['episodes']} held-out episodes"
                   + ("" if data_info is None else f"; trained on {data_info['dataset_size']} states from "
                      f"{data_info['failure_cases']}/{cg.probe_episodes} failure cases"))
-
-    final = results(complete=True)
-    if int(cg.renders) > 0 and N > 0 and iterations[1].get("failures"):
-        first = load_checkpoint(ckpt_dir / "iter_0.pt", identity)
-        before_method = make_method(cfg)
-        before_method.load_state_dict(first["method"])
-        before = restore_policy(cfg, first["policy"], ckpt_dir / "iter_0.pt")
-        final["renders"] = write_renders(out, iterations[1]["failures"][: int(cg.renders)], before, policy,
-                                         before_method, method, spec, backend, env_cfg)
-    atomic_write_text(out / RESULTS, to_json(final, indent=1))
-    print(f"\n{cfg.method.name} on {backend}, seed {cfg.seed}: {spec.name} success per iteration "
-          + ", ".join(f"{it['iteration']}: {it['success']:.2f}" for it in iterations))
-    print(f"results: {out / RESULTS}")
-    return final
-
-
-#: The keys of W_k that training reads (those of every expert dataset).
-_TRAIN_KEYS = ("observation", "action", "action_loc", "action_scale")
+    return finish(run)

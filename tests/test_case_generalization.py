@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from mope.case_generalization import (LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, aggregate, check_config,
-                                      is_failure, labeler_paths, load_aggregated, make_labeler, probe_seeds,
-                                      run_case_generalization)
+from mope.case_generalization import (check_config, is_failure, labeler_paths, load_aggregated, make_labeler,
+                                      probe_seeds, run_case_generalization)
 from mope.config import ConfigError, compose
 from mope.envs.scenarios import scenario_from_config
 from mope.eval import EpisodeResult, EpisodeRunner
+from mope.experts.labelers import LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, aggregate
 
 
 def _random_policy(path, seed):
@@ -132,7 +132,7 @@ def test_labeler_config_shipped_path_or_mapping(kind_experts, urban_labeler):
 def test_routed_labeler_drives_each_urban_layout_with_its_expert_on_highway(kind_experts):
     """highway-env's urban seed is one layout: the runner reports it as every step's segment, and the
     routed labeler's actions are exactly that layout's expert's."""
-    from mope.experts.evaluate import ExpertActor
+    from mope.experts.labelers import ExpertActor
     from mope.experts.checkpoint import load_policy
 
     cfg = compose(["+experiment=case_generalization", "env=highway"])
@@ -226,7 +226,9 @@ def test_mope_iterations_grow_an_expert_each_and_aggregate_visited_failure_state
         assert len(w) == it["dataset_size"] == it["policy_states"] + it["labeler_states"]
         assert torch.equal(w["action"], labeler.label(w["observation"])["action"])
         # The policy rows are the states π_{k-1} visited on its failure seeds: replay them.
-        from mope.continual import PolicyActor, load_checkpoint, make_method, restore_policy
+        from mope.results import load_checkpoint
+        from mope.stream_state import make_method, restore_policy
+        from mope.stream_steps import PolicyActor
 
         path = out / "checkpoints" / f"iter_{k - 1}.pt"
         prev = load_checkpoint(path)

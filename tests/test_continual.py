@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from mope.config import ConfigError, compose
-from mope.continual import PolicyActor, cl_metrics, format_matrix, run_continual
+from mope.continual import run_continual
 from mope.eval import EpisodeResult
+from mope.stream_steps import PolicyActor
 
 TASKS = ["intersection", "circular", "roundabout"]
 
@@ -93,17 +94,6 @@ def test_policy_actor_records_gates_and_feeds_the_method():
     actor.end_episode(3, result)
     assert seen == [(1.5, 3)]
     assert len(result.extra["gate_weights"]) == 2 and abs(sum(result.extra["gate_weights"]) - 1) < 1e-6
-
-
-def test_cl_metrics_of_a_hand_matrix():
-    R = np.array([[0.9, 0.1, 0.0], [0.7, 0.8, 0.2], [0.5, 0.6, 0.9]])
-    m = cl_metrics(R, ["a", "b", "c"], ["a", "b", "c"], np.array([0.0, 0.1, 0.1]))
-    assert m["cl/final_success"] == pytest.approx((0.5 + 0.6 + 0.9) / 3)
-    assert m["cl/forgetting"] == pytest.approx(((0.9 - 0.5) + (0.8 - 0.6)) / 2)
-    assert m["cl/bwt"] == pytest.approx(-m["cl/forgetting"])
-    assert m["cl/fwt"] == pytest.approx(((0.1 - 0.1) + (0.2 - 0.1)) / 2)
-    text = format_matrix(["a", "b", "c"], ["a", "b", "c"], R)
-    assert "0: a" in text and "0.900" in text
 
 
 @pytest.mark.slow

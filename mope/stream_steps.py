@@ -1,0 +1,170 @@
+"""The steps every stream loop takes on its learner: the task datasets, learning one task, and
+closed-loop evaluation.
+
+Both the scenario-adaptation loop (:mod:`mope.continual`) and case generalization
+(:mod:`mope.case_generalization`) learn a task with :func:`learn_task` (Algorithm 1's inner step:
+W̃ from the task data and the reservoir, the method's hooks, ``fit_task``) and evaluate the policy
+with :func:`evaluate` through a :class:`PolicyActor` (no task label is given at test time).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDict
+from torch import nn
+
+from mope.config import ConfigError
+from mope.envs.scenarios import ScenarioSpec
+from mope.eval import EpisodeResult, EpisodeRunner, eval_jobs, summarize
+from mope.seeding import seeded
+
+
+def make_datasets(cfg: DictConfig, tasks: Sequence[str]) -> list[TensorDict]:
+    """Each task's expert dataset (collected on first use, reused after), all of one size.
+
+    Args:
+        cfg: the composed config (``dataset``, ``scenarios``, ``env``).
+        tasks: the task (scenario) names, in stream order.
+
+    Returns:
+        Per task: ``observation``, ``action``, ``action_loc`` and ``action_scale``.
+
+    Raises:
+        ConfigError: naming ``tasks.order`` when two datasets have different observation sizes.
+    """
+    from mope.experts.datasets import check_expert_for, dataset_for, load_dataset
+
+    for name in tasks:  # every task's expert before the first collection: a wrong one fails at once
+        check_expert_for(cfg, name)
+    datasets = []
+    for name in tasks:
+        data = load_dataset(dataset_for(cfg, name))
+        if datasets and data["observation"].shape[-1] != datasets[0]["observation"].shape[-1]:
+            raise ConfigError(
+                f"config key `tasks.order`: the datasets of {tasks[0]!r} and {name!r} have different "
+                "observation sizes; collect them on the same env")
+        datasets.append(data.select("observation", "action", "action_loc", "action_scale"))
+    return datasets
+
+
+class PolicyActor:
+    """Evaluation's view of a (policy, method) pair: actions, per-episode gate statistics.
+
+    The method's ``act`` decides how the policy acts at test time (OWL's bandit picks a head per
+    episode slot); no task label is passed.
+
+    Args:
+        policy: the policy network.
+        method: the continual method (its ``act``, ``begin_episode`` and ``observe_episode``).
+    """
+
+    def __init__(self, policy: nn.Module, method: Any):
+        self.policy, self.method = policy, method
+        self._gate: dict[int, list[np.ndarray]] = {}
+
+    def act(self, obs: np.ndarray, slots: Sequence[int]) -> np.ndarray:
+        """The actions for a batch of observations, one per episode slot (gate weights recorded)."""
+        td = TensorDict({"observation": torch.as_tensor(obs)}, batch_size=[len(obs)])
+        with torch.no_grad():
+            out = self.method.act(self.policy, td, list(slots))
+        gates = out.get("gate_weights", None)
+        if gates is not None:
+            for k, slot in enumerate(slots):
+                self._gate.setdefault(slot, []).append(gates[k].numpy().astype(np.float64))
+        return out.get("action").numpy()
+
+    def begin_episode(self, slot: int) -> None:
+        """Starts recording the gate of ``slot``'s new episode."""
+        self._gate[slot] = []
+        self.method.begin_episode(slot)
+
+    def end_episode(self, slot: int, result: EpisodeResult) -> None:
+        """Feeds the return to the method and stores the episode's gate statistics in ``result.extra``."""
+        self.method.observe_episode(result.return_, slot)
+        g = self._gate.pop(slot, [])
+        if g:
+            g = np.stack(g)
+            result.extra["gate_weights"] = g.mean(0).tolist()
+            result.extra["gate_entropy"] = float(-(g * np.log(np.clip(g, 1e-12, None))).sum(1).mean())
+            # Steps on which each expert had the largest weight (routing accuracy reads these).
+            result.extra["gate_argmax"] = np.bincount(g.argmax(1), minlength=g.shape[1]).tolist()
+
+
+def evaluate(policy: nn.Module, method: Any, runner: EpisodeRunner, specs: Sequence[ScenarioSpec], episodes: int,
+             progress: bool = True, tasks: Sequence[str] | None = None, offset: int = 0) -> dict[str, dict[str, Any]]:
+    """Closed-loop evaluation on every scenario; one evaluation stream per scenario (no task label).
+
+    Args:
+        policy, method: the learner; the policy is in eval mode during the episodes, training mode after.
+        runner: plays the episodes.
+        specs: the scenarios.
+        episodes: held-out episodes per scenario, from the ``offset``-th eval seed on.
+        progress: show a progress bar.
+        tasks: the stream's task names; a method that uses a task hint (oracle references) gets the
+            index of the scenario among them.
+        offset: the first held-out seed index.
+
+    Returns:
+        Per scenario: the rates of :func:`mope.eval.summarize`, the mean gate weights and entropy
+        (mixtures), and the per-episode outcomes.
+    """
+    policy.eval()
+    out = {}
+    for spec in specs:
+        method.begin_eval(policy, task_hint=(list(tasks).index(spec.name) if tasks and spec.name in tasks else None))
+        actor = PolicyActor(policy, method)
+        results = runner.run(actor, eval_jobs([spec], episodes, offset), progress=progress, desc=f"eval {spec.name}")
+        row = summarize(results)[spec.name]
+        gates = [r.extra["gate_weights"] for r in results if "gate_weights" in r.extra]
+        if gates:
+            row["gate_weights"] = np.mean(gates, 0).tolist()
+            row["gate_entropy"] = float(np.mean([r.extra["gate_entropy"] for r in results]))
+            counts = np.sum([r.extra["gate_argmax"] for r in results if "gate_argmax" in r.extra], 0)
+            row["gate_argmax_share"] = (counts / max(1, counts.sum())).tolist()  # over every step of every episode
+        row["episodes_detail"] = [
+            dict(seed=r.scenario_seed, success=r.success, crash=r.crash, out_of_road=r.out_of_road,
+                 timeout=r.timeout, return_=round(r.return_, 3), length=r.length) for r in results]
+        out[spec.name] = row
+    policy.train()
+    return out
+
+
+def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, method: Any, replay: Any,
+               log_fn: Callable[[int, dict], None] | None = None) -> tuple[nn.Module, dict]:
+    """One task of Algorithm 1: W̃_t from ``data`` and the reservoir, the method's hooks, training.
+
+    Each task draws from its own seed (``seed * 1000 + t``), so a resumed run trains exactly as an
+    unbroken one.
+
+    Args:
+        cfg: the composed config (``seed`` and the ``continual`` training budget).
+        t: the task index (its replay buffer and the method's hooks are keyed by it).
+        data: the task's dataset W_t (``observation``, ``action``, ``action_loc``, ``action_scale``).
+        policy, method, replay: the run's state; ``method.before_task`` may return a grown policy.
+        log_fn: ``fn(step, values)`` for the training losses (``None``: no logging).
+
+    Returns:
+        ``(policy, stats)``: the trained policy and :func:`~mope.cl_baselines.fit_task`'s statistics.
+    """
+    from mope.cl_baselines import fit_task
+    from mope.errors import TrainingError
+
+    c = cfg.continual
+    with seeded(cfg.seed, "train", t):
+        current = replay.task_buffer(t, data)
+        policy = method.before_task(t, policy)
+        source = method.train_data(t, current, replay.history if len(replay.history) else None)
+        try:
+            stats = fit_task(policy, method, source, steps=int(c.steps_per_task), batch_size=int(c.batch_size),
+                             lr=float(c.lr), weight_decay=float(c.weight_decay),
+                             grad_clip=None if c.grad_clip is None else float(c.grad_clip),
+                             log_every=int(c.log_every), log_fn=log_fn)
+        except TrainingError as err:
+            raise TrainingError(f"task {t}: {err}") from err
+        method.after_task(t, policy, current)
+        replay.add_to_history(t)
+    return policy, stats

@@ -1,0 +1,126 @@
+"""The stream core (mope.results) on real records: toy-env runs of both stream loops write
+``results.json`` and checkpoints that :class:`Results` reads back to the same bytes, the identity check
+refuses another config, and a rerun resumes after the last consecutive checkpoint."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from conftest import write_toy_expert
+from mope.config import compose
+from mope.errors import CheckpointError, ConfigError
+from mope.results import (CHECKPOINTS_DIR, FORMAT, RESULTS_FILE, Checkpoints, Results, check_same_run, load_checkpoint,
+                          read_results)
+from mope.run import run
+
+
+@pytest.fixture(scope="module")
+def toy_expert(tmp_path_factory):
+    return write_toy_expert(tmp_path_factory.mktemp("toy_expert") / "policy.pt")
+
+
+def toy(root: Path, expert: Path, *overrides: str):
+    """A tiny two-task continual run on the toy env."""
+    return compose([
+        "stage=continual", "env=toy", "~logger", f"continual.out_dir={root / 'run'}", f"dataset.root={root / 'data'}",
+        f"dataset.expert={expert}", "dataset.transitions=120", "tasks.order=[intersection,circular]",
+        "continual.steps_per_task=20", "continual.batch_size=32", "continual.eval.episodes=2",
+        "continual.eval.num_workers=0", "continual.progress=false", "continual.log_every=10",
+        "policy.hidden_sizes=[16,16]", "replay.history_size=50", f"+run_dir={root / 'hydra'}", *overrides])
+
+
+@pytest.fixture(scope="module")
+def continual_run(tmp_path_factory, toy_expert):
+    """A finished toy continual run: its config, folder and returned record."""
+    root = tmp_path_factory.mktemp("continual")
+    cfg = toy(root, toy_expert)
+    return cfg, root / "run", run(cfg)
+
+
+def test_a_continual_record_round_trips_to_the_same_bytes(continual_run):
+    _, out, returned = continual_run
+    text = (out / RESULTS_FILE).read_text()
+    record = Results.read(out / RESULTS_FILE)
+    assert record.format == FORMAT and record.complete and record.tasks == ["intersection", "circular"]
+    assert record.iterations is None and record.stream is None and record.extra == {}
+    assert record.to_json() == text
+    assert list(record.to_dict()) == list(json.loads(text))  # the keys in the order they were written
+    assert json.loads(Results.from_dict(returned).to_json()) == json.loads(text)
+    # Each checkpoint holds the record of its task: the first one is not complete yet.
+    first = Results.from_json(load_checkpoint(out / CHECKPOINTS_DIR / "task_0.pt")["results"])
+    assert not first.complete and len(first.task_stats) == 1
+    assert first.matrices["success"][1] == [None, None]
+
+
+def test_a_case_generalization_record_round_trips_with_its_iterations(tmp_path, toy_expert):
+    cfg = compose([
+        "+experiment=case_generalization", "env=toy", "~logger", "method=er", f"continual.out_dir={tmp_path / 'run'}",
+        f"dataset.root={tmp_path / 'data'}", f"dataset.expert={toy_expert}", "dataset.transitions=120",
+        "tasks.order=[intersection]", "continual.steps_per_task=20", "continual.batch_size=32",
+        "continual.eval.episodes=2", "continual.eval.num_workers=0", "continual.eval.initial=false",
+        "continual.progress=false", "continual.log_every=10", "policy.hidden_sizes=[16,16]",
+        "replay.history_size=50", f"case_generalization.labeler={toy_expert}", "case_generalization.iterations=1",
+        "case_generalization.eval_episodes=2", "case_generalization.probe_episodes=3",
+        "case_generalization.num_workers=0", "case_generalization.renders=0", f"+run_dir={tmp_path / 'hydra'}"])
+    returned = run(cfg)
+    path = tmp_path / "run" / RESULTS_FILE
+    record = Results.read(path)
+    assert record.to_json() == path.read_text()
+    assert [it["iteration"] for it in record.iterations] == [0, 1] and record.stream["tasks"] == ["intersection"]
+    assert record.final_eval_episodes is None and "final_eval_episodes" not in record.to_dict()
+    assert record.to_dict() == returned
+
+
+def test_unknown_keys_are_kept_and_written_after_the_fields(continual_run):
+    _, out, _ = continual_run
+    data = {**json.loads((out / RESULTS_FILE).read_text()), "note": "added by hand"}
+    record = Results.from_dict(data)
+    assert record.extra == {"note": "added by hand"} and list(record.to_dict())[-1] == "note"
+    assert record.to_dict() == data
+
+
+@pytest.mark.parametrize("text,match", [
+    ('{"complete": tru', r"is not valid JSON .*delete it: rerunning rebuilds it"),
+    ("[1, 2]", r"does not hold a results record; delete it"),
+    ('{"complete": true}', r"is not a complete results record \(missing method, label.*\); delete it"),
+])
+def test_a_corrupt_results_file_is_named_with_what_to_do(tmp_path, text, match):
+    path = tmp_path / RESULTS_FILE
+    path.write_text(text)
+    with pytest.raises(CheckpointError, match=match):
+        Results.read(path)
+    assert Results.read(tmp_path / "nowhere.json") is None and read_results(tmp_path / "nowhere.json") is None
+
+
+def test_the_identity_check_refuses_a_changed_config(continual_run, toy_expert):
+    from mope.continual import continual_identity
+
+    cfg, out, returned = continual_run
+    check_same_run(out, continual_identity(cfg))  # the same config passes
+    changed = continual_identity(toy(out.parent, toy_expert, "continual.lr=0.5"))
+    with pytest.raises(ConfigError, match=r"results\.json was written by a run with a different config "
+                                          r"\(differs in: continual\)"):
+        check_same_run(out, changed)
+    with pytest.raises(ConfigError, match=r"task_1\.pt was written by a run with a different config"):
+        load_checkpoint(out / CHECKPOINTS_DIR / "task_1.pt", changed)
+    assert returned["identity"] == json.loads(json.dumps(continual_identity(cfg)))
+    # and the loop itself refuses to resume into the folder
+    with pytest.raises(ConfigError, match="different config"):
+        run(toy(out.parent, toy_expert, "continual.lr=0.5"))
+
+
+def test_a_rerun_resumes_after_the_last_consecutive_checkpoint(tmp_path, toy_expert, capsys):
+    cfg = toy(tmp_path, toy_expert, "tasks.order=[intersection,circular,roundabout]")
+    unbroken = run(cfg)
+    ckpts = Checkpoints(tmp_path / "run" / CHECKPOINTS_DIR, "task")
+    assert ckpts.last_finished(3) == 2
+    ckpts.path(1).unlink()  # task_2.pt is still there, but after a gap
+    assert ckpts.last_finished(3) == 0 and ckpts.last_finished(0) == -1
+    capsys.readouterr()
+    resumed = run(cfg)
+    assert "at task 1 (circular)" in capsys.readouterr().out
+    assert resumed["matrices"] == unbroken["matrices"]
+    assert [s["loss_bc"] for s in resumed["task_stats"]] == [s["loss_bc"] for s in unbroken["task_stats"]]
