@@ -16,7 +16,8 @@ What trains on what is the method's ``schedule``:
 
 With ``split`` / ``phased`` the gate's loss (``loss``) is ``classify`` (default: cross-entropy
 against each row's lowest-error expert), ``weighted`` (eq. 13 on the detached experts) or ``mixed``
-(the MSE of the mixture, as the authors' code). On MetaDrive eq. 13 still collapsed the gate onto
+(the MSE of the mixture, as the authors' code), or ``task`` (cross-entropy against the expert of the
+row's own task: a task recogniser over states, no task label at test time). On MetaDrive eq. 13 still collapsed the gate onto
 one expert: a new column starts as the worst expert everywhere, eq. 13 drives its weight to ~0 and
 its gradient (∝ the weight) vanishes there; the cross-entropy's does not (docs/results.md).
 """
@@ -32,7 +33,7 @@ from mope.config import check_choice, require
 from mope.modules import least_squares_output_update, unwrap
 from mope.replay.buffers import DataSource
 
-MOPE_LOSSES = ("weighted", "mixed", "classify")
+MOPE_LOSSES = ("weighted", "mixed", "classify", "task")
 SCHEDULES = ("joint", "split", "phased")
 COLUMN_DATA = ("current", "all")
 
@@ -50,6 +51,10 @@ class MoPE(PEN):
         column_data: ``split`` / ``phased``: the rows the new column imitates: ``current`` (the
             task's own rows) | ``all`` (the whole batch, history included, as PEN).
         gate_phase: ``phased``: the share of a task's steps that train the gate (the last ones).
+            ``task`` (``split`` / ``phased`` only): ``−log ω_{k}`` with ``k`` the expert trained on
+            the row's own task (the batch's ``task_id``): the gate learns to recognise the task from
+            the state alone (it sees no task label at test time), so each scenario is routed to its
+            own frozen expert.
         gate_margin: ``classify`` only: a row's target is the earliest expert whose imitation
             error is within this of the lowest, so a new expert takes a state from an older one
             only where it is clearly better.
@@ -87,8 +92,8 @@ class MoPE(PEN):
         super().__init__(**kwargs)
         self.loss_kind = check_choice(loss, MOPE_LOSSES, "method.loss")
         self.schedule = check_choice(schedule, SCHEDULES, "method.schedule")
-        require(not (self.loss_kind == "classify" and self.schedule == "joint"), "method.loss",
-                "classify trains the gate alone: use it with method.schedule=split or phased")
+        require(not (self.loss_kind in ("classify", "task") and self.schedule == "joint"), "method.loss",
+                f"{self.loss_kind} trains the gate alone: use it with method.schedule=split or phased")
         self.column_data = check_choice(column_data, COLUMN_DATA, "method.column_data")
         require(isinstance(gate_phase, (int, float)) and 0.0 < gate_phase < 1.0, "method.gate_phase",
                 f"got {gate_phase!r}; the gate's share of a task's steps must be in (0, 1)")
@@ -159,6 +164,12 @@ class MoPE(PEN):
         """The gate's loss on the experts' detached outputs (eq. 13, the mixture's MSE, or the
         cross-entropy of the gate against each row's lowest-error expert)."""
         weights, experts = output.get("gate_weights"), output.get("expert_actions").detach()
+        if self.loss_kind == "task":
+            require("task_id" in batch.keys(), "method.loss",
+                    "task needs each row's task_id in the batch (the continual loop's buffers write it)")
+            # Expert k was trained on task k; rows of the current task go to the newest expert.
+            own = batch.get("task_id").long().clamp(0, weights.shape[-1] - 1).reshape(-1, 1)
+            return -weights.clamp_min(1e-12).log().gather(-1, own).mean()
         if self.loss_kind == "classify":
             error = self.imitation_error(experts, batch)
             # The earliest expert within `gate_margin` of the lowest error: ties go to the older,

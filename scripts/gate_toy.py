@@ -67,6 +67,9 @@ variants = {  # every MoPE option spelled out, so a later change of the defaults
   "mope split classify h=.5": ("mope", {}, {"schedule": "split", "loss": "classify", "history_ratio": 0.5}),
   "mope split classify uniform top1": ("mope", {"routing": "top1"},
                                        {"schedule": "split", "loss": "classify", "history_ratio": None}),
+  "mope split task uniform": ("mope", {}, {"schedule": "split", "loss": "task", "history_ratio": None}),
+  "mope split task uniform top1": ("mope", {"routing": "top1"},
+                                   {"schedule": "split", "loss": "task", "history_ratio": None}),
   "mope split weighted uniform top1": ("mope", {"routing": "top1"},
                                        {"schedule": "split", "loss": "weighted", "history_ratio": None}),
 }

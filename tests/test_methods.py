@@ -87,6 +87,20 @@ def test_mope_split_losses_by_hand():
     assert g_experts is None and g_weights is not None
 
 
+def test_mope_task_gate_loss_is_the_cross_entropy_against_each_rows_own_task_expert():
+    batch, output = _mope_batch()  # gate weights [[0.75, 0.25], [0.5, 0.5]]
+    batch.set("task_id", torch.tensor([0, 1]))
+    method = make_method("mope", schedule="split", loss="task")
+    method._task = 1
+    hand = -(math.log(0.75) + math.log(0.5)) / 2
+    assert float(method.loss(batch, output, None)["loss_gate"].detach()) == pytest.approx(hand)
+    # a row of a later task than there are experts (cannot happen in the loop) goes to the newest
+    batch.set("task_id", torch.tensor([5, 5]))
+    assert float(method.loss(batch, output, None)["loss_gate"].detach()) == pytest.approx(-(math.log(0.25) + math.log(0.5)) / 2)
+    with pytest.raises(ConfigError, match="method.loss"):
+        make_method("mope", schedule="joint", loss="task")
+
+
 def test_kl_imitation_losses():
     batch = TensorDict(
         {"action_loc": torch.tensor([[0.2, -0.1]]), "action_scale": torch.tensor([[0.5, 0.1]])}, [1]

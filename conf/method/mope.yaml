@@ -18,7 +18,9 @@ column_data: current
 gate_phase: 0.3
 # The gate's loss (and the joint schedule's loss): weighted (eq. 13: sum_m w_m ||h_m - y||^2 on
 # detached experts) | mixed (authors' code: ||sum_m w_m h_m - y||^2) | classify (split/phased:
-# cross-entropy against each row's lowest-error expert, eq. 13's minimiser as a classifier).
+# cross-entropy against each row's lowest-error expert, eq. 13's minimiser as a classifier) | task
+# (split/phased: cross-entropy against the expert of the row's own task: the gate learns to
+# recognise the task from the state; it sees no task label at test time).
 loss: classify
 # classify: a row goes to the earliest expert within this imitation error of the best (ties to the
 # older, trained experts).
