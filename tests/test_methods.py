@@ -315,7 +315,7 @@ def test_every_method_config_composes_and_instantiates_its_class():
         make_method("mope", loss="l1")
     for name, cls in classes.items():
         cfg = compose([f"method={name}", "seed=7"])
-        # the loop's call (mope.continual.make_method): _target_ is the class itself
+        # the loop's call (mope.stream_state.make_method): _target_ is the class itself
         method = instantiate(cfg.method, policy=cfg.policy.name)
         assert type(method) is cls and isinstance(method, Method)
         assert cfg.method._target_ == f"{cls.__module__}.{cls.__qualname__}"

@@ -25,7 +25,7 @@ def success_matrix(method: str, seed: int) -> np.ndarray:
 
 def results(method: str, seed: int, R: np.ndarray, complete: bool = True, done: int | None = None,
             experiment: str = "scenario_adaptation", with_metrics: bool = True) -> dict:
-    """A results.json of the loop's format (mope/continual.py: results())."""
+    """A results.json of the loops' format (mope.results.Results)."""
     T = len(TASKS)
     done = T if done is None else done
     rows = [R[t].tolist() if t < done else [None] * T for t in range(T)]
@@ -273,7 +273,8 @@ def test_smoke_case_generalization_with_the_routed_labeler_then_report(tmp_path,
     state to (random stand-in) experts by segment; then Fig. 4 from the report."""
     import torch
 
-    from mope.case_generalization import RoutedLabeler, load_aggregated
+    from mope.case_generalization import load_aggregated
+    from mope.experts.labelers import RoutedLabeler
     from mope.envs.scenarios import KINDS
     from mope.run import run
 

@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from mope.metrics import t_confidence_interval
+from mope.metrics import cl_metrics, t_confidence_interval
 from mope.report.runs import Run, float_matrix, method_rank
 
 #: Per-run metrics of the table: (results.json key, column title).
@@ -75,7 +75,6 @@ def run_metrics(run: Run) -> dict[str, float]:
     needed = [k for k in keys if k != "cl/fwt" or (run.data.get("initial") and len(run.tasks) > 1)]
     if all(k in stored for k in needed):
         return {k: float(stored[k]) if isinstance(stored.get(k), (int, float)) else math.nan for k in keys}
-    from mope.continual import cl_metrics  # the loop's own definitions (imports torch: only when needed)
 
     initial = run.data.get("initial") or {}
     R_init = np.asarray(initial["success"], dtype=float) if initial.get("success") is not None else None
