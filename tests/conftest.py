@@ -84,3 +84,33 @@ def random_experts(tmp_path_factory):
         save_policy(root / name / "policy.pt", actor, obs_dim=259, action_low=spec.space.low,
                     action_high=spec.space.high, hidden=[32], activation="relu", config={}, frames=0)
     return root
+
+
+# ------------------------------------------------------------ tiny toy-env runs (tests compose them)
+def toy(root, expert, *overrides: str, data=None):
+    """A tiny continual run on the toy env (compose it, then ``mope.run.run`` it as ``train.py`` does);
+    later ``overrides`` replace earlier values."""
+    from mope.config import compose
+
+    return compose([
+        "stage=continual", "env=toy", "~logger", f"continual.out_dir={root / 'run'}",
+        f"dataset.root={data or root / 'data'}", f"dataset.expert={expert}", "dataset.transitions=120",
+        "continual.steps_per_task=30", "continual.batch_size=32", "continual.eval.episodes=3",
+        "continual.eval.num_workers=0", "continual.progress=false", "continual.log_every=10",
+        "policy.hidden_sizes=[16,16]", "replay.history_size=50", f"+run_dir={root / 'hydra'}", *overrides])
+
+
+def toy_case(root, expert, *overrides: str):
+    """A tiny case-generalization run on the toy env (the toy expert labels)."""
+    from mope.config import compose
+
+    return compose([
+        "+experiment=case_generalization", "env=toy", "~logger", "method=mope", f"continual.out_dir={root / 'run'}",
+        f"dataset.root={root / 'data'}", f"dataset.expert={expert}", "dataset.transitions=120",
+        "tasks.order=[intersection]", "continual.steps_per_task=20", "continual.batch_size=32",
+        "continual.eval.episodes=2", "continual.eval.num_workers=0", "continual.eval.initial=false",
+        "continual.progress=false", "continual.log_every=10", "policy.hidden_sizes=[16,16]",
+        "replay.history_size=50", f"case_generalization.labeler={expert}", "case_generalization.iterations=2",
+        "case_generalization.eval_episodes=3", "case_generalization.probe_episodes=4",
+        "case_generalization.num_workers=0", "case_generalization.renders=0", f"+run_dir={root / 'hydra'}",
+        *overrides])

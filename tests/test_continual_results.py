@@ -9,8 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import write_toy_expert
-from mope.config import compose
+from conftest import toy, toy_case, write_toy_expert
 from mope.errors import CheckpointError, ConfigError
 from mope.results import (CHECKPOINTS_DIR, FORMAT, RESULTS_FILE, Checkpoints, Results, check_same_run, load_checkpoint,
                           read_results)
@@ -22,21 +21,17 @@ def toy_expert(tmp_path_factory):
     return write_toy_expert(tmp_path_factory.mktemp("toy_expert") / "policy.pt")
 
 
-def toy(root: Path, expert: Path, *overrides: str):
+def two_tasks(root: Path, expert: Path, *overrides: str):
     """A tiny two-task continual run on the toy env."""
-    return compose([
-        "stage=continual", "env=toy", "~logger", f"continual.out_dir={root / 'run'}", f"dataset.root={root / 'data'}",
-        f"dataset.expert={expert}", "dataset.transitions=120", "tasks.order=[intersection,circular]",
-        "continual.steps_per_task=20", "continual.batch_size=32", "continual.eval.episodes=2",
-        "continual.eval.num_workers=0", "continual.progress=false", "continual.log_every=10",
-        "policy.hidden_sizes=[16,16]", "replay.history_size=50", f"+run_dir={root / 'hydra'}", *overrides])
+    return toy(root, expert, "tasks.order=[intersection,circular]", "continual.steps_per_task=20",
+               "continual.eval.episodes=2", *overrides)
 
 
 @pytest.fixture(scope="module")
 def continual_run(tmp_path_factory, toy_expert):
     """A finished toy continual run: its config, folder and returned record."""
     root = tmp_path_factory.mktemp("continual")
-    cfg = toy(root, toy_expert)
+    cfg = two_tasks(root, toy_expert)
     return cfg, root / "run", run(cfg)
 
 
@@ -56,15 +51,9 @@ def test_a_continual_record_round_trips_to_the_same_bytes(continual_run):
 
 
 def test_a_case_generalization_record_round_trips_with_its_iterations(tmp_path, toy_expert):
-    cfg = compose([
-        "+experiment=case_generalization", "env=toy", "~logger", "method=er", f"continual.out_dir={tmp_path / 'run'}",
-        f"dataset.root={tmp_path / 'data'}", f"dataset.expert={toy_expert}", "dataset.transitions=120",
-        "tasks.order=[intersection]", "continual.steps_per_task=20", "continual.batch_size=32",
-        "continual.eval.episodes=2", "continual.eval.num_workers=0", "continual.eval.initial=false",
-        "continual.progress=false", "continual.log_every=10", "policy.hidden_sizes=[16,16]",
-        "replay.history_size=50", f"case_generalization.labeler={toy_expert}", "case_generalization.iterations=1",
-        "case_generalization.eval_episodes=2", "case_generalization.probe_episodes=3",
-        "case_generalization.num_workers=0", "case_generalization.renders=0", f"+run_dir={tmp_path / 'hydra'}"])
+    cfg = toy_case(tmp_path, toy_expert, "method=er", "case_generalization.iterations=1",
+                   "continual.eval.episodes=2", "case_generalization.eval_episodes=2",
+                   "case_generalization.probe_episodes=3")
     returned = run(cfg)
     path = tmp_path / "run" / RESULTS_FILE
     record = Results.read(path)
@@ -100,7 +89,7 @@ def test_the_identity_check_refuses_a_changed_config(continual_run, toy_expert):
 
     cfg, out, returned = continual_run
     check_same_run(out, continual_identity(cfg))  # the same config passes
-    changed = continual_identity(toy(out.parent, toy_expert, "continual.lr=0.5"))
+    changed = continual_identity(two_tasks(out.parent, toy_expert, "continual.lr=0.5"))
     with pytest.raises(ConfigError, match=r"results\.json was written by a run with a different config "
                                           r"\(differs in: continual\)"):
         check_same_run(out, changed)
@@ -109,11 +98,11 @@ def test_the_identity_check_refuses_a_changed_config(continual_run, toy_expert):
     assert returned["identity"] == json.loads(json.dumps(continual_identity(cfg)))
     # and the loop itself refuses to resume into the folder
     with pytest.raises(ConfigError, match="different config"):
-        run(toy(out.parent, toy_expert, "continual.lr=0.5"))
+        run(two_tasks(out.parent, toy_expert, "continual.lr=0.5"))
 
 
 def test_a_rerun_resumes_after_the_last_consecutive_checkpoint(tmp_path, toy_expert, capsys):
-    cfg = toy(tmp_path, toy_expert, "tasks.order=[intersection,circular,roundabout]")
+    cfg = two_tasks(tmp_path, toy_expert, "tasks.order=[intersection,circular,roundabout]")
     unbroken = run(cfg)
     ckpts = Checkpoints(tmp_path / "run" / CHECKPOINTS_DIR, "task")
     assert ckpts.last_finished(3) == 2

@@ -19,7 +19,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from conftest import write_toy_expert
+from conftest import toy, toy_case, write_toy_expert
 from mope.config import CONF_DIR, compose
 from mope.errors import CheckpointError, ConfigError, DatasetError, LockError, TrainingError
 from mope.methods import method_classes
@@ -33,30 +33,6 @@ ROOT = Path(__file__).resolve().parents[1]
 def toy_expert(tmp_path_factory):
     """A hand-set toy "expert" (action = tanh(-2 d)): it drives to the target, no training."""
     return write_toy_expert(tmp_path_factory.mktemp("toy_expert") / "policy.pt")
-
-
-def toy(root: Path, expert: Path, *overrides: str, data: Path | None = None):
-    """A tiny continual run on the toy env, through ``mope.run.run`` as ``train.py`` runs it."""
-    return compose([
-        "stage=continual", "env=toy", "~logger", f"continual.out_dir={root / 'run'}",
-        f"dataset.root={data or root / 'data'}", f"dataset.expert={expert}", "dataset.transitions=120",
-        "continual.steps_per_task=30", "continual.batch_size=32", "continual.eval.episodes=3",
-        "continual.eval.num_workers=0", "continual.progress=false", "continual.log_every=10",
-        "policy.hidden_sizes=[16,16]", "replay.history_size=50", f"+run_dir={root / 'hydra'}", *overrides])
-
-
-def toy_case(root: Path, expert: Path, *overrides: str):
-    """A tiny case-generalization run on the toy env (the toy expert labels)."""
-    return compose([
-        "+experiment=case_generalization", "env=toy", "~logger", "method=mope", f"continual.out_dir={root / 'run'}",
-        f"dataset.root={root / 'data'}", f"dataset.expert={expert}", "dataset.transitions=120",
-        "tasks.order=[intersection]", "continual.steps_per_task=20", "continual.batch_size=32",
-        "continual.eval.episodes=2", "continual.eval.num_workers=0", "continual.eval.initial=false",
-        "continual.progress=false", "continual.log_every=10", "policy.hidden_sizes=[16,16]",
-        "replay.history_size=50", f"case_generalization.labeler={expert}", "case_generalization.iterations=2",
-        "case_generalization.eval_episodes=3", "case_generalization.probe_episodes=4",
-        "case_generalization.num_workers=0", "case_generalization.renders=0", f"+run_dir={root / 'hydra'}",
-        *overrides])
 
 
 def untimed(results: dict) -> dict:
