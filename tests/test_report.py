@@ -366,3 +366,25 @@ def test_imitation_ceiling_table_sets_bc_beside_the_shipped_expert(tmp_path):
     assert "[100] final episodes" in text and "offset [100]" in text
     make_report(root, tmp_path / "out")
     assert (tmp_path / "out" / "imitation_ceiling.md").is_file()
+
+
+def test_paired_differences_pair_by_seed_and_say_which_are_resolved(sweep, tmp_path):
+    from mope.report import paired_markdown
+    from mope.report.runs import Run
+
+    make_report(sweep, tmp_path / "out")
+    md = (tmp_path / "out" / "table1.md").read_text()
+    # mope = er + 0.1 on every cell (before clipping at 1): the hand-computed per-seed differences
+    diffs = [100 * (success_matrix("mope", k)[-1].mean() - success_matrix("er", k)[-1].mean()) for k in SEEDS]
+    mean, half = t_interval(diffs)
+    assert f"| mope | er | 3 | {mean:.1f} ± {half:.1f} |" in md and "| mope better |" in md
+    # pen finished seed 0 only: one paired seed, no interval, no verdict
+    assert "| mope | pen | 1 |" in md and "| one seed |" in md
+    # a difference whose sign changes with the seed is not resolved; seeds pair by seed, not by order
+    shift = {0: 0.1, 1: -0.1, 2: 0.05}
+    ref = [Run(tmp_path / f"a{k}", results("mope", k, np.clip(BASE + shift[k], 0, 1))) for k in SEEDS]
+    other = [Run(tmp_path / f"b{k}", results("er", k, BASE)) for k in reversed(SEEDS)]
+    text = paired_markdown({"mope_variant": ref, "er": other}, TASKS)
+    mean, half = t_interval([100 * (np.clip(BASE + shift[k], 0, 1)[-1].mean() - BASE[-1].mean()) for k in SEEDS])
+    assert f"| mope_variant | er | 3 | {mean:.1f} ± {half:.1f} |" in text and "no (interval holds 0)" in text
+    assert paired_markdown({"er": other}, TASKS) == ""  # no MoPE row, no table

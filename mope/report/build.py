@@ -18,8 +18,8 @@ from mope.report.figures import (DPI, plot_final_success, plot_gates, plot_itera
 from mope.report.gates import gate_records, routing_markdown
 from mope.report.runs import Collection, Run, find_runs, group_by_setting, scenarios_of
 from mope.report.stats import Row, iteration_stats, table_rows
-from mope.report.tables import (PAPER_SCENARIOS, csv_text, forgetting_markdown, setting_title, slug, table_csv_rows,
-                                table_markdown)
+from mope.report.tables import (PAPER_SCENARIOS, csv_text, forgetting_markdown, is_mope_label, paired_markdown,
+                                setting_title, slug, table_csv_rows, table_markdown)
 from mope.results import RESULTS_FILE
 
 
@@ -77,9 +77,13 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
         tables[setting] = rows
         table = table_markdown(rows, scenarios, confidence,
                                paper_setting=setting[1] == "metadrive" and tuple(tasks) == PAPER_SCENARIOS)
-        table_md.append(f"## {title}\n\n{table}")
+        paired = paired_markdown(by_method, scenarios, confidence)
+        if paired:
+            paired = (f"Paired differences (MoPE row − other method, points of final success; "
+                      f"{confidence:.0%} Student-t interval over the seeds both finished):\n\n{paired}")
+        table_md.append(f"## {title}\n\n{table}" + (f"\n{paired}" if paired else ""))
         csv_records += table_csv_rows(setting, rows, scenarios, confidence)
-        md += [f"## {title}", "", table]
+        md += [f"## {title}", "", table] + (["### MoPE against each method, paired by seed", "", paired] if paired else [])
 
         figs = [(f"fig3_{name}.png", "Fig. 3: final success", lambda: plot_final_success(rows, scenarios, title)),
                 (f"success_matrices_{name}.png", "Success matrices",
@@ -97,9 +101,10 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
                    "Mean over seeds. `routing acc.`: share of the scenario's evaluation steps whose largest gate "
                    "weight is on an expert trained on that scenario's task or later; `own expert`: on the expert "
                    "added for that very task. Every phase is in `gates.csv`.", "", routing_markdown(records, tasks)]
-        if "mope" in by_method or "pen" in by_method:
+        grown = [m for m in by_method if is_mope_label(m) or m == "pen"]
+        if grown:
             md += ["### No forgetting by design: R[j, j] against R[T−1, j]", "",
-                   forgetting_markdown(by_method, tasks, scenarios, confidence=confidence)]
+                   forgetting_markdown(by_method, tasks, scenarios, methods=grown, confidence=confidence)]
         if mope_runs:
             figs.append((f"fig6_{name}.png", "Fig. 6: MoPE gate weights", lambda: plot_gates(mope_runs, scenarios, title)))
         else:

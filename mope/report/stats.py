@@ -127,3 +127,25 @@ def iteration_stats(runs: Sequence[Run], confidence: float = 0.95) -> dict[str, 
     return {m: {k: Stat.of(v, confidence) for k, v in sorted(its.items())}
             for m, its in sorted(values.items(), key=lambda kv: method_rank(kv[0]))}
 
+
+def paired_difference(reference: Sequence[Run], other: Sequence[Run], scenarios: Sequence[str],
+                      confidence: float = 0.95) -> tuple[list, dict[str, Stat]]:
+    """``reference − other`` in final success (%), paired by seed: per scenario and their average.
+
+    A seed counts only where both methods finished it, so the difference holds the seed's shared
+    draws (policy initialisation, evaluation episodes) fixed and its interval is the interval of the
+    per-seed differences (Student t over the paired seeds).
+
+    Returns:
+        The paired seeds, and ``{scenario: Stat, ..., "average": Stat}``.
+    """
+    ref = {r.seed: r for r in reference}
+    oth = {r.seed: r for r in other}
+    seeds = sorted(set(ref) & set(oth), key=str)
+    out = {}
+    for s in scenarios:
+        out[s] = Stat.of([100 * (final_success(ref[k], s) - final_success(oth[k], s)) for k in seeds], confidence)
+    avg = [100 * (np.nanmean([final_success(ref[k], s) for s in scenarios])
+                  - np.nanmean([final_success(oth[k], s) for s in scenarios])) for k in seeds]
+    out["average"] = Stat.of(avg, confidence)
+    return seeds, out

@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from mope.report.runs import Run
-from mope.report.stats import CL_COLUMNS, DASH, Row, Stat
+from mope.report.stats import CL_COLUMNS, DASH, Row, Stat, paired_difference
 
 #: The paper's Table 1 (final success, %, MetaDrive, stream intersection → circular → roundabout).
 PAPER_TABLE1: dict[str, dict[str, float]] = {
@@ -128,3 +128,36 @@ def forgetting_markdown(runs_by_method: dict[str, list[Run]], tasks: Sequence[st
             lines.append(f"| {m} | {s} | {a.text(1)} | {b.text(1)} | {d.text(1)} |")
     return "\n".join(lines) + "\n"
 
+
+def is_mope_label(method: str) -> bool:
+    """A MoPE row: ``mope`` or a variant label of it (``mope_task_top1``…)."""
+    return method == "mope" or method.startswith("mope_")
+
+
+def paired_markdown(runs_by_method: dict[str, list[Run]], scenarios: Sequence[str], confidence: float = 0.95) -> str:
+    """Every MoPE row against every other method: the paired difference over seeds (points of final
+    success) with its interval, and whether the interval excludes 0. Empty without a MoPE row."""
+    refs = [m for m in runs_by_method if is_mope_label(m)]
+    if not refs:
+        return ""
+    lines = [f"| MoPE row | vs | paired seeds | Δ average | " + " | ".join(f"Δ {s}" for s in scenarios) + " | resolved |",
+             "|---|---|---:|---:|" + "---:|" * len(scenarios) + "---|"]
+    for ref in refs:
+        for other, runs in runs_by_method.items():
+            if other == ref:
+                continue
+            seeds, d = paired_difference(runs_by_method[ref], runs, scenarios, confidence)
+            if not seeds:
+                continue
+            avg = d["average"]
+            if avg.n < 2:
+                verdict = "one seed"
+            elif avg.low > 0:
+                verdict = f"{ref} better"
+            elif avg.high < 0:
+                verdict = f"{other} better"
+            else:
+                verdict = "no (interval holds 0)"
+            cells = " | ".join(d[s].text(1) for s in scenarios)
+            lines.append(f"| {ref} | {other} | {len(seeds)} | {avg.text(1)} | {cells} | {verdict} |")
+    return "\n".join(lines) + "\n"
