@@ -45,7 +45,8 @@ expert_eval:
   episodes: 100
   # Skip the first `offset` held-out seeds (pick a snapshot on one block, quote it on the next).
   offset: 0
-  num_workers: 2
+  # Simulator worker processes (0: in this process, the fastest: docs/experiments.md "Evaluation speed").
+  num_workers: 0
   # Write eval.json next to the policy (false: only the run folder's expert_eval.json).
   write_eval_json: true
 
@@ -58,7 +59,7 @@ expert_select:
   files: null
   select_episodes: 100
   report_episodes: 100
-  num_workers: 2
+  num_workers: 0
   # Copy the chosen policy.pt and its eval.json into experts/<backend>/<scenario>/.
   ship: true
 
@@ -91,8 +92,10 @@ continual:
     # Skip the first `offset` held-out seeds of every scenario (e.g. 100: the block on which
     # `stage=expert_select` quotes the shipped experts, so a cloned policy meets its expert's episodes).
     offset: 0
-    # Simulator worker processes (one env each); actions are batched across them.
-    num_workers: 2
+    # Simulator worker processes (one env each; actions are batched across them). 0 (default): the
+    # episodes run in this process, 2-4x faster than through one worker (the per-step pipe round trip;
+    # docs/experiments.md "Evaluation speed"); results do not depend on it.
+    num_workers: 0
     # Scenarios evaluated after every task (null: the task stream's).
     scenarios: null
     # Also evaluate the untrained policy (the b_i of GEM's forward transfer).

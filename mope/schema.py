@@ -43,7 +43,7 @@ class ExpertEvalSchema:
     policy: Optional[str] = None
     episodes: int = 100
     offset: int = 0
-    num_workers: int = 2
+    num_workers: int = 0
     write_eval_json: bool = True
 
 
@@ -53,7 +53,7 @@ class ExpertSelectSchema:
     files: Optional[List[str]] = None
     select_episodes: int = 100
     report_episodes: int = 100
-    num_workers: int = 2
+    num_workers: int = 0
     ship: bool = True
 
 
@@ -62,7 +62,7 @@ class ContinualEvalSchema:
     episodes: int = 20
     final_episodes: Optional[int] = None
     offset: int = 0
-    num_workers: int = 2
+    num_workers: int = 0
     scenarios: Optional[List[str]] = None
     initial: bool = True
 
@@ -151,7 +151,7 @@ class CaseGeneralizationSchema:
     failure_window: Optional[int] = None
     labeler: Any = "shipped"  # `shipped`, a policy.pt path or a {kind: path} mapping
     renders: int = 2
-    num_workers: int = 2
+    num_workers: int = 0
 
 
 #: Section name -> its schema. ``case_generalization`` exists only under its experiment configs.

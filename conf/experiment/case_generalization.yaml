@@ -31,7 +31,7 @@ case_generalization:
   # Fig. 7: iteration-0 failure cases rendered top-down before (π_0) and after (π_N); 0 disables.
   renders: 2
   # Simulator worker processes for evaluation, probes and the labeler's rollouts (0: in this process).
-  num_workers: 2
+  num_workers: 0
 
 hydra:
   sweep:

@@ -14,10 +14,10 @@ continual:
   log_every: 50
   eval:
     episodes: 5
-    num_workers: 1
+    num_workers: 0
 
 case_generalization:
   iterations: 2
   eval_episodes: 10
   probe_episodes: 10
-  num_workers: 1
+  num_workers: 0

@@ -24,7 +24,7 @@ continual:
     # Seeds 100100-100199 of every scenario: the block each shipped expert's eval.json is quoted on.
     offset: 100
     initial: false
-    num_workers: 1
+    num_workers: 0
 
 hydra:
   sweep:

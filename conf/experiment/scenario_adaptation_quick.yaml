@@ -25,4 +25,4 @@ continual:
   eval:
     episodes: 5
     # One simulator per job: two parallel jobs fill the two cores.
-    num_workers: 1
+    num_workers: 0

@@ -8,8 +8,8 @@ defaults:
 
 # Minutes per job: a full run is estimated at well under an hour; this leaves room.
 timeout_min: 180
-# The training process plus continual.eval.num_workers (2) simulator processes.
-cpus_per_task: 3
+# One process: training and (continual.eval.num_workers: 0) the simulator; raise it with num_workers.
+cpus_per_task: 1
 gpus_per_node: 0
 mem_gb: 16
 # null: the cluster's default partition / account.
