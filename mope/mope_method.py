@@ -55,6 +55,10 @@ class MoPE(PEN):
             the row's own task (the batch's ``task_id``): the gate learns to recognise the task from
             the state alone (it sees no task label at test time), so each scenario is routed to its
             own frozen expert.
+        gate_balance: weight the gate's per-row loss so that every task present in the batch counts
+            equally (by its rows' ``task_id``): with the history a sixth of each batch, the rows of
+            the oldest task are otherwise a few percent of the gate's loss, and a capacity-limited
+            gate gives their states to a newer expert.
         gate_margin: ``classify`` only: a row's target is the earliest expert whose imitation
             error is within this of the lowest, so a new expert takes a state from an older one
             only where it is clearly better.
@@ -83,6 +87,7 @@ class MoPE(PEN):
         gate_phase: float = 0.3,
         reset_gate: bool = False,
         gate_margin: float = 0.0,
+        gate_balance: bool = False,
         entropy_weight: float = 0.0,
         least_squares: bool = False,
         least_squares_samples: int = 4096,
@@ -102,6 +107,8 @@ class MoPE(PEN):
         require(isinstance(gate_margin, (int, float)) and gate_margin >= 0, "method.gate_margin",
                 f"got {gate_margin!r}; it must be a number >= 0 (an imitation error)")
         self.gate_margin = float(gate_margin)
+        require(isinstance(gate_balance, bool), "method.gate_balance", f"got {gate_balance!r}; use true or false")
+        self.gate_balance = gate_balance
         require(isinstance(entropy_weight, (int, float)) and not isinstance(entropy_weight, bool),
                 "method.entropy_weight", f"got {entropy_weight!r}; give a number (> 0 sparser, < 0 smoother, 0 off)")
         self.entropy_weight = float(entropy_weight)
@@ -169,18 +176,27 @@ class MoPE(PEN):
                     "task needs each row's task_id in the batch (the continual loop's buffers write it)")
             # Expert k was trained on task k; rows of the current task go to the newest expert.
             own = batch.get("task_id").long().clamp(0, weights.shape[-1] - 1).reshape(-1, 1)
-            return -weights.clamp_min(1e-12).log().gather(-1, own).mean()
+            return self._gate_mean(-weights.clamp_min(1e-12).log().gather(-1, own).squeeze(-1), batch)
         if self.loss_kind == "classify":
             error = self.imitation_error(experts, batch)
             # The earliest expert within `gate_margin` of the lowest error: ties go to the older,
             # trained experts (the paper's conservative selection).
             near = error <= error.min(-1, keepdim=True).values + self.gate_margin
             best = near.to(torch.int8).argmax(-1, keepdim=True)
-            return -weights.clamp_min(1e-12).log().gather(-1, best).mean()
+            return self._gate_mean(-weights.clamp_min(1e-12).log().gather(-1, best).squeeze(-1), batch)
         if self.loss_kind == "weighted":
-            return (weights * self.imitation_error(experts, batch)).sum(-1).mean()
+            return self._gate_mean((weights * self.imitation_error(experts, batch)).sum(-1), batch)
         mixed = unwrap(policy).mix_experts(weights, experts, output.get("expert_outputs").detach())
-        return self.imitation_error(mixed, batch).mean()
+        return self._gate_mean(self.imitation_error(mixed, batch), batch)
+
+    def _gate_mean(self, per_row: torch.Tensor, batch) -> torch.Tensor:
+        """The mean of the gate's per-row loss; with ``gate_balance``, each task present in the batch
+        weighs the same (rows weighted by one over their task's count)."""
+        if not self.gate_balance or "task_id" not in batch.keys():
+            return per_row.mean()
+        task = batch.get("task_id").long().reshape(-1)
+        w = 1.0 / torch.bincount(task)[task].to(per_row.dtype)
+        return (per_row * w).sum() / w.sum()
 
     def extra_losses(self, batch, policy, output) -> dict[str, torch.Tensor]:
         weights = output.get("gate_weights")

@@ -70,6 +70,8 @@ variants = {  # every MoPE option spelled out, so a later change of the defaults
   "mope split task uniform": ("mope", {}, {"schedule": "split", "loss": "task", "history_ratio": None}),
   "mope split task uniform top1": ("mope", {"routing": "top1"},
                                    {"schedule": "split", "loss": "task", "history_ratio": None}),
+  "mope split task uniform top1 balanced": ("mope", {"routing": "top1"},
+                                            {"schedule": "split", "loss": "task", "gate_balance": True, "history_ratio": None}),
   "mope split weighted uniform top1": ("mope", {"routing": "top1"},
                                        {"schedule": "split", "loss": "weighted", "history_ratio": None}),
 }

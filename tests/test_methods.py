@@ -598,3 +598,16 @@ def test_gate_with_hidden_layers_grows_only_its_softmax_layer():
     assert torch.allclose(out["gate_weights"].sum(-1), torch.ones(5))
     with pytest.raises(ConfigError, match="gate_hidden"):
         make_policy("mope", OBS, ACT, gate_input="actions", gate_hidden=[16])
+
+
+def test_mope_gate_balance_weighs_every_task_in_the_batch_equally():
+    batch, output = _mope_batch()  # gate weights [[0.75, 0.25], [0.5, 0.5]]
+    batch = torch.cat([batch, batch[1:], batch[1:]])  # rows: task 0 once, task 1 three times
+    output = torch.cat([output, output[1:], output[1:]])
+    batch.set("task_id", torch.tensor([0, 1, 1, 1]))
+    plain = make_method("mope", schedule="split", loss="task")
+    balanced = make_method("mope", schedule="split", loss="task", gate_balance=True)
+    plain._task = balanced._task = 1
+    row0, row1 = -math.log(0.75), -math.log(0.5)
+    assert float(plain.loss(batch, output, None)["loss_gate"].detach()) == pytest.approx((row0 + 3 * row1) / 4)
+    assert float(balanced.loss(batch, output, None)["loss_gate"].detach()) == pytest.approx((row0 + row1) / 2)

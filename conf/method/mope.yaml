@@ -25,6 +25,8 @@ loss: classify
 # classify: a row goes to the earliest expert within this imitation error of the best (ties to the
 # older, trained experts).
 gate_margin: 0.0
+# Weigh every task present in a batch equally in the gate's loss (by the rows' task_id).
+gate_balance: false
 # Re-initialise the gate before each new task (the authors' code builds a new gate per task).
 reset_gate: false
 # Weight beta of beta * mean gate entropy (eqs. 16-17): > 0 sparser, < 0 smoother, 0 off.
