@@ -200,7 +200,7 @@ def test_experiment_budgets_and_task_order_sweep():
     assert quick.continual.steps_per_task < full.continual.steps_per_task
     assert quick.continual.eval.episodes < full.continual.eval.episodes
     # the quick grid reuses the full grid's datasets (same dataset settings, so the same keys)
-    assert quick.dataset == full.dataset and quick.continual.eval.num_workers == 1
+    assert quick.dataset == full.dataset and quick.continual.eval.num_workers == full.continual.eval.num_workers == 0
     assert len(sweep_jobs("+experiment=scenario_adaptation", "seed=0,1,2", "tasks=paper,reverse")) == 42
     # A method list on the command line replaces the experiment's.
     assert len(sweep_jobs("+experiment=scenario_adaptation", "seed=0", "method=mope,pen")) == 2
