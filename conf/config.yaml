@@ -18,6 +18,9 @@ defaults:
   - logger: tensorboard
   - hydra: default
   - _self_
+  # After _self_, so that a protocol can set stage options too.
+  # heldout (default: unseen maps) | paper (the authors' one map, random traffic): conf/protocol/
+  - protocol: heldout
 
 # What `python train.py` does: continual = the task stream (tasks.order) with `method` (MoPE) on the
 # experts' datasets (the shipped experts', collected on first use), evaluated after every task.
@@ -81,7 +84,7 @@ continual:
   grad_clip: null
   log_every: 100
   # Fixed result folder, so running the same command again resumes at the first unfinished task.
-  out_dir: runs/continual/${experiment_name}/${env.backend}/${tasks.name}/${label}/seed=${seed}
+  out_dir: runs/continual/${experiment_name}/${env.backend}${protocol.suffix}/${tasks.name}/${label}/seed=${seed}
   progress: true
   eval:
     # Held-out episodes per scenario after every task (the first `episodes` eval seeds of each scenario).

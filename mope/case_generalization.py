@@ -280,6 +280,7 @@ class CaseRun:
             complete=complete, method=cfg.method.name, label=str(cfg.get("label") or cfg.method.name),
             policy=cfg.policy.name, seed=int(cfg.seed), backend=self.backend, tasks=self.tasks,
             task_order=cfg.tasks.get("name", "custom"), experiment=cfg.get("experiment_name", "default"),
+            protocol=str(cfg.protocol.name) if cfg.get("protocol") else None,
             eval_scenarios=[name], eval_episodes=int(cg.eval_episodes), matrices=mats,
             initial={"success": succ[:1]} if succ else None, metrics={}, gates=gates if gates[name] else {},
             task_stats=[it["train_stats"] for it in its[1:] if it.get("train_stats")], iterations=its,

@@ -142,6 +142,7 @@ class ContinualRun:
             final_eval_episodes=eval_episodes(c, last=True), eval_offset=int(c.eval.get("offset", 0)),
             policy=cfg.policy.name, seed=int(cfg.seed), backend=self.backend, tasks=self.tasks,
             task_order=cfg.tasks.get("name", "custom"), experiment=cfg.get("experiment_name", "default"),
+            protocol=str(cfg.protocol.name) if cfg.get("protocol") else None,
             eval_scenarios=self.eval_names, eval_episodes=int(c.eval.episodes),
             matrices={k: matrix_rows(m) for k, m in self.mats.items()},
             initial=None if self.R_init is None else {"success": self.R_init.tolist()},

@@ -44,7 +44,7 @@ CHECKPOINTS_DIR = "checkpoints"
 #: columns: evaluation scenario j) and a case-generalization iteration's row.
 OUTCOMES = ("success", "crash", "out_of_road", "timeout", "route_completion", "return_")
 #: Keys of :class:`Results` that only some records hold; ``to_dict`` leaves them out while ``None``.
-OPTIONAL_KEYS = ("final_eval_episodes", "eval_offset", "iterations", "stream", "renders")
+OPTIONAL_KEYS = ("final_eval_episodes", "eval_offset", "protocol", "iterations", "stream", "renders")
 
 
 # ------------------------------------------------------------------------------ the results record
@@ -71,6 +71,8 @@ class Results:
     tasks: list[str]
     task_order: str
     experiment: str
+    #: The evaluation protocol (``conf/protocol``: ``heldout`` or ``paper``); absent in older records.
+    protocol: str | None = None
     eval_scenarios: list[str]
     eval_episodes: int
     #: Per outcome (``success``, ``crash``…): rows after task t, columns eval scenario j, ``None``: not run.

@@ -148,3 +148,21 @@ def test_section_schemas_live_in_the_config_store_and_match_the_yaml():
     assert compose(["+schema@continual=continual"]).continual.steps_per_task == cfg.continual.steps_per_task
     with pytest.raises(ConfigCompositionException, match="continual.steps_per_task=abc"):
         compose(["+schema@continual=continual", "continual.steps_per_task=abc"])
+
+
+def test_protocols_name_their_folders_and_the_paper_protocol_sets_the_authors_env():
+    heldout, paper = compose([]), compose(["protocol=paper"])
+    assert heldout.protocol.name == "heldout"
+    assert heldout.continual.out_dir == "runs/continual/default/metadrive/paper/mope/seed=0"  # as before protocols
+    assert paper.continual.out_dir == "runs/continual/default/metadrive-paper/paper/mope/seed=0"
+    assert paper.expert.out_dir == "runs/experts/metadrive-paper/intersection"
+    for name in ("intersection", "circular", "roundabout"):
+        spec = scenario_from_config(paper, name)
+        assert (spec.map_seed, spec.traffic_density, spec.horizon, spec.reward.lateral) == (5, 0.2, 1000, True)
+        assert scenario_from_config(heldout, name).map_seed is None
+    # the shipped experts' eval.json quote the held-out protocol: the paper protocol does not overwrite them
+    assert not paper.expert_eval.write_eval_json and not paper.expert_select.ship
+    with pytest.raises(ConfigError, match=r"scenarios\.circular\.map_seed"):
+        scenario_from_config(compose(["protocol=paper", "scenarios.circular.map_seed=-1"]), "circular")
+    with pytest.raises(ConfigError, match=r"scenarios\.circular\.reward\.lateral"):
+        scenario_from_config(compose(["+scenarios.circular.reward.lateral=maybe"]), "circular")

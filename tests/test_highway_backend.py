@@ -231,3 +231,37 @@ def test_render_returns_rgb_frame():
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
     assert frame.std() > 1.0  # something is drawn
     env.close()
+
+
+def test_one_map_protocol_keeps_the_layout_and_draws_the_traffic_per_episode():
+    env = make_gym_env(load_scenario("roundabout", {"map_seed": 5}), backend="highway", split="eval")
+    heldout = make_gym_env(load_scenario("roundabout"), backend="highway", split="eval")
+    seen = {}
+    for name, e in (("paper", env), ("heldout", heldout)):
+        for k in (100000, 100001, 100000):
+            e.reset(options={"scenario_seed": k})
+            npcs = [tuple(np.round(v.position, 3)) for v in e.core.road.vehicles if v is not e.ego]
+            seen.setdefault(name, []).append((tuple(np.round(e.ego.position, 3)), npcs))
+    paper, held = seen["paper"], seen["heldout"]
+    assert paper[0][0] == paper[1][0]  # the same layout and ego start on every episode
+    assert paper[0][1] != paper[1][1] and paper[0] == paper[2]  # traffic per episode, reproducible
+    assert held[0][0] != held[1][0]  # the held-out protocol draws the layout per episode
+
+
+def test_lateral_reward_pays_less_for_progress_off_the_lane_centre():
+    plain = make_gym_env(load_scenario("circular", {"traffic_density": 0.0}), backend="highway")
+    lateral = make_gym_env(load_scenario("circular", {"traffic_density": 0.0, "reward": {"lateral": True}}),
+                           backend="highway")
+    pairs = []
+    for env in (plain, lateral):
+        env.reset(options={"scenario_seed": 3})
+        drive = []
+        for _ in range(30):  # accelerate while steering off the centre line
+            _, _, term, trunc, info = env.step(np.array([0.3, 0.6]))
+            drive.append(float(info["reward_driving"]))
+            if term or trunc:
+                break
+        pairs.append(drive)
+    n = min(len(p) for p in pairs)
+    a, b = np.array(pairs[0][:n]), np.array(pairs[1][:n])
+    assert np.all(b <= a + 1e-9) and np.any(b < a - 1e-6)

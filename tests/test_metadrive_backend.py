@@ -200,3 +200,19 @@ def test_runs_with_no_assets_and_no_network(tmp_path):
                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
     assert out.returncode == 0, out.stderr[-2000:]
     assert "OK (259,)" in out.stdout
+
+
+def test_one_map_protocol_keeps_the_map_and_draws_the_traffic_per_episode(md_env):
+    """map_seed (protocol=paper): every episode on the map of seed 5, the episode's seed draws the
+    traffic, and the same episode seed gives the same traffic again."""
+    env = md_env("intersection", split="eval", map_seed=5, traffic_density=0.2)
+    seen = []
+    for k in (100000, 100001, 100000):
+        env.reset(options={"scenario_seed": k})
+        md = env.metadrive
+        lanes = sorted(tuple(np.round(lane.position(0.0, 0.0), 2)) for lane in md.current_map.road_network.get_all_lanes())
+        npcs = sorted(tuple(np.round(v.position, 2)) for v in md.engine.traffic_manager.vehicles if v is not md.agent)
+        seen.append((int(md.engine.global_random_seed), lanes, npcs))
+        assert env.scenario_seed == k
+    assert [s[0] for s in seen] == [5, 5, 5] and seen[0][1] == seen[1][1]
+    assert seen[0][2] and seen[0][2] != seen[1][2] and seen[0][2] == seen[2][2]

@@ -388,3 +388,15 @@ def test_paired_differences_pair_by_seed_and_say_which_are_resolved(sweep, tmp_p
     mean, half = t_interval([100 * (np.clip(BASE + shift[k], 0, 1)[-1].mean() - BASE[-1].mean()) for k in SEEDS])
     assert f"| mope_variant | er | 3 | {mean:.1f} ± {half:.1f} |" in text and "no (interval holds 0)" in text
     assert paired_markdown({"er": other}, TASKS) == ""  # no MoPE row, no table
+
+
+def test_each_protocol_gets_its_own_table(tmp_path):
+    root = tmp_path / "runs"
+    for seed in SEEDS:
+        write(root / "heldout" / f"seed={seed}", results("mope", seed, success_matrix("mope", seed)))
+        write(root / "paper" / f"seed={seed}", {**results("mope", seed, success_matrix("er", seed)), "protocol": "paper"})
+    rep = make_report(root, tmp_path / "out")
+    assert set(rep.tables) == {("scenario_adaptation", "metadrive", "paper"),
+                               ("scenario_adaptation [paper protocol]", "metadrive", "paper")}
+    md = (tmp_path / "out" / "table1.md").read_text()
+    assert "scenario_adaptation [paper protocol]" in md

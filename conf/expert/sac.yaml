@@ -1,7 +1,7 @@
 # SAC expert per scenario (mope/experts/trainer.py). Network sizes come from the env specs.
 # The output folder is fixed by the config (not Hydra's timestamped run dir): running the same
 # command again resumes from its last checkpoint.
-out_dir: runs/experts/${env.backend}/${scenario}
+out_dir: runs/experts/${env.backend}${protocol.suffix}/${scenario}
 # Total env frames, and the uniformly random frames collected before the policy acts / learning starts.
 frames: 300000
 warmup_frames: 5000

@@ -234,9 +234,11 @@ class HighwayDrivingEnv(gym.Env):
 
         from mope.envs.highway_layouts import BUILDERS
 
-        rng = core.np_random
-        kind, opts = self._layout_options(rng)
-        layout = BUILDERS[kind](opts, rng)
+        rng = core.np_random  # seeded by the episode's scenario seed
+        # spec.map_seed: every episode is built on the layout of that seed; the episode's seed draws the traffic.
+        layout_rng = rng if self.spec_.map_seed is None else np.random.default_rng(int(self.spec_.map_seed))
+        kind, opts = self._layout_options(layout_rng)
+        layout = BUILDERS[kind](opts, layout_rng)
         self.layout, self.layout_options = layout, opts
         self._geometry()
         core.road = Road(network=layout.net, np_random=rng, record_history=False)
@@ -384,6 +386,8 @@ class HighwayDrivingEnv(gym.Env):
         lane, lon, lat = self._route_lane(self._k, ego.position)
         lon_prev, _ = lane.local_coordinates(self._prev_pos)
         r_drive = self.spec_.reward.c1 * (lon - lon_prev)
+        if self.spec_.reward.lateral:  # MetaDrive's use_lateral_reward: progress off the lane centre pays less
+            r_drive *= min(max(1.0 - 2.0 * abs(lat) / lane.width, 0.0), 1.0)
         r_speed = self.spec_.reward.c2 * max(ego.speed, 0.0) / float(opts["v_max"])
         last = self._k == len(self.layout.route) - 1
         success = bool(last and lon >= lane.length - float(opts["arrive_margin"]) and abs(lat) <= lane.width)

@@ -98,8 +98,9 @@ def metadrive_config(spec: ScenarioSpec, split: str, env_cfg: dict[str, Any]) ->
     config: dict[str, Any] = dict(
         use_render=False,
         image_observation=False,
-        start_seed=seeds.start,
-        num_scenarios=seeds.num,
+        # One map for every episode (spec.map_seed) or one map per episode seed.
+        start_seed=seeds.start if spec.map_seed is None else spec.map_seed,
+        num_scenarios=seeds.num if spec.map_seed is None else 1,
         traffic_density=spec.traffic_density,
         horizon=spec.horizon,
         decision_repeat=int(env_cfg.get("decision_repeat", 5)),
@@ -138,11 +139,33 @@ def metadrive_config(spec: ScenarioSpec, split: str, env_cfg: dict[str, Any]) ->
 def _make_metadrive_env_class():
     """Defines the MetaDriveEnv subclass lazily, so importing mope does not import MetaDrive."""
     from metadrive.envs.metadrive_env import MetaDriveEnv
+    from metadrive.manager.traffic_manager import PGTrafficManager
+
+    class EpisodeSeededTrafficManager(PGTrafficManager):
+        """MetaDrive's traffic, seeded by the episode's own seed (``env.mope_traffic_seed``) instead
+        of the map's, so that one map (``spec.map_seed``) gets different, reproducible traffic."""
+
+        env = None
+
+        def seed(self, random_seed):
+            own = getattr(self.env, "mope_traffic_seed", None)
+            super().seed(random_seed if own is None else int(own))
 
     class MopeMetaDriveEnv(MetaDriveEnv):
         """MetaDriveEnv whose reward is eq. 4 with additive terminal term, terms in ``info``."""
 
         mope_reward = None  # a RewardSpec, set by MetaDriveDrivingEnv
+        #: With ``spec.map_seed``: traffic seeded per episode (``mope_traffic_seed``, set before each
+        #: reset) on the one map; off, MetaDrive's own traffic manager, untouched.
+        mope_one_map = False
+        mope_traffic_seed = None
+
+        def setup_engine(self):
+            super().setup_engine()
+            if self.mope_one_map:
+                manager = EpisodeSeededTrafficManager()
+                manager.env = self
+                self.engine.update_manager("traffic_manager", manager)
 
         def reward_function(self, vehicle_id: str):
             vehicle = self.agents[vehicle_id]
@@ -156,6 +179,9 @@ def _make_metadrive_env_class():
             long_now, _ = lane.local_coordinates(vehicle.position)
             spec = self.mope_reward
             r_d = spec.c1 * (long_now - long_last) * direction
+            if spec.lateral:  # MetaDrive's use_lateral_reward
+                _, lateral_now = lane.local_coordinates(vehicle.position)
+                r_d *= min(max(1.0 - 2.0 * abs(lateral_now) / nav.get_current_lane_width(), 0.0), 1.0)
             r_s = spec.c2 * (vehicle.speed_km_h / vehicle.max_speed_km_h) * direction
             success = self._is_arrive_destination(vehicle)
             crash = bool(vehicle.crash_vehicle or vehicle.crash_object or vehicle.crash_sidewalk
@@ -198,6 +224,7 @@ class MetaDriveDrivingEnv(gym.Env):
         self._config = metadrive_config(spec, split, dict(env_cfg or {}))
         cls = _make_metadrive_env_class()
         self._env = cls(self._config)
+        self._env.mope_one_map = spec.map_seed is not None
         self._env.mope_reward = spec.reward
         self.observation_space = gym.spaces.Box(0.0, 1.0, (OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
@@ -215,7 +242,11 @@ class MetaDriveDrivingEnv(gym.Env):
         self.scenario_seed = scenario_seed = choose_scenario_seed(self.spec_, self.split, self.np_random, options)
         self._driver = None
         self._route_kinds = None
-        obs, info = self._env.reset(seed=scenario_seed)
+        if self.spec_.map_seed is None:
+            obs, info = self._env.reset(seed=scenario_seed)
+        else:  # the one map; the episode's seed draws its traffic
+            self._env.mope_traffic_seed = scenario_seed
+            obs, info = self._env.reset(seed=self.spec_.map_seed)
         return self._obs(obs), self._info(info, reset=True)
 
     def step(self, action):

@@ -48,6 +48,9 @@ class RewardSpec:
     success_reward: float = 10.0
     crash_penalty: float = 5.0
     out_of_road_penalty: float = 5.0
+    #: Scale the driving term by MetaDrive's lateral factor ``clip(1 − 2|lateral| / lane width, 0, 1)``
+    #: (``use_lateral_reward``, as in the authors' evaluation env): progress off the lane centre pays less.
+    lateral: bool = False
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,10 @@ class ScenarioSpec:
         reward: the eq. 4 coefficients and terminal values.
         metadrive: MetaDrive-specific options (map, destination lane, block parameters).
         highway: highway-env-specific options.
+        map_seed: ``None`` (default): each episode's seed picks its map (road layout) and its
+            traffic. A seed: every episode plays the map of this seed, and the episode's seed (from
+            ``train_seeds`` / ``eval_seeds``) draws only the traffic — the authors' evaluation
+            protocol (one map, random traffic; ``conf/protocol/paper.yaml``).
     """
 
     name: str
@@ -76,6 +83,7 @@ class ScenarioSpec:
     reward: RewardSpec = field(default_factory=RewardSpec)
     metadrive: Mapping[str, Any] = field(default_factory=dict)
     highway: Mapping[str, Any] = field(default_factory=dict)
+    map_seed: int | None = None
 
     def seeds(self, split: str) -> SeedRange:
         """The seed range of ``split`` (``train`` or ``eval``)."""
@@ -139,6 +147,11 @@ class ScenarioSpec:
         for term in ("crash_penalty", "out_of_road_penalty"):
             if term in reward_cfg:
                 require(reward_cfg[term] >= 0, f"{key}.reward.{term}", "a penalty is subtracted: give it as a value >= 0")
+        lateral = reward_cfg.pop("lateral", False)
+        require(isinstance(lateral, bool), f"{key}.reward.lateral", f"got {lateral!r}; use true or false")
+        map_seed = cfg.get("map_seed")
+        require(map_seed is None or (isinstance(map_seed, int) and not isinstance(map_seed, bool) and map_seed >= 0),
+                f"{key}.map_seed", f"got {map_seed!r}; give an integer >= 0 (one map for every episode) or null")
         return cls(
             name=name,
             kind=cfg["kind"],
@@ -146,9 +159,10 @@ class ScenarioSpec:
             horizon=int(horizon),
             train_seeds=ranges["train"],
             eval_seeds=ranges["eval"],
-            reward=RewardSpec(**{k: float(v) for k, v in reward_cfg.items()}),
+            reward=RewardSpec(**{k: float(v) for k, v in reward_cfg.items()}, lateral=lateral),
             metadrive=dict(cfg.get("metadrive") or {}),
             highway=dict(cfg.get("highway") or {}),
+            map_seed=None if map_seed is None else int(map_seed),
         )
 
 

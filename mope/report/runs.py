@@ -28,10 +28,19 @@ class Run:
     data: dict
 
     @property
+    def protocol(self) -> str:
+        """The evaluation protocol (``heldout`` for records from before the key existed)."""
+        return str(self.data.get("protocol") or "heldout")
+
+    @property
     def setting(self) -> tuple[str, str, str]:
-        """(experiment, backend, task order): runs of one setting share a table."""
+        """(experiment, backend, task order): runs of one setting share a table. A protocol other
+        than ``heldout`` is part of the experiment's name (``scenario_adaptation [paper protocol]``)."""
         d = self.data
-        return str(d.get("experiment", "default")), str(d.get("backend", "?")), str(d.get("task_order", "custom"))
+        experiment = str(d.get("experiment", "default"))
+        if self.protocol != "heldout":
+            experiment = f"{experiment} [{self.protocol} protocol]"
+        return experiment, str(d.get("backend", "?")), str(d.get("task_order", "custom"))
 
     @property
     def method(self) -> str:
