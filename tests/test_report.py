@@ -400,3 +400,22 @@ def test_each_protocol_gets_its_own_table(tmp_path):
                                ("scenario_adaptation [paper protocol]", "metadrive", "paper")}
     md = (tmp_path / "out" / "table1.md").read_text()
     assert "scenario_adaptation [paper protocol]" in md
+
+
+def test_forgetting_is_also_compared_on_the_same_episodes(tmp_path):
+    from mope.report import forgetting_markdown
+    from mope.report.runs import Run
+
+    R = np.array([[1.0, 0.0, 0.0], [0.9, 0.8, 0.0], [0.6, 0.8, 0.5]])  # last row over more episodes
+    folder = tmp_path / "mope" / "seed=0"
+    write(folder, results("mope", 0, R))
+    eps = lambda wins: [{"seed": 100000 + i, "success": w} for i, w in enumerate(wins)]  # noqa: E731
+    (folder / "episodes_task_0.json").write_text(json.dumps({"intersection": eps([True] * 4)}))
+    (folder / "episodes_task_1.json").write_text(json.dumps({"circular": eps([True, True, False, True])}))
+    (folder / "episodes_task_2.json").write_text(json.dumps({"intersection": eps([True, False, True, True] + [False] * 6),
+                                                             "circular": eps([True, True, False, True] + [False] * 6)}))
+    text = forgetting_markdown({"mope": [Run(folder / "results.json", json.loads((folder / "results.json").read_text()))]},
+                               TASKS, TASKS)
+    # intersection: 3 of the 4 first episodes still succeed (-25 points), one outcome changed
+    assert "| mope | intersection | 100.0 (n=1) | 60.0 (n=1) | -40.0 (n=1) | -25.0 (n=1) | 1 of 4 |" in text
+    assert "| mope | circular | 80.0 (n=1) | 80.0 (n=1) | 0.0 (n=1) | 0.0 (n=1) | 0 of 4 |" in text

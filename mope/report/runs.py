@@ -42,6 +42,17 @@ class Run:
             experiment = f"{experiment} [{self.protocol} protocol]"
         return experiment, str(d.get("backend", "?")), str(d.get("task_order", "custom"))
 
+    def episodes(self, task: int) -> dict[str, dict[int, bool]] | None:
+        """Per scenario, the success of each evaluated episode seed after task ``task``, from the
+        run folder's ``episodes_task_<task>.json`` (``None`` when the file is not there)."""
+        path = Path(self.path).parent / f"episodes_task_{task}.json"
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+        return {s: {int(e["seed"]): bool(e["success"]) for e in rows if "seed" in e and "success" in e}
+                for s, rows in data.items() if isinstance(rows, list)}
+
     @property
     def method(self) -> str:
         """The method's name; OWL's oracle-head reference row is ``owl (oracle)``."""

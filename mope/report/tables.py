@@ -112,20 +112,35 @@ def csv_text(records: Sequence[dict]) -> str:
 
 def forgetting_markdown(runs_by_method: dict[str, list[Run]], tasks: Sequence[str], scenarios: Sequence[str],
                         methods: Sequence[str] = ("mope", "pen"), confidence: float = 0.95) -> str:
-    """R[j, j] (right after task j) against R[T−1, j] (after the last task), in %, mean ± interval."""
-    lines = ["| method | scenario | R[j, j] | R[T−1, j] | R[T−1, j] − R[j, j] |", "|---|---|---|---|---|"]
+    """R[j, j] (right after task j) against R[T−1, j] (after the last task), in %, mean ± interval.
+
+    The last row may have more episodes than R[j, j] (``continual.eval.final_episodes``): the
+    ``same episodes`` columns compare the two on the episode seeds both evaluated (from the run
+    folders' ``episodes_task_<t>.json``), and count the episodes whose outcome changed.
+    """
+    lines = ["| method | scenario | R[j, j] | R[T−1, j] | R[T−1, j] − R[j, j] | same episodes: R[T−1, j] − R[j, j] "
+             "| outcomes changed |", "|---|---|---|---|---|---|---|"]
     for m in methods:
         for j, s in enumerate(tasks):
             if m not in runs_by_method or s not in scenarios:
                 continue
-            pairs = []
+            pairs, same, changed, compared = [], [], 0, 0
             for r in runs_by_method[m]:
                 R = r.success()
                 col = r.eval_scenarios.index(s)
                 pairs.append((100 * R[j, col], 100 * R[-1, col]))
+                before, after = r.episodes(j), r.episodes(len(r.tasks) - 1)
+                if before and after and s in before and s in after:
+                    seeds = sorted(set(before[s]) & set(after[s]))
+                    if seeds:
+                        same.append(100 * (sum(after[s][k] for k in seeds) - sum(before[s][k] for k in seeds)) / len(seeds))
+                        changed += sum(after[s][k] != before[s][k] for k in seeds)
+                        compared += len(seeds)
             a, b = Stat.of([p[0] for p in pairs], confidence), Stat.of([p[1] for p in pairs], confidence)
             d = Stat.of([p[1] - p[0] for p in pairs], confidence)
-            lines.append(f"| {m} | {s} | {a.text(1)} | {b.text(1)} | {d.text(1)} |")
+            same_text = Stat.of(same, confidence).text(1) if same else DASH
+            changed_text = f"{changed} of {compared}" if compared else DASH
+            lines.append(f"| {m} | {s} | {a.text(1)} | {b.text(1)} | {d.text(1)} | {same_text} | {changed_text} |")
     return "\n".join(lines) + "\n"
 
 
