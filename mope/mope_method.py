@@ -81,13 +81,13 @@ class MoPE(PEN):
 
     def __init__(
         self,
-        loss: str = "classify",
+        loss: str = "task",
         schedule: str = "split",
         column_data: str = "current",
         gate_phase: float = 0.3,
         reset_gate: bool = False,
         gate_margin: float = 0.0,
-        gate_balance: bool = False,
+        gate_balance: bool = True,
         entropy_weight: float = 0.0,
         least_squares: bool = False,
         least_squares_samples: int = 4096,
@@ -172,10 +172,13 @@ class MoPE(PEN):
         cross-entropy of the gate against each row's lowest-error expert)."""
         weights, experts = output.get("gate_weights"), output.get("expert_actions").detach()
         if self.loss_kind == "task":
-            require("task_id" in batch.keys(), "method.loss",
-                    "task needs each row's task_id in the batch (the continual loop's buffers write it)")
-            # Expert k was trained on task k; rows of the current task go to the newest expert.
-            own = batch.get("task_id").long().clamp(0, weights.shape[-1] - 1).reshape(-1, 1)
+            # Expert k was trained on task k; rows of the current task go to the newest expert. A batch
+            # without task_id (a bare task buffer, not the loop's replay) is the current task's.
+            if "task_id" in batch.keys():
+                task = batch.get("task_id").long().reshape(-1)
+            else:
+                task = torch.full(weights.shape[:1], self._task, dtype=torch.long)
+            own = task.clamp(0, weights.shape[-1] - 1).reshape(-1, 1)
             return self._gate_mean(-weights.clamp_min(1e-12).log().gather(-1, own).squeeze(-1), batch)
         if self.loss_kind == "classify":
             error = self.imitation_error(experts, batch)

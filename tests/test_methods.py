@@ -514,7 +514,8 @@ def test_mope_top1_routing_forgets_nothing():
 def test_mope_joint_schedule_collapses_onto_the_newest_expert(routing_default):
     """The first implementation (one loss through gate and column) sends task 0's states to a later
     expert that learnt task 0 only from the replay, and forgets it: the test above can fail."""
-    R, routing, own = _routing_run({"schedule": "joint", "loss": "weighted", "history_ratio": None})
+    R, routing, own = _routing_run({"schedule": "joint", "loss": "weighted", "history_ratio": None, "gate_balance": False},
+                                   policy_overrides=("policy.gate_hidden=[]", "policy.routing=soft"))
     assert own[0] < 0.6, own
     assert R[-1, 0] < R[0, 0] - 0.5, R  # task 0 forgotten (0.92 -> 0.15 at this seed)
     assert routing_default[2][0] >= 0.9  # while the default gate keeps task 0 on its own expert
@@ -605,7 +606,7 @@ def test_mope_gate_balance_weighs_every_task_in_the_batch_equally():
     batch = torch.cat([batch, batch[1:], batch[1:]])  # rows: task 0 once, task 1 three times
     output = torch.cat([output, output[1:], output[1:]])
     batch.set("task_id", torch.tensor([0, 1, 1, 1]))
-    plain = make_method("mope", schedule="split", loss="task")
+    plain = make_method("mope", schedule="split", loss="task", gate_balance=False)
     balanced = make_method("mope", schedule="split", loss="task", gate_balance=True)
     plain._task = balanced._task = 1
     row0, row1 = -math.log(0.75), -math.log(0.5)

@@ -21,12 +21,15 @@ gate_phase: 0.3
 # cross-entropy against each row's lowest-error expert, eq. 13's minimiser as a classifier) | task
 # (split/phased: cross-entropy against the expert of the row's own task: the gate learns to
 # recognise the task from the state; it sees no task label at test time).
-loss: classify
+# Default since session 6: task (with gate_balance and conf/policy/mope.yaml's gate_hidden [256] and
+# routing top1). highway-env, 3 seeds: final 0.833 against 0.527 for classify/soft/linear on seed 0
+# (docs/results.md "session 6").
+loss: task
 # classify: a row goes to the earliest expert within this imitation error of the best (ties to the
 # older, trained experts).
 gate_margin: 0.0
 # Weigh every task present in a batch equally in the gate's loss (by the rows' task_id).
-gate_balance: false
+gate_balance: true
 # Re-initialise the gate before each new task (the authors' code builds a new gate per task).
 reset_gate: false
 # Weight beta of beta * mean gate entropy (eqs. 16-17): > 0 sparser, < 0 smoother, 0 off.

@@ -10,10 +10,11 @@ num_experts: 1
 gate_input: state
 # Initial gate probability of an added expert; null gives it an equal share 1/M.
 new_expert_prior: null
-# Hidden ReLU widths of the gate before its softmax layer ([]: the paper's linear gate; state input only).
-gate_hidden: []
+# Hidden ReLU widths of the gate before its softmax layer ([]: the paper's linear gate; hidden layers need
+# gate_input=state, so give gate_hidden=[] with gate_input=actions or both). Default since session 6: [256].
+gate_hidden: [256]
 # How the gate acts at test time: soft (eq. 12's mixture) | top1 (the largest-weight expert alone).
-routing: soft
+routing: top1
 squash: tanh
 # squashed (each expert squashed, then mixed) | raw (authors' code: linear outputs mixed, then squashed)
 mix: squashed
