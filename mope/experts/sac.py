@@ -87,11 +87,6 @@ class ActorHead:
         return self.distribution(*self.net(obs)).deterministic_sample
 
 
-def deterministic_action(actor: ProbabilisticActor, obs: torch.Tensor) -> torch.Tensor:
-    """The deterministic (mean) action of a :func:`make_actor` policy for observations ``obs``."""
-    return ActorHead(actor).deterministic_action(obs)
-
-
 def make_qvalue(obs_dim: int, act_dim: int, hidden: list[int], activation: str = "relu") -> ValueOperator:
     """One critic ``(observation, action) -> state_action_value``; ``SACLoss`` makes the twin."""
     return ValueOperator(
@@ -235,6 +230,7 @@ class SACUpdater:
         self.loss, self.target_updater, self.optimizer, self.mode = loss, target_updater, optimizer, mode
         self.fused = FusedSACUpdate(loss, actor) if mode == "fused" else None
         self.actor = actor
+        self.head = ActorHead(actor)
         self.bc: dict | None = None
         #: While true, :meth:`update` steps only the critics (policy evaluation of the fixed actor):
         #: the critic pre-training phase of a warm-started run (``expert.critic_pretrain_updates``).
@@ -259,7 +255,7 @@ class SACUpdater:
     def _bc_loss(self) -> torch.Tensor:
         bc = self.bc
         idx = torch.randint(bc["obs"].shape[0], (bc["batch"],), generator=bc["gen"])
-        mean = ActorHead(self.actor).deterministic_action(bc["obs"][idx])
+        mean = self.head.deterministic_action(bc["obs"][idx])
         return bc["weight"] * (mean - bc["act"][idx]).pow(2).sum(-1).mean()
 
     def compute(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
