@@ -80,9 +80,23 @@ continual:
   steps_per_task: 5000
   batch_size: 512
   lr: 1.0e-3
+  # constant | cosine (half a cosine down to lr * lr_final_ratio over each task's steps) |
+  # step (x sqrt(lr_final_ratio) at 50 % and at 75 % of the steps).
+  lr_schedule: constant
+  lr_final_ratio: 0.01
   weight_decay: 0.0
   grad_clip: null
   log_every: 100
+  # Held-out episodes for a validation loss (TensorBoard: val/loss_bc/<scenario>). The last
+  # `fraction` of each dataset's episodes are kept out of training and out of the reservoir
+  # (0: train on everything, no validation). `tasks`: what val/loss_bc is, the current task's
+  # held-out loss (current) or the mean over the tasks so far (seen). `keep_best`: at the end of
+  # each task, go back to the weights with the lowest val/loss_bc (early stopping, fixed budget).
+  validation:
+    fraction: 0.0
+    every: 500
+    tasks: current
+    keep_best: false
   # Fixed result folder, so running the same command again resumes at the first unfinished task.
   out_dir: runs/continual/${experiment_name}/${env.backend}${protocol.suffix}/${tasks.name}/${label}/seed=${seed}
   progress: true

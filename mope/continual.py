@@ -28,6 +28,7 @@ import numpy as np
 from omegaconf import DictConfig
 from tensordict import TensorDict
 
+from mope.cl_baselines.train import LR_SCHEDULES
 from mope.config import check_choice, require, to_container
 from mope.envs.scenarios import ScenarioSpec, scenario_from_config
 from mope.errors import CheckpointError
@@ -39,7 +40,7 @@ from mope.results import (CHECKPOINTS_DIR, OUTCOMES, RESULTS_FILE, Checkpoints, 
 from mope.seeding import seeded
 from mope.stream_state import (make_method, make_policy, make_replay, policy_state, replay_state, restore_data_state,
                                restore_policy)
-from mope.stream_steps import PolicyActor, evaluate, learn_task, make_datasets
+from mope.stream_steps import PolicyActor, evaluate, learn_task, make_datasets, make_split_datasets
 
 # The loop's steps, plus the recipe parts and metric helpers it uses, still importable from here
 # (mope.report.stats reads cl_metrics through this module).
@@ -69,6 +70,18 @@ def check_continual_config(cfg: DictConfig) -> None:
             f"got {c.weight_decay!r}; it must be a number >= 0")
     require(c.grad_clip is None or (number(c.grad_clip) and c.grad_clip > 0), "continual.grad_clip",
             f"got {c.grad_clip!r}; it must be a number > 0 (the largest gradient norm) or null (no clipping)")
+    check_choice(c.get("lr_schedule", "constant"), LR_SCHEDULES, "continual.lr_schedule")
+    require(number(c.get("lr_final_ratio", 0.01)) and 0 <= c.get("lr_final_ratio", 0.01) <= 1, "continual.lr_final_ratio",
+            f"got {c.get('lr_final_ratio')!r}; it must be a number in [0, 1] (the last rate / continual.lr)")
+    v = c.get("validation")
+    if v is not None:
+        require(number(v.fraction) and 0 <= v.fraction < 1, "continual.validation.fraction",
+                f"got {v.fraction!r}; it must be in [0, 1) (the share of each dataset's episodes held out; 0: none)")
+        require(isinstance(v.every, int) and not isinstance(v.every, bool) and v.every > 0, "continual.validation.every",
+                f"got {v.every!r}; it must be a positive integer (steps between two validations)")
+        check_choice(v.tasks, ("current", "seen"), "continual.validation.tasks")
+        require(not v.keep_best or v.fraction > 0, "continual.validation.keep_best",
+                "needs held-out data: set continual.validation.fraction > 0 too")
     require(isinstance(c.eval.episodes, int) and c.eval.episodes >= 0, "continual.eval.episodes",
             f"got {c.eval.episodes!r}; it must be an integer >= 0")
     require(isinstance(c.eval.num_workers, int) and not isinstance(c.eval.num_workers, bool) and c.eval.num_workers >= 0,
@@ -122,6 +135,7 @@ class ContinualRun:
     backend: str
     env_cfg: dict[str, Any]
     datasets: list[TensorDict]
+    held_out: list[TensorDict]
     obs_dim: int
     action_dim: int
     policy: Any
@@ -184,7 +198,8 @@ def prepare(cfg: DictConfig, run_dir: Path) -> ContinualRun:
     start = ckpts.last_finished(len(tasks)) + 1
     state = ckpts.load(start - 1, identity) if start > 0 else None
 
-    datasets = make_datasets(cfg, tasks)
+    v = cfg.continual.get("validation")
+    datasets, held_out = make_split_datasets(cfg, tasks, float(v.fraction) if v is not None else 0.0)
     obs_dim, action_dim = datasets[0]["observation"].shape[-1], datasets[0]["action"].shape[-1]
     policy, method, replay = make_policy(cfg, obs_dim, action_dim), make_method(cfg), make_replay(cfg)
     logger = make_logger(cfg, out, exp_name=f"{cfg.method.name}")
@@ -192,7 +207,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> ContinualRun:
     backend = env_cfg.pop("backend")
     run = ContinualRun(cfg=cfg, out=out, checkpoints=ckpts, identity=identity, tasks=tasks, eval_names=eval_names,
                        specs=[scenario_from_config(cfg, n) for n in eval_names], start=start, backend=backend,
-                       env_cfg=env_cfg, datasets=datasets, obs_dim=obs_dim, action_dim=action_dim, policy=policy,
+                       env_cfg=env_cfg, datasets=datasets, held_out=held_out, obs_dim=obs_dim, action_dim=action_dim, policy=policy,
                        method=method, replay=replay, logger=logger,
                        mats={k: np.full((len(tasks), len(eval_names)), np.nan) for k in OUTCOMES})
     if state is not None:
@@ -247,7 +262,8 @@ def train_task(run: ContinualRun, t: int) -> dict:
     Returns:
         The task's row of ``task_stats``: ``{"task": name, steps, losses…}``.
     """
-    run.policy, stats = learn_task(run.cfg, t, run.datasets[t], run.policy, run.method, run.replay, run.log_training)
+    run.policy, stats = learn_task(run.cfg, t, run.datasets[t], run.policy, run.method, run.replay, run.log_training,
+                                   held_out=list(zip(run.tasks[: t + 1], run.held_out[: t + 1])))
     run.step0 += stats.get("steps", 0) + stats.get("extra_steps", 0)
     stats = {"task": run.tasks[t], **{k: float(v) for k, v in stats.items()}}
     run.task_stats.append(stats)

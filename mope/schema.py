@@ -68,15 +68,26 @@ class ContinualEvalSchema:
 
 
 @dataclass
+class ContinualValidationSchema:
+    fraction: float = 0.0
+    every: int = 500
+    tasks: str = "current"
+    keep_best: bool = False
+
+
+@dataclass
 class ContinualSchema:
     steps_per_task: int = 5000
     batch_size: int = 512
     lr: float = 1e-3
+    lr_schedule: str = "constant"
+    lr_final_ratio: float = 0.01
     weight_decay: float = 0.0
     grad_clip: Optional[float] = None
     log_every: int = 100
     out_dir: Optional[str] = None
     progress: bool = True
+    validation: ContinualValidationSchema = field(default_factory=ContinualValidationSchema)
     eval: ContinualEvalSchema = field(default_factory=ContinualEvalSchema)
 
 

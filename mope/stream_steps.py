@@ -23,6 +23,9 @@ from mope.eval import EpisodeResult, EpisodeRunner, eval_jobs, summarize
 from mope.seeding import seeded
 
 
+TRAIN_KEYS = ("observation", "action", "action_loc", "action_scale")
+
+
 def make_datasets(cfg: DictConfig, tasks: Sequence[str]) -> list[TensorDict]:
     """Each task's expert dataset (collected on first use, reused after), all of one size.
 
@@ -36,19 +39,82 @@ def make_datasets(cfg: DictConfig, tasks: Sequence[str]) -> list[TensorDict]:
     Raises:
         ConfigError: naming ``tasks.order`` when two datasets have different observation sizes.
     """
+    return make_split_datasets(cfg, tasks, 0.0)[0]
+
+
+def make_split_datasets(cfg: DictConfig, tasks: Sequence[str], fraction: float) -> tuple[list[TensorDict], list[TensorDict]]:
+    """:func:`make_datasets`, with the last ``fraction`` of each dataset's episodes held out.
+
+    Whole episodes are held out (states of one episode are close to each other, so a random split
+    of transitions would read as generalisation what is memorisation). ``fraction`` 0 holds out
+    nothing and returns the datasets whole.
+
+    Returns:
+        ``(train, held_out)``: per task, the training part and the held-out part (empty at 0).
+    """
     from mope.experts.datasets import check_expert_for, dataset_for, load_dataset
 
     for name in tasks:  # every task's expert before the first collection: a wrong one fails at once
         check_expert_for(cfg, name)
-    datasets = []
+    train, held_out = [], []
     for name in tasks:
         data = load_dataset(dataset_for(cfg, name))
-        if datasets and data["observation"].shape[-1] != datasets[0]["observation"].shape[-1]:
+        if train and data["observation"].shape[-1] != train[0]["observation"].shape[-1]:
             raise ConfigError(
                 f"config key `tasks.order`: the datasets of {tasks[0]!r} and {name!r} have different "
                 "observation sizes; collect them on the same env")
-        datasets.append(data.select("observation", "action", "action_loc", "action_scale"))
-    return datasets
+        fit, rest = split_episodes(data, fraction)
+        train.append(fit.select(*TRAIN_KEYS))
+        held_out.append(rest.select(*TRAIN_KEYS))
+    return train, held_out
+
+
+def split_episodes(data: TensorDict, fraction: float) -> tuple[TensorDict, TensorDict]:
+    """``data`` split into its first episodes and its last ``fraction`` of episodes (by the
+    ``episode`` key; rows in order where there is none). Slices, so a memory-mapped dataset stays on disk."""
+    n = len(data)
+    if fraction <= 0:
+        return data, data[:0]
+    if "episode" in data.keys():
+        episode = data["episode"]
+        ids = torch.unique(episode)
+        first_held = ids[min(len(ids) - 1, int(round(len(ids) * (1 - fraction))))]
+        if bool((episode[1:] >= episode[:-1]).all()):  # episodes are contiguous and in order: a slice
+            cut = int(torch.searchsorted(episode.contiguous(), first_held))
+        else:
+            keep = episode < first_held
+            return data[keep], data[~keep]
+    else:
+        cut = n - max(1, int(round(n * fraction)))
+    if cut <= 0 or cut >= n:
+        raise ConfigError(f"config key `continual.validation.fraction`: {fraction} leaves "
+                          f"{'no training' if cut <= 0 else 'no held-out'} data in a dataset of {n} transitions")
+    return data[:cut], data[cut:]
+
+
+def held_out_losses(policy: nn.Module, method: Any, held: Sequence[tuple[str, TensorDict]], tasks: str = "current",
+                    max_rows: int = 8192) -> Callable[[], dict[str, float]]:
+    """A ``validate`` for :func:`~mope.cl_baselines.fit_task`: the method's imitation error of the
+    policy's action on each held-out set (its first ``max_rows`` rows), in eval mode, no gradients."""
+    from mope.cl_baselines.train import forward
+
+    sets = [(name, data[:max_rows].to_tensordict() if hasattr(data, "to_tensordict") else data[:max_rows])
+            for name, data in held]
+
+    @torch.no_grad()
+    def validate() -> dict[str, float]:
+        was_training = policy.training
+        policy.eval()
+        out = {}
+        for name, data in sets:
+            output = forward(policy, data)
+            out[f"val/loss_bc/{name}"] = float(method.imitation_error(output.get("action"), data).mean())
+        policy.train(was_training)
+        values = list(out.values())
+        out["val/loss_bc"] = values[-1] if tasks == "current" else sum(values) / len(values)
+        return out
+
+    return validate
 
 
 class PolicyActor:
@@ -134,7 +200,8 @@ def evaluate(policy: nn.Module, method: Any, runner: EpisodeRunner, specs: Seque
 
 
 def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, method: Any, replay: Any,
-               log_fn: Callable[[int, dict], None] | None = None) -> tuple[nn.Module, dict]:
+               log_fn: Callable[[int, dict], None] | None = None,
+               held_out: Sequence[tuple[str, TensorDict]] = ()) -> tuple[nn.Module, dict]:
     """One task of Algorithm 1: W̃_t from ``data`` and the reservoir, the method's hooks, training.
 
     Each task draws from its own seed (``seed * 1000 + t``), so a resumed run trains exactly as an
@@ -146,6 +213,9 @@ def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, met
         data: the task's dataset W_t (``observation``, ``action``, ``action_loc``, ``action_scale``).
         policy, method, replay: the run's state; ``method.before_task`` may return a grown policy.
         log_fn: ``fn(step, values)`` for the training losses (``None``: no logging).
+        held_out: ``(name, data)`` of held-out episodes, this task's last: their imitation losses are
+            logged as ``val/loss_bc/<name>`` (``continual.validation``); ``val/loss_bc`` is this
+            task's (``validation.tasks=current``) or the mean over all of them (``seen``).
 
     Returns:
         ``(policy, stats)``: the trained policy and :func:`~mope.cl_baselines.fit_task`'s statistics.
@@ -158,11 +228,20 @@ def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, met
         current = replay.task_buffer(t, data)
         policy = method.before_task(t, policy)
         source = method.train_data(t, current, replay.history if len(replay.history) else None)
+        v = c.get("validation")
+        held = [(n, d) for n, d in held_out if len(d)]
+        validate = None
+        if held and v is not None and float(v.fraction) > 0:
+            validate = held_out_losses(policy, method, held, str(v.get("tasks", "current")))
         try:
             stats = fit_task(policy, method, source, steps=int(c.steps_per_task), batch_size=int(c.batch_size),
                              lr=float(c.lr), weight_decay=float(c.weight_decay),
                              grad_clip=None if c.grad_clip is None else float(c.grad_clip),
-                             log_every=int(c.log_every), log_fn=log_fn)
+                             log_every=int(c.log_every), log_fn=log_fn,
+                             lr_schedule=str(c.get("lr_schedule", "constant")),
+                             lr_final_ratio=float(c.get("lr_final_ratio", 0.01)),
+                             validate=validate, validate_every=int(v.every) if v is not None else 500,
+                             keep_best=bool(v.keep_best) if v is not None else False)
         except TrainingError as err:
             raise TrainingError(f"task {t}: {err}") from err
         method.after_task(t, policy, current)

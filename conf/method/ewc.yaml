@@ -15,3 +15,7 @@ sigma: 1.0
 # separate (one penalty per earlier task) | online (running Fisher, decay gamma)
 mode: separate
 gamma: 1.0
+# Floor on each Fisher entry, as a fraction of the mean Fisher (0: the plain diagonal Fisher). The
+# plain penalty leaves ReLU units that are off on a task's states free, and the next task switches
+# them on there (docs/results.md, "Why EWC forgets").
+fisher_floor: 0.0

@@ -7,7 +7,7 @@ from torch import nn
 from torch.func import functional_call, jacrev, vmap
 
 from mope.cl_baselines.base import Method
-from mope.config import check_choice
+from mope.config import ConfigError, check_choice
 from mope.modules import unwrap
 from mope.replay.buffers import DataSource
 
@@ -66,6 +66,13 @@ class EWC(Method):
         mode: ``separate`` (one penalty per earlier task, Kirkpatrick et al.) | ``online``
             (one running Fisher ``γ F + F_new`` anchored at the latest weights).
         gamma: the online decay.
+        fisher_floor: each diagonal Fisher entry is raised to at least ``fisher_floor × mean(F)``
+            (0: the plain diagonal Fisher). A ReLU unit that is inactive on every state of a task
+            has zero Fisher on its incoming weights, so the plain penalty leaves it free; the new
+            task then trains those units until they switch on in the old task's states and change
+            its actions there (measured on highway-env: docs/results.md, "Why EWC forgets"). The
+            floor turns the penalty into an L2 anchor of weight ``λ · fisher_floor · mean(F)`` in
+            those directions.
         **kwargs: see :class:`~mope.cl_baselines.base.Method`.
     """
 
@@ -76,12 +83,16 @@ class EWC(Method):
         sigma: float = 1.0,
         mode: str = "separate",
         gamma: float = 1.0,
+        fisher_floor: float = 0.0,
         **kwargs,
     ) -> None:
         super().__init__(**kwargs)
         self.ewc_lambda, self.fisher_samples, self.sigma = float(ewc_lambda), int(fisher_samples), float(sigma)
         self.mode = check_choice(mode, ("separate", "online"), "method.mode")
         self.gamma = float(gamma)
+        self.fisher_floor = float(fisher_floor)
+        if self.fisher_floor < 0:
+            raise ConfigError(f"method.fisher_floor={fisher_floor}: must be >= 0 (a fraction of the mean Fisher)")
         #: (Fisher, anchor) per consolidated task (one entry in ``online`` mode).
         self.consolidated: list[tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]] = []
 
@@ -105,6 +116,9 @@ class EWC(Method):
         params = self.regularised_parameters(policy)
         observation = data.sample(self.fisher_samples).get("observation")
         fisher = diagonal_fisher(unwrap(policy), observation, params, self.sigma)
+        if self.fisher_floor > 0:
+            mean = sum(float(f.sum()) for f in fisher.values()) / sum(f.numel() for f in fisher.values())
+            fisher = {k: f.clamp_min(self.fisher_floor * mean) for k, f in fisher.items()}
         anchor = {k: p.detach().clone() for k, p in params.items()}
         if self.mode == "online" and self.consolidated:
             old, _ = self.consolidated[0]

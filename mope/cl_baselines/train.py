@@ -64,6 +64,25 @@ def train_until_within_tolerance(
     return done, delta
 
 
+#: ``continual.lr_schedule``: ``constant``; ``cosine`` (half a cosine from ``lr`` to
+#: ``lr · lr_final_ratio`` over the task's steps); ``step`` (× ``√lr_final_ratio`` at 50 % and again
+#: at 75 % of the steps, so it also ends at ``lr · lr_final_ratio``).
+LR_SCHEDULES = ("constant", "cosine", "step")
+
+
+def lr_at(step: int, steps: int, lr: float, schedule: str = "constant", final_ratio: float = 0.01) -> float:
+    """The learning rate of gradient step ``step`` (0-based) of ``steps`` under ``schedule``
+    (:data:`LR_SCHEDULES`); steps past ``steps`` (Algorithm 1's extra steps) keep the last rate."""
+    if schedule == "constant" or steps <= 0:
+        return lr
+    frac = min(step, steps) / steps
+    if schedule == "cosine":
+        return lr * (final_ratio + (1 - final_ratio) * 0.5 * (1 + math.cos(math.pi * frac)))
+    if schedule == "step":
+        return lr * math.sqrt(final_ratio) ** ((frac >= 0.5) + (frac >= 0.75))
+    raise ValueError(f"unknown learning-rate schedule {schedule!r}; one of {LR_SCHEDULES}")
+
+
 def fit_task(
     policy: nn.Module,
     method: Method,
@@ -76,6 +95,11 @@ def fit_task(
     grad_clip: float | None = None,
     log_every: int = 100,
     log_fn: Callable[[int, dict[str, float]], None] | None = None,
+    lr_schedule: str = "constant",
+    lr_final_ratio: float = 0.01,
+    validate: Callable[[], dict[str, float]] | None = None,
+    validate_every: int = 500,
+    keep_best: bool = False,
 ) -> dict[str, float]:
     """Trains ``policy`` on one task with ``method``'s losses; then applies the method's Γ.
 
@@ -94,10 +118,17 @@ def fit_task(
         grad_clip: max global gradient norm (``None``: no clipping).
         log_every: steps between two calls of ``log_fn``.
         log_fn: ``log_fn(step, {"train/loss_bc": …})`` with means since the previous call.
+        lr_schedule, lr_final_ratio: the learning rate over the ``steps`` (:func:`lr_at`).
+        validate: returns held-out losses (``{"val/loss_bc": …}``; the ``val/loss_bc`` entry is the one
+            ``keep_best`` minimises); called every ``validate_every`` steps and after the last, and
+            passed to ``log_fn``.
+        keep_best: at the end, put back the weights of the validation with the lowest ``val/loss_bc``
+            (early stopping without stopping: the budget is fixed, the weights are the best seen).
 
     Returns:
         ``steps`` and ``extra_steps`` (Γ), ``loss_*`` means over the last ``log_every`` steps,
-        ``output_difference`` (when Γ is on), ``seconds`` and ``samples_per_s``.
+        ``output_difference`` (when Γ is on), ``seconds`` and ``samples_per_s``; with ``validate``
+        also its last values and ``best_step`` / ``best_val_loss_bc``.
 
     Raises:
         TrainingError: a loss term is NaN or infinite (named with the step), before it is applied.
@@ -108,9 +139,24 @@ def fit_task(
     window: dict[str, list[float]] = defaultdict(list)
     last: dict[str, float] = {}
     state = {"step": 0}
+    val: dict[str, float] = {}
+    best: dict = {"loss": math.inf, "step": -1, "weights": None}
+
+    def run_validation() -> None:
+        val.clear()
+        val.update(validate())
+        if log_fn is not None:
+            log_fn(state["step"], dict(val))
+        loss = val.get("val/loss_bc", math.inf)
+        if loss < best["loss"]:
+            best.update(loss=loss, step=state["step"],
+                        weights={k: v.detach().clone() for k, v in policy.state_dict().items()} if keep_best else None)
 
     def train_steps(n: int) -> None:
         for _ in range(n):
+            if lr_schedule != "constant":
+                for group in optimizer.param_groups:
+                    group["lr"] = lr_at(state["step"], steps, lr, lr_schedule, lr_final_ratio)
             batch = data_source.sample(batch_size)
             output = forward(policy, batch)
             losses = {**method.loss(batch, output, policy), **method.extra_losses(batch, policy, output)}
@@ -137,6 +183,8 @@ def fit_task(
                 window.clear()
                 if log_fn is not None:
                     log_fn(state["step"], {f"train/{k}": v for k, v in last.items()})
+            if validate is not None and state["step"] % validate_every == 0:
+                run_validation()
 
     start = time.perf_counter()
     method.begin_fit(steps)
@@ -151,6 +199,12 @@ def fit_task(
             method.tolerance_check_every,
         )
         stats.update(extra_steps=extra, output_difference=delta)
+    if validate is not None:
+        if state["step"] % validate_every:
+            run_validation()
+        stats.update(val, best_step=best["step"], best_val_loss_bc=best["loss"])
+        if keep_best and best["weights"] is not None and best["step"] != state["step"]:
+            policy.load_state_dict(best["weights"])
     seconds = time.perf_counter() - start
     if window:
         last = {k: sum(v) / len(v) for k, v in window.items()}
