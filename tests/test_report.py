@@ -355,14 +355,21 @@ def test_imitation_ceiling_table_sets_bc_beside_the_shipped_expert(tmp_path):
         R[-1, 1] = joint
         write(root / "metadrive" / "paper" / "joint" / f"seed={seed}",
               results("joint", seed, R, experiment="imitation_ceiling") | {"final_eval_episodes": 100, "eval_offset": 100})
+    # a lever's variant (another label) gets its own row, not pooled with the default's
+    lever = results("joint", 0, np.full((3, 3), 0.1), experiment="imitation_ceiling") | {
+        "label": "joint_20k", "final_eval_episodes": 100, "eval_offset": 100}
+    lever["matrices"]["success"][-1][1] = 0.8
+    write(root / "metadrive" / "paper" / "joint_20k" / "seed=0", lever)
     from mope.report import ceiling_markdown, find_runs
 
     text = ceiling_markdown(find_runs(root).finished, experts_root=experts)
-    row = next(line for line in text.splitlines() if line.startswith("| circular"))
-    cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[1].startswith("80.0 (100, 100100–100199)")
-    assert cells[2].startswith("80.0 ±") and cells[3] == "1.00"  # one-task BC: mean of 70 and 90
-    assert cells[4].startswith("60.0 ±") and cells[5] == "0.75"  # joint BC: mean of 50 and 70
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in text.splitlines() if line.startswith("| circular")]
+    cells = next(r for r in rows if r[1] == "joint")
+    assert cells[2].startswith("80.0 (100, 100100–100199)")
+    assert cells[3].startswith("80.0 ±") and cells[4] == "1.00"  # one-task BC: mean of 70 and 90
+    assert cells[5].startswith("60.0 ±") and cells[6] == "0.75"  # joint BC: mean of 50 and 70
+    lever_row = next(r for r in rows if r[1] == "joint_20k")
+    assert lever_row[3] == "—" and lever_row[5].startswith("80.0") and lever_row[6] == "1.00"
     assert "[100] final episodes" in text and "offset [100]" in text
     make_report(root, tmp_path / "out")
     assert (tmp_path / "out" / "imitation_ceiling.md").is_file()

@@ -33,13 +33,13 @@ def ceiling_markdown(runs: Sequence[Run], confidence: float = 0.95, experts_root
     lines = []
     for backend in sorted({r.setting[1] for r in runs}):
         mine = [r for r in runs if r.setting[1] == backend]
-        scenarios = list(dict.fromkeys(s for r in mine for s in r.tasks))
+        # the stream's order (the longest run's tasks first), then any scenario only one-task runs have
+        scenarios = list(dict.fromkeys(s for r in sorted(mine, key=lambda r: -len(r.tasks)) for s in r.tasks))
+        variants = list(dict.fromkeys(r.method for r in mine))  # one row per label (a lever's setting)
         lines += [f"**{backend}**", "",
-                  "| scenario | expert (episodes, seeds) | one-task BC | one-task / expert | joint BC | joint / expert |",
-                  "|---|---|---|---:|---|---:|"]
+                  "| scenario | variant | expert (episodes, seeds) | one-task BC | one-task / expert | joint BC | joint / expert |",
+                  "|---|---|---|---|---:|---|---:|"]
         for s in scenarios:
-            one = Stat.of([100 * final_success(r, s) for r in mine if r.tasks == [s]], confidence)
-            joint = Stat.of([100 * final_success(r, s) for r in mine if len(r.tasks) > 1 and s in r.tasks], confidence)
             ev = expert_eval(backend, s, experts_root)
             if ev is None:
                 expert_txt, ratio = DASH, lambda st: DASH  # noqa: E731
@@ -48,7 +48,13 @@ def ceiling_markdown(runs: Sequence[Run], confidence: float = 0.95, experts_root
                 seeds = ev.get("eval_seeds")
                 expert_txt = f"{e:.1f} ({ev.get('episodes', '?')}, {seeds[0]}–{seeds[1] - 1})" if seeds else f"{e:.1f}"
                 ratio = lambda st, e=e: DASH if st.n == 0 or e == 0 else f"{st.mean / e:.2f}"  # noqa: E731
-            lines.append(f"| {s} | {expert_txt} | {one.text(1)} | {ratio(one)} | {joint.text(1)} | {ratio(joint)} |")
+            for v in variants:
+                own = [r for r in mine if r.method == v]
+                one = Stat.of([100 * final_success(r, s) for r in own if r.tasks == [s]], confidence)
+                joint = Stat.of([100 * final_success(r, s) for r in own if len(r.tasks) > 1 and s in r.tasks], confidence)
+                if one.n == 0 and joint.n == 0:
+                    continue
+                lines.append(f"| {s} | {v} | {expert_txt} | {one.text(1)} | {ratio(one)} | {joint.text(1)} | {ratio(joint)} |")
         episodes = sorted({int(r.data.get("final_eval_episodes") or r.data.get("eval_episodes") or 0) for r in mine})
         offsets = sorted({int(r.data.get("eval_offset") or 0) for r in mine})
         lines += ["", f"BC: mean ± {int(confidence * 100)} % interval over seeds, {episodes} final episodes per cell "
