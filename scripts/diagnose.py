@@ -1,0 +1,226 @@
+"""Offline diagnoses behind docs/results.md's session-7 sections (no simulator; datasets and run
+folders under runs/). Each prints one line per measurement.
+
+    # how well BC fits the expert: held-out-episode MSE, one-task vs joint, per budget/width/schedule
+    python scripts/diagnose.py imitation metadrive intersection:256x256:5000:constant joint:256x256:20000:cosine
+    # can a state tell its task? a 3-way classifier's held-out accuracy, per episode third
+    python scripts/diagnose.py recogniser metadrive
+    # a finished MoPE run's gate on held-out dataset states, beside its closed-loop routing
+    python scripts/diagnose.py gate runs/continual/scenario_adaptation/metadrive/paper/mope/seed=0 [override ...]
+    # why EWC forgets: first-order vs actual output change, inactive units, drift share (an EWC run folder)
+    python scripts/diagnose.py ewc-anatomy runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000000/seed=0
+    # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
+    python scripts/diagnose.py ewc-floor runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000/seed=0 1e4:0.01
+
+Datasets are the default-key ones under runs/datasets/<backend>/<scenario>/ (the first folder found;
+collect them with `python train.py stage=collect env=<backend> scenario=<s>`). Held-out = the last
+10 % of each dataset's episodes (mope.stream_steps.split_episodes).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from mope.config import compose
+from mope.experts.datasets import load_dataset
+from mope.modules import unwrap
+from mope.results import load_checkpoint
+from mope.stream_state import make_method, make_policy, restore_policy
+from mope.stream_steps import split_episodes
+
+SCENARIOS = ["intersection", "circular", "roundabout"]
+torch.set_num_threads(1)
+
+
+def dataset(backend: str, scenario: str, noise: float = 0.0):
+    for folder in sorted(Path(f"runs/datasets/{backend}/{scenario}").glob("*/")):
+        meta = json.loads((folder / "meta.json").read_text())
+        if float(meta["config"]["dataset"].get("noise_std", 0.0)) == noise:
+            return load_dataset(folder)
+    sys.exit(f"no {backend} {scenario} dataset with noise_std {noise} under runs/datasets; collect it first")
+
+
+def actions(net, obs):
+    with torch.no_grad():
+        out = net(obs)
+    return out[0] if isinstance(out, tuple) else out
+
+
+def mse(net, td) -> float:
+    return float((actions(net, td["observation"]) - td["action"]).pow(2).sum(-1).mean())
+
+
+# ------------------------------------------------------------------------------------ imitation
+def imitation(backend: str, *specs: str) -> None:
+    """VARIANT = <scenario|joint>:<hidden, e.g. 256x256>:<steps>:<constant|cosine|step>; batch 512, Adam 1e-3."""
+    from mope.cl_baselines.train import forward, lr_at
+    from mope.replay.buffers import make_task_buffer
+
+    train, test = {}, {}
+    for s in SCENARIOS:
+        train[s], test[s] = split_episodes(dataset(backend, s), 0.1)
+        print(f"{s}: {len(train[s])} training / {len(test[s])} held-out transitions", flush=True)
+    for spec in specs:
+        name, hidden, steps, schedule = spec.split(":")
+        steps, sizes = int(steps), [int(h) for h in hidden.split("x")]
+        cfg = compose([f"env={backend}", "method=finetune", f"policy.hidden_sizes=[{','.join(map(str, sizes))}]"])
+        which = SCENARIOS if name == "joint" else [name]
+        data = torch.cat([train[s][:] for s in which]) if len(which) > 1 else train[which[0]]
+        torch.manual_seed(0)
+        policy, method = make_policy(cfg, 259, 2), make_method(cfg)
+        source = make_task_buffer(data, seed=0)
+        opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
+        start = time.perf_counter()
+        for t in range(steps):
+            for group in opt.param_groups:
+                group["lr"] = lr_at(t, steps, 1e-3, schedule)
+            batch = source.sample(512)
+            loss = method.loss(batch, forward(policy, batch), policy)["loss_bc"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        net = unwrap(policy)
+        row = " | ".join(f"{s} train {mse(net, train[s][:8192]):.4f} held-out {mse(net, test[s]):.4f}" for s in which)
+        print(f"{spec}: {row} ({time.perf_counter() - start:.0f} s)", flush=True)
+
+
+# ----------------------------------------------------------------------------------- recogniser
+def recogniser(backend: str, hidden: str = "256", steps: str = "4000") -> None:
+    torch.manual_seed(0)
+    xs, ys, tests = [], [], []
+    for k, s in enumerate(SCENARIOS):
+        d = dataset(backend, s)
+        episode = d["episode"]
+        position = torch.zeros(len(d))  # where each step is in its episode, 0..1
+        for e in episode.unique():
+            idx = (episode == e).nonzero().squeeze(-1)
+            position[idx] = torch.linspace(0, 1, len(idx))
+        fit, held = split_episodes(d, 0.1)
+        xs.append(fit["observation"][:])
+        ys.append(torch.full((len(fit),), k))
+        tests.append((held["observation"][:], k, position[len(fit):]))
+    x, y = torch.cat(xs), torch.cat(ys)
+    h = int(hidden)
+    net = nn.Sequential(nn.Linear(x.shape[1], h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, 3))
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    for _ in range(int(steps)):
+        i = torch.randint(len(x), (512,))
+        loss = nn.functional.cross_entropy(net(x[i]), y[i])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        for (obs, k, position), s in zip(tests, SCENARIOS):
+            pred = net(obs).argmax(-1)
+            ok = (pred == k).float()
+            thirds = [round(float(ok[(position >= lo) & (position < hi)].mean()), 3)
+                      for lo, hi in ((0, 1 / 3), (1 / 3, 2 / 3), (2 / 3, 1.01))]
+            shares = [round(float((pred == j).float().mean()), 3) for j in range(3)]
+            print(f"{backend} {s}: held-out accuracy {float(ok.mean()):.3f}; by episode third {thirds}; "
+                  f"predicted shares {shares}")
+
+
+# ----------------------------------------------------------------------------------------- gate
+def gate(run: str, *overrides: str) -> None:
+    run_dir = Path(run)
+    res = json.loads((run_dir / "results.json").read_text())
+    backend, tasks = res["backend"], res["tasks"]
+    cfg = compose([f"env={backend}", "method=mope", *overrides])
+    last = len(tasks) - 1
+    net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{last}.pt")["policy"], run_dir))
+    for k, s in enumerate(tasks):
+        _, held = split_episodes(dataset(backend, s), 0.1)
+        with torch.no_grad():
+            weights = net(held["observation"][:])[1]
+        top = weights.argmax(-1)
+        share = [round(float((top == j).float().mean()), 3) for j in range(weights.shape[-1])]
+        closed = (res.get("gates", {}).get(s) or [{}])[-1].get("argmax_share")
+        closed_acc = None if closed is None else round(sum(closed[k:]), 3)
+        print(f"{run_dir}: {s}: dataset states argmax share {share}, routing accuracy {float((top >= k).float().mean()):.3f}; "
+              f"closed loop argmax share {None if closed is None else [round(c, 3) for c in closed]}, routing accuracy {closed_acc}")
+
+
+# ------------------------------------------------------------------------------------------ EWC
+def _ewc_policies(run_dir: Path, n: int):
+    cfg = compose(["env=highway", "method=ewc"])
+    return cfg, [unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{t}.pt")["policy"], run_dir))
+                 for t in range(n)]
+
+
+def ewc_anatomy(run: str) -> None:
+    from torch.func import functional_call, jvp
+
+    from mope.cl_baselines.ewc import diagonal_fisher
+
+    run_dir = Path(run)
+    backend = json.loads((run_dir / "results.json").read_text())["backend"]
+    _, (net0, net1) = _ewc_policies(run_dir, 2)
+    g = torch.Generator().manual_seed(0)
+    d = dataset(backend, SCENARIOS[0])
+    obs = d[torch.randperm(len(d), generator=g)[:1024]]["observation"]
+    p0 = {k: v.detach() for k, v in net0.named_parameters()}
+    p1 = {k: v.detach() for k, v in net1.named_parameters()}
+    fisher = diagonal_fisher(net0, obs, dict(net0.named_parameters()))
+    f = lambda p: (lambda o: o[0] if isinstance(o, tuple) else o)(functional_call(net0, p, (obs,)))  # noqa: E731
+    for frac in (1.0, 0.1, 0.01):
+        delta = {k: frac * (p1[k] - p0[k]) for k in p0}
+        out0, lin = jvp(f, (p0,), (delta,))
+        with torch.no_grad():
+            actual = (f({k: p0[k] + delta[k] for k in p0}) - out0).pow(2).sum(-1).mean()
+        diag = sum((fisher[k] * delta[k].pow(2)).sum() for k in fisher)
+        print(f"step fraction {frac}: actual E|dmu|^2 {float(actual):.4g}, first order (full Gauss-Newton) "
+              f"{float(lin.pow(2).sum(-1).mean()):.4g}, diagonal Fisher {float(diag):.4g}")
+    # ReLU units inactive on every task-0 state, and where the drift went
+    linears = [m for m in net0.modules() if isinstance(m, nn.Linear)]
+    linears1 = [m for m in net1.modules() if isinstance(m, nn.Linear)]
+    h0, h1 = obs, obs
+    with torch.no_grad():
+        for i, (a, b) in enumerate(zip(linears[:-1], linears1[:-1])):
+            h0, h1 = torch.relu(a(h0)), torch.relu(b(h1))
+            off = (h0 > 0).float().mean(0) == 0
+            on_now = (h1 > 0).float().mean(0) > 0
+            drift = (b.weight - a.weight).pow(2).sum(1) + (b.bias - a.bias).pow(2)
+            print(f"hidden layer {i + 1}: {int(off.sum())}/{len(off)} units off on every {SCENARIOS[0]} state at theta*; "
+                  f"{int((off & on_now).sum())} of them on after task 1; their incoming weights hold "
+                  f"{float(drift[off].sum() / drift.sum()):.2f} of the layer's squared drift")
+
+
+def ewc_floor(run: str, *specs: str) -> None:
+    from mope.cl_baselines.ewc import EWC
+    from mope.cl_baselines.train import fit_task
+    from mope.replay.buffers import make_task_buffer
+
+    run_dir = Path(run)
+    backend = json.loads((run_dir / "results.json").read_text())["backend"]
+    cfg = compose([f"env={backend}", "method=ewc"])
+    saved = load_checkpoint(run_dir / "checkpoints" / "task_0.pt")["policy"]
+    data = {s: dataset(backend, s) for s in SCENARIOS[:2]}
+    g = torch.Generator().manual_seed(1)
+    test = {s: d[torch.randperm(len(d), generator=g)[:4096]] for s, d in data.items()}
+    old, new = SCENARIOS[:2]
+    for spec in specs:
+        lam, floor = (float(v) for v in spec.split(":"))
+        torch.manual_seed(0)
+        policy = restore_policy(cfg, saved, run_dir)
+        method = EWC(ewc_lambda=lam, fisher_floor=floor, seed=0, name="ewc")
+        method.after_task(0, policy, make_task_buffer(data[old], seed=0))
+        before = mse(unwrap(policy), test[old])
+        stats = fit_task(policy, method, make_task_buffer(data[new], seed=1), 5000, 512, 1e-3)
+        net = unwrap(policy)
+        print(f"lambda={lam:g} floor={floor:g}: {old} MSE {before:.4f} -> {mse(net, test[old]):.4f}, "
+              f"{new} MSE {mse(net, test[new]):.4f}, loss_ewc {stats.get('loss_ewc', 0):.4f}", flush=True)
+
+
+COMMANDS = {"imitation": imitation, "recogniser": recogniser, "gate": gate, "ewc-anatomy": ewc_anatomy,
+            "ewc-floor": ewc_floor}
+
+if __name__ == "__main__":
+    if len(sys.argv) < 3 or sys.argv[1] not in COMMANDS:
+        sys.exit(__doc__)
+    COMMANDS[sys.argv[1]](*sys.argv[2:])
