@@ -97,6 +97,13 @@ continual:
     every: 500
     tasks: current
     keep_best: false
+  # DAgger (mope/dagger.py): after a task's training, `rounds` times, the learner drives `episodes`
+  # train-seed episodes of the task's scenario, the task's expert labels every state it visited,
+  # those rows join the task's data and the learner trains `steps` more steps (0 rounds: off).
+  dagger:
+    rounds: 0
+    episodes: 20
+    steps: 2000
   # Fixed result folder, so running the same command again resumes at the first unfinished task.
   out_dir: runs/continual/${experiment_name}/${env.backend}${protocol.suffix}/${tasks.name}/${label}/seed=${seed}
   progress: true

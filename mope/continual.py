@@ -25,11 +25,13 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict
 
 from mope.cl_baselines.train import LR_SCHEDULES
 from mope.config import check_choice, require, to_container
+from mope.dagger import check_dagger_config, dagger_path, load_rows, make_aggregator, save_rows
 from mope.envs.scenarios import ScenarioSpec, scenario_from_config
 from mope.errors import CheckpointError
 from mope.eval import EpisodeRunner
@@ -73,6 +75,8 @@ def check_continual_config(cfg: DictConfig) -> None:
     check_choice(c.get("lr_schedule", "constant"), LR_SCHEDULES, "continual.lr_schedule")
     require(number(c.get("lr_final_ratio", 0.01)) and 0 <= c.get("lr_final_ratio", 0.01) <= 1, "continual.lr_final_ratio",
             f"got {c.get('lr_final_ratio')!r}; it must be a number in [0, 1] (the last rate / continual.lr)")
+    if c.get("dagger") is not None:
+        check_dagger_config(c.dagger)
     v = c.get("validation")
     if v is not None:
         require(number(v.fraction) and 0 <= v.fraction < 1, "continual.validation.fraction",
@@ -242,6 +246,9 @@ def resume(run: ContinualRun, state: dict) -> None:
         run.mats[k][:start] = matrix_array(prev.matrices[k])[:start]
     run.gates, run.task_stats = prev.gates, prev.task_stats[:start]
     run.R_init = None if prev.initial is None else np.asarray(prev.initial["success"], dtype=float)
+    for t in range(start):  # a task's DAgger rows are part of its data (and of the reservoir)
+        if dagger_path(run.out, t).is_file():
+            run.datasets[t] = torch.cat([run.datasets[t][:], load_rows(dagger_path(run.out, t))])
     restore_data_state(run.method, run.replay, list(enumerate(run.datasets[:start])), state.get("replay"))
     print(f"resuming {run.out} at task {start} ({run.tasks[start] if start < len(run.tasks) else 'done'})")
 
@@ -256,16 +263,28 @@ def evaluate_initial(run: ContinualRun, runner: EpisodeRunner) -> None:
         run.R_init = np.array([init[n]["success"] for n in run.eval_names])
 
 
-def train_task(run: ContinualRun, t: int) -> dict:
+def train_task(run: ContinualRun, t: int, runner: EpisodeRunner | None = None) -> dict:
     """Learns task ``t`` (:func:`~mope.stream_steps.learn_task`) and records its training statistics.
+
+    With ``continual.dagger.rounds > 0`` (and a ``runner``) the learner's own states, labelled by the
+    task's expert, join the task's data (:mod:`mope.dagger`); they are saved for a resume.
 
     Returns:
         The task's row of ``task_stats``: ``{"task": name, steps, losses…}``.
     """
+    d = run.cfg.continual.get("dagger")
+    aggregate = on_aggregated = None
+    if runner is not None and d is not None and int(d.rounds) > 0:
+        spec = scenario_from_config(run.cfg, run.tasks[t])
+        aggregate = make_aggregator(run.cfg, spec, t, runner)
+        on_aggregated = lambda rows: save_rows(dagger_path(run.out, t), rows)  # noqa: E731
     run.policy, stats = learn_task(run.cfg, t, run.datasets[t], run.policy, run.method, run.replay, run.log_training,
-                                   held_out=list(zip(run.tasks[: t + 1], run.held_out[: t + 1])))
+                                   held_out=list(zip(run.tasks[: t + 1], run.held_out[: t + 1])),
+                                   aggregate=aggregate, on_aggregated=on_aggregated)
     run.step0 += stats.get("steps", 0) + stats.get("extra_steps", 0)
-    stats = {"task": run.tasks[t], **{k: float(v) for k, v in stats.items()}}
+    number = lambda v: None if v is None else float(v)  # noqa: E731
+    stats = {"task": run.tasks[t], **{k: [number(x) for x in v] if isinstance(v, list) else float(v)
+                                      for k, v in stats.items()}}
     run.task_stats.append(stats)
     return stats
 
@@ -343,7 +362,7 @@ def run_continual(cfg: DictConfig, run_dir: Path) -> dict:
     with EpisodeRunner(run.backend, run.env_cfg, int(cfg.continual.eval.num_workers)) as runner:
         evaluate_initial(run, runner)
         for t in range(run.start, len(run.tasks)):
-            stats = train_task(run, t)
+            stats = train_task(run, t, runner)
             evaluate_task(run, runner, t)
             write_task(run, t, stats)
     return finish(run)

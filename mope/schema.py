@@ -76,6 +76,13 @@ class ContinualValidationSchema:
 
 
 @dataclass
+class ContinualDaggerSchema:
+    rounds: int = 0
+    episodes: int = 20
+    steps: int = 2000
+
+
+@dataclass
 class ContinualSchema:
     steps_per_task: int = 5000
     batch_size: int = 512
@@ -88,6 +95,7 @@ class ContinualSchema:
     out_dir: Optional[str] = None
     progress: bool = True
     validation: ContinualValidationSchema = field(default_factory=ContinualValidationSchema)
+    dagger: ContinualDaggerSchema = field(default_factory=ContinualDaggerSchema)
     eval: ContinualEvalSchema = field(default_factory=ContinualEvalSchema)
 
 

@@ -201,7 +201,9 @@ def evaluate(policy: nn.Module, method: Any, runner: EpisodeRunner, specs: Seque
 
 def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, method: Any, replay: Any,
                log_fn: Callable[[int, dict], None] | None = None,
-               held_out: Sequence[tuple[str, TensorDict]] = ()) -> tuple[nn.Module, dict]:
+               held_out: Sequence[tuple[str, TensorDict]] = (),
+               aggregate: Callable[[nn.Module, Any, int], tuple[TensorDict, dict]] | None = None,
+               on_aggregated: Callable[[TensorDict], None] | None = None) -> tuple[nn.Module, dict]:
     """One task of Algorithm 1: W̃_t from ``data`` and the reservoir, the method's hooks, training.
 
     Each task draws from its own seed (``seed * 1000 + t``), so a resumed run trains exactly as an
@@ -216,6 +218,10 @@ def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, met
         held_out: ``(name, data)`` of held-out episodes, this task's last: their imitation losses are
             logged as ``val/loss_bc/<name>`` (``continual.validation``); ``val/loss_bc`` is this
             task's (``validation.tasks=current``) or the mean over all of them (``seen``).
+        aggregate: ``continual.dagger``'s round (:func:`mope.dagger.make_aggregator`): after the task's
+            training, ``rounds`` times, the learner's states labelled by the expert join ``data`` and
+            the learner trains ``dagger.steps`` more steps; ``None``: no aggregation.
+        on_aggregated: called with all aggregated rows once the rounds are done (the loop saves them).
 
     Returns:
         ``(policy, stats)``: the trained policy and :func:`~mope.cl_baselines.fit_task`'s statistics.
@@ -233,17 +239,46 @@ def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, met
         validate = None
         if held and v is not None and float(v.fraction) > 0:
             validate = held_out_losses(policy, method, held, str(v.get("tasks", "current")))
-        try:
-            stats = fit_task(policy, method, source, steps=int(c.steps_per_task), batch_size=int(c.batch_size),
-                             lr=float(c.lr), weight_decay=float(c.weight_decay),
-                             grad_clip=None if c.grad_clip is None else float(c.grad_clip),
-                             log_every=int(c.log_every), log_fn=log_fn,
-                             lr_schedule=str(c.get("lr_schedule", "constant")),
-                             lr_final_ratio=float(c.get("lr_final_ratio", 0.01)),
-                             validate=validate, validate_every=int(v.every) if v is not None else 500,
-                             keep_best=bool(v.keep_best) if v is not None else False)
-        except TrainingError as err:
-            raise TrainingError(f"task {t}: {err}") from err
+        done = [0]  # steps so far in this task: the logger's x axis goes on across DAgger rounds
+
+        def fit(source, steps: int) -> dict:
+            offset = done[0]
+            log = None if log_fn is None else (lambda step, values: log_fn(offset + step, values))
+            try:
+                out = fit_task(policy, method, source, steps=steps, batch_size=int(c.batch_size),
+                                lr=float(c.lr), weight_decay=float(c.weight_decay),
+                                grad_clip=None if c.grad_clip is None else float(c.grad_clip),
+                                log_every=int(c.log_every), log_fn=log,
+                                lr_schedule=str(c.get("lr_schedule", "constant")),
+                                lr_final_ratio=float(c.get("lr_final_ratio", 0.01)),
+                                validate=validate, validate_every=int(v.every) if v is not None else 500,
+                                keep_best=bool(v.keep_best) if v is not None else False)
+            except TrainingError as err:
+                raise TrainingError(f"task {t}: {err}") from err
+            done[0] += int(out["steps"] + out["extra_steps"])
+            return out
+
+        stats = fit(source, int(c.steps_per_task))
+        d = c.get("dagger")
+        if aggregate is not None and d is not None and int(d.rounds) > 0:
+            rounds, added = [], []
+            for k in range(int(d.rounds)):
+                rows, info = aggregate(policy, method, k)
+                if len(rows):
+                    added.append(rows.select(*TRAIN_KEYS))
+                    data = torch.cat([data.select(*TRAIN_KEYS), added[-1]])
+                    current = replay.task_buffer(t, data)
+                    source = method.train_data(t, current, replay.history if len(replay.history) else None)
+                    more = fit(source, int(d.steps))
+                    stats.update({k2: v2 for k2, v2 in more.items() if k2 not in ("steps", "extra_steps", "seconds")})
+                    stats["steps"] += more["steps"]
+                    stats["extra_steps"] += more["extra_steps"]
+                    stats["seconds"] += more["seconds"]
+                rounds.append(info)
+            stats["dagger_rows"] = sum(len(a) for a in added)
+            stats["dagger_learner_success"] = [r["learner_success"] for r in rounds]
+            if on_aggregated is not None and added:
+                on_aggregated(torch.cat(added))
         method.after_task(t, policy, current)
         replay.add_to_history(t)
     return policy, stats

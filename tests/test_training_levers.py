@@ -144,3 +144,53 @@ def test_bad_lever_settings_name_their_key(tmp_path, toy_expert, override, key):
 
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         run(toy(tmp_path, toy_expert, override))
+
+
+# ------------------------------------------------------------------------------------------ DAgger
+def _untimed(results: dict) -> dict:
+    from test_reliability import untimed
+
+    return untimed(results)
+
+
+def test_dagger_adds_the_learners_states_labelled_by_the_task_expert(tmp_path, toy_expert):
+    from mope.dagger import dagger_path, load_rows
+    from mope.experts.labelers import Labeler
+    from mope.run import run
+
+    cfg = toy(tmp_path, toy_expert, "tasks.order=[intersection]", "continual.dagger.rounds=2",
+              "continual.dagger.episodes=2", "continual.dagger.steps=10", "continual.eval.initial=false")
+    results = run(cfg)
+    stats = results["task_stats"][0]
+    rows = load_rows(dagger_path(tmp_path / "run", 0))
+    assert stats["dagger_rows"] == len(rows) > 0
+    assert stats["steps"] == 30 + 2 * 10  # the task's steps, then 10 after each round
+    assert len(stats["dagger_learner_success"]) == 2
+    label = Labeler(toy_expert).label(rows["observation"])
+    assert torch.allclose(rows["action"], label["action"]) and torch.allclose(rows["action_loc"], label["action_loc"])
+
+
+def test_dagger_rows_are_part_of_the_task_on_resume(tmp_path, toy_expert):
+    """A resume after task 0 reloads task 0's aggregated rows (joint trains on the union of the
+    tasks' data, so task 1 sees them): it equals the unbroken run; without the file it would not."""
+    from mope.run import run
+
+    cfg = toy(tmp_path, toy_expert, "method=joint", "tasks.order=[intersection,circular]", "continual.dagger.rounds=1",
+              "continual.dagger.episodes=2", "continual.dagger.steps=10")
+    unbroken = run(cfg)
+    out = tmp_path / "run"
+    (out / "checkpoints" / "task_1.pt").unlink()
+    (out / "dagger" / "task_1.pt").unlink()
+    assert _untimed(run(cfg)) == _untimed(unbroken)
+    (out / "checkpoints" / "task_1.pt").unlink()
+    (out / "dagger" / "task_0.pt").unlink()  # the control: without task 0's rows the reservoir differs
+    assert _untimed(run(cfg)) != _untimed(unbroken)
+
+
+def test_bad_dagger_settings_name_their_key(tmp_path, toy_expert):
+    from mope.run import run
+
+    for override, key in [("continual.dagger.rounds=-1", "continual.dagger.rounds"),
+                          ("continual.dagger.episodes=0", "continual.dagger.episodes")]:
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            run(toy(tmp_path, toy_expert, override))
