@@ -23,6 +23,7 @@ def tiny(tmp_path, experts, *overrides):
         "policy.hidden_sizes=[32,32]", "replay.history_size=100", *overrides])
 
 
+@pytest.mark.slow  # the longest default test (~150 s); MetaDrive streams stay in the default run through the resume tests below
 def test_mope_stream_writes_matrices_gates_and_checkpoints(tmp_path, random_experts):
     cfg = tiny(tmp_path, random_experts)
     res = run_continual(cfg, tmp_path / "hydra")
