@@ -7,6 +7,8 @@ folders under runs/). Each prints one line per measurement.
     python scripts/diagnose.py recogniser metadrive
     # a finished MoPE run's gate on held-out dataset states, beside its closed-loop routing
     python scripts/diagnose.py gate runs/continual/scenario_adaptation/metadrive/paper/mope/seed=0 [override ...]
+    # does the imitation MSE predict closed-loop success? every one-task run of an imitation-ceiling folder
+    python scripts/diagnose.py offline-vs-closed runs/continual/imitation_ceiling/metadrive
     # why EWC forgets: first-order vs actual output change, inactive units, drift share (an EWC run folder)
     python scripts/diagnose.py ewc-anatomy runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000000/seed=0
     # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
@@ -146,6 +148,25 @@ def gate(run: str, *overrides: str) -> None:
               f"closed loop argmax share {None if closed is None else [round(c, 3) for c in closed]}, routing accuracy {closed_acc}")
 
 
+# ---------------------------------------------------------------------------- offline vs closed
+def offline_vs_closed(root: str) -> None:
+    """Per one-task run (``<root>/only_<s>/<label>/seed=<k>``): the MSE on the clean dataset's last
+    10 % of episodes (trained on, unless the run held them out with ``continual.validation.fraction``)
+    beside the run's closed-loop success."""
+    backend = Path(root).name.split("-")[0]
+    cfg = compose([f"env={backend}", "+experiment=imitation_ceiling"])
+    held = {}
+    for run_dir in sorted(Path(root).glob("only_*/*/seed=*")):
+        if not (run_dir / "results.json").is_file():
+            continue
+        s = run_dir.parent.parent.name.removeprefix("only_")
+        if s not in held:
+            held[s] = split_episodes(dataset(backend, s), 0.1)[1][:]
+        net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / "task_0.pt")["policy"], run_dir))
+        success = json.loads((run_dir / "results.json").read_text())["matrices"]["success"][-1][0]
+        print(f"{s} {run_dir.parent.name} {run_dir.name}: dataset MSE {mse(net, held[s]):.4f}, closed-loop success {success:.2f}")
+
+
 # ------------------------------------------------------------------------------------------ EWC
 def _ewc_policies(run_dir: Path, n: int):
     cfg = compose(["env=highway", "method=ewc"])
@@ -217,7 +238,8 @@ def ewc_floor(run: str, *specs: str) -> None:
               f"{new} MSE {mse(net, test[new]):.4f}, loss_ewc {stats.get('loss_ewc', 0):.4f}", flush=True)
 
 
-COMMANDS = {"imitation": imitation, "recogniser": recogniser, "gate": gate, "ewc-anatomy": ewc_anatomy,
+COMMANDS = {"imitation": imitation, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
+            "ewc-anatomy": ewc_anatomy,
             "ewc-floor": ewc_floor}
 
 if __name__ == "__main__":
