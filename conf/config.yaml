@@ -100,6 +100,7 @@ continual:
   # DAgger (mope/dagger.py): after a task's training, `rounds` times, the learner drives `episodes`
   # train-seed episodes of the task's scenario, the task's expert labels every state it visited,
   # those rows join the task's data and the learner trains `steps` more steps (0 rounds: off).
+  # Every method; the task stream only (case generalization aggregates in its own iterations).
   dagger:
     rounds: 0
     episodes: 20
