@@ -72,20 +72,18 @@ def check_continual_config(cfg: DictConfig) -> None:
             f"got {c.weight_decay!r}; it must be a number >= 0")
     require(c.grad_clip is None or (number(c.grad_clip) and c.grad_clip > 0), "continual.grad_clip",
             f"got {c.grad_clip!r}; it must be a number > 0 (the largest gradient norm) or null (no clipping)")
-    check_choice(c.get("lr_schedule", "constant"), LR_SCHEDULES, "continual.lr_schedule")
-    require(number(c.get("lr_final_ratio", 0.01)) and 0 <= c.get("lr_final_ratio", 0.01) <= 1, "continual.lr_final_ratio",
-            f"got {c.get('lr_final_ratio')!r}; it must be a number in [0, 1] (the last rate / continual.lr)")
-    if c.get("dagger") is not None:
-        check_dagger_config(c.dagger)
-    v = c.get("validation")
-    if v is not None:
-        require(number(v.fraction) and 0 <= v.fraction < 1, "continual.validation.fraction",
-                f"got {v.fraction!r}; it must be in [0, 1) (the share of each dataset's episodes held out; 0: none)")
-        require(isinstance(v.every, int) and not isinstance(v.every, bool) and v.every > 0, "continual.validation.every",
-                f"got {v.every!r}; it must be a positive integer (steps between two validations)")
-        check_choice(v.tasks, ("current", "seen"), "continual.validation.tasks")
-        require(not v.keep_best or v.fraction > 0, "continual.validation.keep_best",
-                "needs held-out data: set continual.validation.fraction > 0 too")
+    check_choice(c.lr_schedule, LR_SCHEDULES, "continual.lr_schedule")
+    require(number(c.lr_final_ratio) and 0 <= c.lr_final_ratio <= 1, "continual.lr_final_ratio",
+            f"got {c.lr_final_ratio!r}; it must be a number in [0, 1] (the last rate / continual.lr)")
+    check_dagger_config(c.dagger)
+    v = c.validation
+    require(number(v.fraction) and 0 <= v.fraction < 1, "continual.validation.fraction",
+            f"got {v.fraction!r}; it must be in [0, 1) (the share of each dataset's episodes held out; 0: none)")
+    require(isinstance(v.every, int) and not isinstance(v.every, bool) and v.every > 0, "continual.validation.every",
+            f"got {v.every!r}; it must be a positive integer (steps between two validations)")
+    check_choice(v.tasks, ("current", "seen"), "continual.validation.tasks")
+    require(not v.keep_best or v.fraction > 0, "continual.validation.keep_best",
+            "needs held-out data: set continual.validation.fraction > 0 too")
     require(isinstance(c.eval.episodes, int) and c.eval.episodes >= 0, "continual.eval.episodes",
             f"got {c.eval.episodes!r}; it must be an integer >= 0")
     require(isinstance(c.eval.num_workers, int) and not isinstance(c.eval.num_workers, bool) and c.eval.num_workers >= 0,
@@ -202,8 +200,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> ContinualRun:
     start = ckpts.last_finished(len(tasks)) + 1
     state = ckpts.load(start - 1, identity) if start > 0 else None
 
-    v = cfg.continual.get("validation")
-    datasets, held_out = make_split_datasets(cfg, tasks, float(v.fraction) if v is not None else 0.0)
+    datasets, held_out = make_split_datasets(cfg, tasks, float(cfg.continual.validation.fraction))
     obs_dim, action_dim = datasets[0]["observation"].shape[-1], datasets[0]["action"].shape[-1]
     policy, method, replay = make_policy(cfg, obs_dim, action_dim), make_method(cfg), make_replay(cfg)
     logger = make_logger(cfg, out, exp_name=f"{cfg.method.name}")
@@ -248,7 +245,7 @@ def resume(run: ContinualRun, state: dict) -> None:
     run.R_init = None if prev.initial is None else np.asarray(prev.initial["success"], dtype=float)
     for t in range(start):  # a task's DAgger rows are part of its data (and of the reservoir)
         if dagger_path(run.out, t).is_file():
-            run.datasets[t] = torch.cat([run.datasets[t][:], load_rows(dagger_path(run.out, t))])
+            run.datasets[t] = torch.cat([run.datasets[t], load_rows(dagger_path(run.out, t))])
     restore_data_state(run.method, run.replay, list(enumerate(run.datasets[:start])), state.get("replay"))
     print(f"resuming {run.out} at task {start} ({run.tasks[start] if start < len(run.tasks) else 'done'})")
 
@@ -272,9 +269,8 @@ def train_task(run: ContinualRun, t: int, runner: EpisodeRunner | None = None) -
     Returns:
         The task's row of ``task_stats``: ``{"task": name, steps, losses…}``.
     """
-    d = run.cfg.continual.get("dagger")
     aggregate = on_aggregated = None
-    if runner is not None and d is not None and int(d.rounds) > 0:
+    if runner is not None and int(run.cfg.continual.dagger.rounds) > 0:
         spec = scenario_from_config(run.cfg, run.tasks[t])
         aggregate = make_aggregator(run.cfg, spec, t, runner)
         on_aggregated = lambda rows: save_rows(dagger_path(run.out, t), rows)  # noqa: E731

@@ -70,7 +70,7 @@ def load_rows(path: Path) -> TensorDict:
     return TensorDict({k: data[k] for k in _KEYS}, batch_size=[n])
 
 
-def make_aggregator(cfg: DictConfig, spec: ScenarioSpec, t: int, runner: Any, out: Path | None = None
+def make_aggregator(cfg: DictConfig, spec: ScenarioSpec, t: int, runner: Any
                     ) -> Callable[[Any, Any, int], tuple[TensorDict, dict]]:
     """``aggregate(policy, method, round) -> (rows, info)`` for task ``t`` on ``spec``: the learner's
     rollouts on :func:`dagger_seeds`, labelled by the task's expert (``dataset.expert``).
@@ -93,8 +93,8 @@ def make_aggregator(cfg: DictConfig, spec: ScenarioSpec, t: int, runner: Any, ou
                                  split="train", progress=bool(cfg.continual.progress), desc=f"dagger {spec.name} {round_}")
         finally:
             policy.train()
-        obs = [torch.as_tensor(np.asarray(r.observations), dtype=torch.float32) for r in results if r.observations is not None]
-        obs = torch.cat([o for o in obs if len(o)]) if obs else torch.zeros(0)
+        seen = [torch.as_tensor(np.asarray(r.observations), dtype=torch.float32) for r in results if r.observations is not None]
+        obs = torch.cat([o for o in seen if len(o)]) if any(len(o) for o in seen) else torch.zeros(0)
         rows = labeler.label(obs) if len(obs) else TensorDict({}, batch_size=[0])
         info = {"round": round_, "episodes": len(results), "rows": int(len(obs)),
                 "learner_success": float(np.mean([r.success for r in results])) if results else None}

@@ -98,8 +98,7 @@ def held_out_losses(policy: nn.Module, method: Any, held: Sequence[tuple[str, Te
     policy's action on each held-out set (its first ``max_rows`` rows), in eval mode, no gradients."""
     from mope.cl_baselines.train import forward
 
-    sets = [(name, data[:max_rows].to_tensordict() if hasattr(data, "to_tensordict") else data[:max_rows])
-            for name, data in held]
+    sets = [(name, data[:max_rows].to_tensordict()) for name, data in held]
 
     @torch.no_grad()
     def validate() -> dict[str, float]:
@@ -219,8 +218,8 @@ def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, met
             logged as ``val/loss_bc/<name>`` (``continual.validation``); ``val/loss_bc`` is this
             task's (``validation.tasks=current``) or the mean over all of them (``seen``).
         aggregate: ``continual.dagger``'s round (:func:`mope.dagger.make_aggregator`): after the task's
-            training, ``rounds`` times, the learner's states labelled by the expert join ``data`` and
-            the learner trains ``dagger.steps`` more steps; ``None``: no aggregation.
+            training, ``dagger.rounds`` times, the learner's states labelled by the expert join ``data``
+            and the learner trains ``dagger.steps`` more steps; ``None``: no aggregation.
         on_aggregated: called with all aggregated rows once the rounds are done (the loop saves them).
 
     Returns:
@@ -234,46 +233,37 @@ def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, met
         current = replay.task_buffer(t, data)
         policy = method.before_task(t, policy)
         source = method.train_data(t, current, replay.history if len(replay.history) else None)
-        v = c.get("validation")
+        v = c.validation
         held = [(n, d) for n, d in held_out if len(d)]
-        validate = None
-        if held and v is not None and float(v.fraction) > 0:
-            validate = held_out_losses(policy, method, held, str(v.get("tasks", "current")))
-        done = [0]  # steps so far in this task: the logger's x axis goes on across DAgger rounds
+        validate = held_out_losses(policy, method, held, str(v.tasks)) if held and float(v.fraction) > 0 else None
 
-        def fit(source, steps: int) -> dict:
-            offset = done[0]
+        def fit(source, steps: int, offset: int) -> dict:
+            # offset: steps already taken in this task, so the logger's x axis goes on across DAgger rounds
             log = None if log_fn is None else (lambda step, values: log_fn(offset + step, values))
             try:
-                out = fit_task(policy, method, source, steps=steps, batch_size=int(c.batch_size),
+                return fit_task(policy, method, source, steps=steps, batch_size=int(c.batch_size),
                                 lr=float(c.lr), weight_decay=float(c.weight_decay),
                                 grad_clip=None if c.grad_clip is None else float(c.grad_clip),
-                                log_every=int(c.log_every), log_fn=log,
-                                lr_schedule=str(c.get("lr_schedule", "constant")),
-                                lr_final_ratio=float(c.get("lr_final_ratio", 0.01)),
-                                validate=validate, validate_every=int(v.every) if v is not None else 500,
-                                keep_best=bool(v.keep_best) if v is not None else False)
+                                log_every=int(c.log_every), log_fn=log, lr_schedule=str(c.lr_schedule),
+                                lr_final_ratio=float(c.lr_final_ratio), validate=validate,
+                                validate_every=int(v.every), keep_best=bool(v.keep_best))
             except TrainingError as err:
                 raise TrainingError(f"task {t}: {err}") from err
-            done[0] += int(out["steps"] + out["extra_steps"])
-            return out
 
-        stats = fit(source, int(c.steps_per_task))
-        d = c.get("dagger")
-        if aggregate is not None and d is not None and int(d.rounds) > 0:
+        stats = fit(source, int(c.steps_per_task), 0)
+        if aggregate is not None:
             rounds, added = [], []
-            for k in range(int(d.rounds)):
+            for k in range(int(c.dagger.rounds)):
                 rows, info = aggregate(policy, method, k)
                 if len(rows):
                     added.append(rows.select(*TRAIN_KEYS))
                     data = torch.cat([data.select(*TRAIN_KEYS), added[-1]])
                     current = replay.task_buffer(t, data)
                     source = method.train_data(t, current, replay.history if len(replay.history) else None)
-                    more = fit(source, int(d.steps))
-                    stats.update({k2: v2 for k2, v2 in more.items() if k2 not in ("steps", "extra_steps", "seconds")})
-                    stats["steps"] += more["steps"]
-                    stats["extra_steps"] += more["extra_steps"]
-                    stats["seconds"] += more["seconds"]
+                    more = fit(source, int(c.dagger.steps), int(stats["steps"] + stats["extra_steps"]))
+                    totals = {key: stats[key] + more[key] for key in ("steps", "extra_steps", "seconds")}
+                    stats.update(more)
+                    stats.update(totals)
                 rounds.append(info)
             stats["dagger_rows"] = sum(len(a) for a in added)
             stats["dagger_learner_success"] = [r["learner_success"] for r in rounds]

@@ -69,6 +69,13 @@ def test_a_changed_config_does_not_resume_into_an_old_folder(tmp_path, random_ex
     ("tasks.order=[circular,circular]", "tasks.order"),
     ("continual.steps_per_task=0", "continual.steps_per_task"),
     ("continual.eval.scenarios=[nowhere]", "continual.eval.scenarios"),
+    # the imitation levers (tests/test_training_levers.py)
+    ("continual.validation.fraction=1.5", "continual.validation.fraction"),
+    ("continual.lr_schedule=linear", "continual.lr_schedule"),
+    ("continual.validation.keep_best=true", "continual.validation.keep_best"),
+    ("continual.validation.tasks=all", "continual.validation.tasks"),
+    ("continual.dagger.rounds=-1", "continual.dagger.rounds"),
+    ("continual.dagger.episodes=0", "continual.dagger.episodes"),
 ])
 def test_bad_continual_config_names_the_key(tmp_path, random_experts, override, key):
     with pytest.raises(ConfigError, match=f"`{key}`"):

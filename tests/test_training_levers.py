@@ -133,19 +133,6 @@ def test_continual_run_logs_validation_per_scenario_and_holds_episodes_out(tmp_p
     assert all(math.isfinite(s["best_val_loss_bc"]) for s in (first, second))
 
 
-@pytest.mark.parametrize("override, key", [
-    ("continual.validation.fraction=1.5", "continual.validation.fraction"),
-    ("continual.lr_schedule=linear", "continual.lr_schedule"),
-    ("continual.validation.keep_best=true", "continual.validation.keep_best"),
-    ("continual.validation.tasks=all", "continual.validation.tasks"),
-])
-def test_bad_lever_settings_name_their_key(tmp_path, toy_expert, override, key):
-    from mope.run import run
-
-    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        run(toy(tmp_path, toy_expert, override))
-
-
 # ------------------------------------------------------------------------------------------ DAgger
 def _untimed(results: dict) -> dict:
     from test_reliability import untimed
@@ -185,12 +172,3 @@ def test_dagger_rows_are_part_of_the_task_on_resume(tmp_path, toy_expert):
     (out / "checkpoints" / "task_1.pt").unlink()
     (out / "dagger" / "task_0.pt").unlink()  # the control: without task 0's rows the reservoir differs
     assert _untimed(run(cfg)) != _untimed(unbroken)
-
-
-def test_bad_dagger_settings_name_their_key(tmp_path, toy_expert):
-    from mope.run import run
-
-    for override, key in [("continual.dagger.rounds=-1", "continual.dagger.rounds"),
-                          ("continual.dagger.episodes=0", "continual.dagger.episodes")]:
-        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-            run(toy(tmp_path, toy_expert, override))

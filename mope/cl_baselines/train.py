@@ -136,6 +136,8 @@ def fit_task(
     params = [p for p in policy.parameters() if p.requires_grad]
     require(len(params) > 0, "policy", "no trainable parameters (was everything frozen?)")
     optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+    schedule = None if lr_schedule == "constant" else torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: lr_at(step, steps, 1.0, lr_schedule, lr_final_ratio))
     window: dict[str, list[float]] = defaultdict(list)
     last: dict[str, float] = {}
     state = {"step": 0}
@@ -154,9 +156,6 @@ def fit_task(
 
     def train_steps(n: int) -> None:
         for _ in range(n):
-            if lr_schedule != "constant":
-                for group in optimizer.param_groups:
-                    group["lr"] = lr_at(state["step"], steps, lr, lr_schedule, lr_final_ratio)
             batch = data_source.sample(batch_size)
             output = forward(policy, batch)
             losses = {**method.loss(batch, output, policy), **method.extra_losses(batch, policy, output)}
@@ -174,6 +173,8 @@ def fit_task(
             if grad_clip is not None:
                 torch.nn.utils.clip_grad_norm_(params, grad_clip)
             optimizer.step()
+            if schedule is not None:
+                schedule.step()
             state["step"] += 1
             for k, v in values.items():
                 window[k].append(v)
