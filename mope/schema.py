@@ -119,6 +119,7 @@ class DemonstrationsSchema:
     bc_weight: float = 0.0
     source: str = "scripted"
     bc_decay_updates: int = 0
+    ratio: float = 0.0
 
 
 @dataclass
@@ -138,6 +139,7 @@ class ExpertSchema:
     tau: float = 0.005
     alpha_init: float = 1.0
     target_entropy: Any = "auto"  # "auto" or a number (the trainer's check judges it)
+    critic_layer_norm: bool = False
     update: str = "fused"
     eval: ExpertEvalEverySchema = field(default_factory=ExpertEvalEverySchema)
     init_policy: Optional[str] = None

@@ -29,14 +29,19 @@ def test_toy_env_specs():
     assert env.observation_spec["observation"].shape == (6,)
 
 
-def test_fused_losses_equal_sacloss():
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_fused_losses_equal_sacloss(layer_norm):
     cfg = compose(["expert.hidden=[32,32]"]).expert
     spec = Bounded(-1.0, 1.0, shape=(2,))
     torch.manual_seed(0)
     actor = make_actor(5, spec, [32, 32])
-    loss, _ = make_loss(actor, make_qvalue(5, 2, [32, 32]), spec, cfg)
+    loss, _ = make_loss(actor, make_qvalue(5, 2, [32, 32], layer_norm=layer_norm), spec, cfg)
     with torch.no_grad():
         loss.log_alpha.fill_(-0.7)
+        if layer_norm:  # LayerNorm's affine parameters away from (1, 0), different in the two critics
+            for k, v in loss.qvalue_network_params.items(True, True):
+                if v.dim() == 2 and v.shape[-1] == 32 and "1" in k or "4" in k:
+                    v.copy_(torch.randn_like(v))
     b = 64
     batch = TensorDict(observation=torch.rand(b, 5), action=torch.rand(b, 2) * 2 - 1,
                        next=TensorDict(observation=torch.rand(b, 5), reward=torch.randn(b, 1),
@@ -175,6 +180,66 @@ def test_bc_term_pulls_the_mean_action_to_the_demonstrations_and_resumes_exactly
     upd.load_bc_state(state)
     assert torch.equal(upd._bc_loss().detach(), a)
     assert isinstance(target, SoftUpdate)
+
+
+def test_symmetric_demonstration_sampling_and_exact_resume(tmp_path, monkeypatch):
+    """``demonstrations.ratio``: that share of every batch comes from the demonstrations (kept in their
+    own buffer, never in the online one), with LayerNorm critics; a resume after a kill continues
+    with the same losses (the demonstrations are rebuilt and their sampler's state restored)."""
+    def fake_demos(cfg, episodes, seed, policy_path=None):
+        n = 300
+        td = TensorDict(observation=torch.full((n, 4), 9.0), action=torch.zeros(n, 1),
+                        next=TensorDict(observation=torch.full((n, 4), 9.0), reward=torch.ones(n, 1),
+                                        terminated=torch.zeros(n, 1, dtype=torch.bool),
+                                        done=torch.zeros(n, 1, dtype=torch.bool), batch_size=[n]), batch_size=[n])
+        return td, {"episodes": episodes, "frames": n, "success": 1.0}
+
+    monkeypatch.setattr(trainer, "scripted_demonstrations", fake_demos)
+    common = ["expert.frames=1500", "expert.checkpoint_every_frames=1000", "expert.eval.episodes=0",
+              "expert.hidden=[32,32]", "expert.batch_size=64", "expert.demonstrations.episodes=3",
+              "expert.demonstrations.ratio=0.25", "expert.critic_layer_norm=true"]
+    shares, recorded = [], []
+    original_update = SACUpdater.update
+
+    def recording_update(self, batch):
+        shares.append(int((batch["observation"] == 9.0).all(-1).sum()))
+        out = original_update(self, batch)
+        recorded.append(float(out["loss_qvalue"]) + float(out["loss_actor"]))
+        return out
+
+    monkeypatch.setattr(SACUpdater, "update", recording_update)
+    run(toy_cfg(tmp_path / "a", *common))
+    assert len(shares) > 500 and set(shares) == {16}  # 0.25 of 64, in every batch
+    uninterrupted = list(recorded)
+    state = torch.load(tmp_path / "a" / "expert" / "checkpoint" / "state.pt", weights_only=True)
+    assert "demo_rng" in state
+    assert any("norm" in type(m).__name__.lower() for m in torch.nn.Module.modules(
+        make_qvalue(4, 1, [32, 32], layer_norm=True)))
+
+    original_publish = trainer.publish_dir
+
+    def publish_then_die(tmp, final):
+        original_publish(tmp, final)
+        raise KeyboardInterrupt
+
+    recorded.clear()
+    monkeypatch.setattr(trainer, "publish_dir", publish_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        run(toy_cfg(tmp_path / "b", *common))
+    state = torch.load(tmp_path / "b" / "expert" / "checkpoint" / "state.pt", weights_only=True)
+    done, pending = state["counters"]["updates"], state["counters"]["pending_updates"]
+    assert recorded == uninterrupted[:done] and pending > 0
+    recorded.clear()
+    monkeypatch.setattr(trainer, "publish_dir", original_publish)
+    run(toy_cfg(tmp_path / "b", *common))
+    # the updates due at the checkpoint replay exactly (their demonstration rows included); after
+    # them the simulator restarts its episode, as in every resume
+    assert recorded[:pending] == uninterrupted[done:done + pending]
+    with pytest.raises(ConfigError, match=r"expert\.demonstrations\.ratio"):
+        trainer.check_expert_config(toy_cfg(tmp_path, "expert.demonstrations.ratio=0.5").expert)
+    with pytest.raises(ConfigError, match=r"expert\.demonstrations\.ratio"):
+        trainer.check_expert_config(toy_cfg(tmp_path, "expert.demonstrations.episodes=3",
+                                            "expert.demonstrations.ratio=1.0").expert)
 
 
 def test_bc_weight_needs_demonstrations(tmp_path):

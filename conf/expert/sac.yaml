@@ -20,6 +20,9 @@ tau: 0.005
 alpha_init: 1.0
 # "auto" = -|A| (from the action spec), or a number.
 target_entropy: auto
+# A LayerNorm after every hidden layer of the critics (RLPD, Ball et al. 2023; with
+# demonstrations.ratio it keeps the critics from extrapolating wildly off the data).
+critic_layer_norm: false
 # Update path: fused (SACLoss's losses on plain tensors, twin Q as one ensemble; faster) or sacloss.
 update: fused
 # Evaluation on the scenario's held-out eval seeds (deterministic actions).
@@ -48,6 +51,9 @@ demonstrations:
   # Anneal bc_weight linearly to 0 over this many actor updates (after any critic pre-training;
   # 0: a fixed weight).
   bc_decay_updates: 0
+  # Share of every batch drawn from the demonstrations, kept in their own buffer for the whole run
+  # (RLPD's symmetric sampling: 0.5). 0: the demonstrations are ordinary replay data and age out.
+  ratio: 0.0
 checkpoint_every_frames: 10000
 log_every_frames: 1000
 # Episodes in the rolling train/success and train/return.

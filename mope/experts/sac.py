@@ -87,10 +87,20 @@ class ActorHead:
         return self.distribution(*self.net(obs)).deterministic_sample
 
 
-def make_qvalue(obs_dim: int, act_dim: int, hidden: list[int], activation: str = "relu") -> ValueOperator:
-    """One critic ``(observation, action) -> state_action_value``; ``SACLoss`` makes the twin."""
+def make_qvalue(obs_dim: int, act_dim: int, hidden: list[int], activation: str = "relu",
+                layer_norm: bool = False) -> ValueOperator:
+    """One critic ``(observation, action) -> state_action_value``; ``SACLoss`` makes the twin.
+
+    Args:
+        layer_norm: a LayerNorm after every hidden linear layer, before its activation (RLPD, Ball
+            et al. 2023: it bounds the critic's extrapolation to actions the data never showed,
+            which is what lets a critic learn from demonstrations without the actor chasing its
+            errors off them).
+    """
+    norm = dict(norm_class=nn.LayerNorm, norm_kwargs=[{"normalized_shape": h} for h in hidden]) if layer_norm else {}
     return ValueOperator(
-        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(hidden), activation_class=ACTIVATIONS[activation]),
+        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(hidden), activation_class=ACTIVATIONS[activation],
+            **norm),
         in_keys=["observation", "action"],
     )
 
@@ -120,15 +130,19 @@ def make_optimizer(loss: SACLoss, cfg: Any) -> torch.optim.Adam:
 
 
 def _layers(params: TensorDictBase, module: nn.Sequential, prefix: tuple[str, ...]) -> list:
-    """``module``'s children as ``("linear", weight, bias)`` (read from ``params``) or ``("fn", child)``."""
+    """``module``'s children as ``("linear", weight, bias)`` / ``("norm", weight, bias, eps)`` (read
+    from ``params``) or ``("fn", child)``."""
     out = []
     for name, child in module.named_children():
         if isinstance(child, nn.Linear):
             out.append(("linear", params.get(prefix + (name, "weight")), params.get(prefix + (name, "bias"))))
+        elif isinstance(child, nn.LayerNorm):
+            out.append(("norm", params.get(prefix + (name, "weight")), params.get(prefix + (name, "bias")), child.eps))
         elif isinstance(child, (nn.ReLU, nn.Tanh, nn.ELU, nn.SiLU, nn.Identity)):
             out.append(("fn", child))
         else:
-            raise TypeError(f"the fused SAC update supports Linear + activation critics, not {type(child).__name__}; "
+            raise TypeError(f"the fused SAC update supports Linear, LayerNorm and activation layers in the critics, "
+                            f"not {type(child).__name__}; "
                             "use expert.update=sacloss")
     return out
 
@@ -139,9 +153,12 @@ def _ensemble_forward(layers: list, x: torch.Tensor, detach: bool = False) -> to
         if kind == "fn":
             x = rest[0](x)
             continue
-        w, b = rest
+        w, b = rest[:2]
         if detach:
             w, b = w.detach(), b.detach()
+        if kind == "norm":  # per-member affine LayerNorm: w, b are [E, H]
+            x = torch.nn.functional.layer_norm(x, x.shape[-1:], eps=rest[2]) * w.unsqueeze(-2) + b.unsqueeze(-2)
+            continue
         if x.dim() == 2:
             x = torch.matmul(x, w.transpose(1, 2)) + b.unsqueeze(1)
         else:

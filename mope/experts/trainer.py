@@ -73,6 +73,13 @@ def check_expert_config(ex: Any) -> None:
             "expert.demonstrations.bc_decay_updates", f"got {decay!r}; it must be an integer >= 0 (0: fixed weight)")
     require(not bc or ex.demonstrations.episodes > 0, "expert.demonstrations.bc_weight",
             "a behaviour-cloning weight needs demonstrations: set expert.demonstrations.episodes > 0")
+    ratio = ex.demonstrations.get("ratio", 0.0)
+    require(isinstance(ratio, (int, float)) and not isinstance(ratio, bool) and 0 <= ratio < 1,
+            "expert.demonstrations.ratio", f"got {ratio!r}; it must be a number in [0, 1) (RLPD's symmetric sampling: 0.5)")
+    require(not ratio or ex.demonstrations.episodes > 0, "expert.demonstrations.ratio",
+            "a demonstration share of the batch needs demonstrations: set expert.demonstrations.episodes > 0")
+    ln = ex.get("critic_layer_norm", False)
+    require(isinstance(ln, bool), "expert.critic_layer_norm", f"got {ln!r}; it must be true or false")
     require(ex.frames >= ex.warmup_frames, "expert.frames",
             f"{ex.frames} is less than expert.warmup_frames={ex.warmup_frames}; training would never start")
     require(ex.buffer_size >= ex.batch_size, "expert.buffer_size", f"{ex.buffer_size} < expert.batch_size={ex.batch_size}")
@@ -112,10 +119,10 @@ def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
     demos = sac.get("demonstrations") or {}
     if not demos.get("bc_weight"):
         demos.pop("bc_weight", None)  # off: the identity of runs from before the key existed
-    for key, off in (("source", "scripted"), ("bc_decay_updates", 0)):  # defaults: the identity of older runs
+    for key, off in (("source", "scripted"), ("bc_decay_updates", 0), ("ratio", 0.0)):  # defaults: older runs' identity
         if demos.get(key, off) == off:
             demos.pop(key, None)
-    for key in ("init_policy", "critic_pretrain_updates"):  # off: the same identity as before the keys existed
+    for key in ("init_policy", "critic_pretrain_updates", "critic_layer_norm"):  # off: the same identity as before the keys existed
         if not sac.get(key):
             sac.pop(key, None)
     if sac.get("init_policy"):
@@ -164,10 +171,17 @@ def evaluate(policy, env, episodes: int, seed: int, max_steps: int) -> dict[str,
 
 # ----------------------------------------------------------------------------------- building blocks
 def make_replay_buffer(ex: Any):
-    """A uniform ``TensorDictReplayBuffer`` on a ``LazyTensorStorage`` of ``expert.buffer_size``."""
+    """A uniform ``TensorDictReplayBuffer`` on a ``LazyTensorStorage`` of ``expert.buffer_size``; its
+    batch is ``expert.batch_size`` less the demonstrations' share (``demonstrations.ratio``)."""
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-    return TensorDictReplayBuffer(storage=LazyTensorStorage(int(ex.buffer_size)), batch_size=int(ex.batch_size))
+    batch = int(ex.batch_size) - demo_rows(ex)
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(int(ex.buffer_size)), batch_size=batch)
+
+
+def demo_rows(ex: Any) -> int:
+    """Rows of every batch drawn from the demonstration buffer (``demonstrations.ratio`` of it)."""
+    return int(round(float(ex.demonstrations.get("ratio", 0.0)) * int(ex.batch_size)))
 
 
 def make_collector(cfg: DictConfig, policy, total_frames: int, random_frames: int, seed: int):
@@ -253,7 +267,8 @@ class ExpertTraining:
         self.actor = make_actor(self.obs_dim, self.action_spec, list(ex.hidden), ex.activation)
         if ex.get("init_policy"):
             warm_start_actor(self.actor, ex.init_policy, self.obs_dim, list(ex.hidden))
-        qvalue = make_qvalue(self.obs_dim, int(self.action_spec.shape[-1]), list(ex.hidden), ex.activation)
+        qvalue = make_qvalue(self.obs_dim, int(self.action_spec.shape[-1]), list(ex.hidden), ex.activation,
+                             layer_norm=bool(ex.get("critic_layer_norm", False)))
         self.loss, target_updater = make_loss(self.actor, qvalue, self.action_spec, ex)
         self.optimizer = make_optimizer(self.loss, ex)
         self.updater = SACUpdater(self.loss, self.actor, target_updater, self.optimizer, ex["update"])
@@ -275,6 +290,11 @@ class ExpertTraining:
         self.critic_pretrain = int(ex.get("critic_pretrain_updates", 0))
         self.bc_weight = float(ex.demonstrations.get("bc_weight", 0.0))
         self.bc_decay = int(ex.demonstrations.get("bc_decay_updates", 0))
+        #: RLPD's symmetric sampling: this share of every batch comes from the demonstrations, which
+        #: stay in their own buffer for the whole run (0: they are ordinary replay data and age out).
+        self.demo_ratio = float(ex.demonstrations.get("ratio", 0.0))
+        self.demos: TensorDictBase | None = None
+        self.demo_gen: torch.Generator | None = None
 
     # --- start ----------------------------------------------------------------------------
     def resume(self) -> None:
@@ -306,12 +326,19 @@ class ExpertTraining:
         the same episodes, so a resumed run rebuilds the BC pairs exactly."""
         ex = self.ex
         episodes = int(ex.demonstrations.episodes)
-        if episodes <= 0 or not (self.rng_state is None or self.bc_weight > 0):
+        if episodes <= 0 or not (self.rng_state is None or self.bc_weight > 0 or self.demo_ratio > 0):
             return
         by_actor = ex.demonstrations.get("source", "scripted") == "init_policy"
         demos, stats = scripted_demonstrations(self.cfg, episodes, self.seed + 10_000_019,
                                                policy_path=ex.init_policy if by_actor else None)
-        if self.rng_state is None:
+        if self.demo_ratio > 0:
+            self.demos = demos.select(*BATCH_KEYS)
+            self.demo_gen = torch.Generator().manual_seed(self.seed + 11)
+            if self.saved is not None and self.saved.get("demo_rng") is not None:
+                self.demo_gen.set_state(self.saved["demo_rng"])
+            print(f"demonstration buffer: {stats['frames']} {'actor' if by_actor else 'scripted'} frames "
+                  f"({episodes} episodes, success {stats['success']:.2f}), {self.demo_ratio:.0%} of every batch")
+        elif self.rng_state is None:
             self.rb.extend(demos)
             print(f"replay buffer seeded with {stats['frames']} {'actor' if by_actor else 'scripted'} frames "
                   f"({episodes} episodes, success {stats['success']:.2f})")
@@ -340,6 +367,7 @@ class ExpertTraining:
             "counters": {**self.counters, "pending_updates": int(pending)}, "window": [list(r) for r in self.window],
             "eval_history": json.dumps(self.eval_history), "torch_rng": torch.get_rng_state(),
             **({"bc_rng": self.updater.bc_state()} if self.updater.bc is not None else {}),
+            **({"demo_rng": self.demo_gen.get_state()} if self.demo_gen is not None else {}),
         }, tmp / STATE_FILE)
         publish_dir(tmp, self.ckpt_dir)
         self.write_policy()
@@ -361,8 +389,16 @@ class ExpertTraining:
             if self.updater.bc is not None and self.bc_decay > 0:
                 done = max(0, self.counters["updates"] - self.critic_pretrain)
                 self.updater.bc["weight"] = self.bc_weight * max(0.0, 1.0 - done / self.bc_decay)
-            self.means.add(self.updater.update(self.rb.sample()))
+            self.means.add(self.updater.update(self.sample_batch()))
             self.counters["updates"] += 1
+
+    def sample_batch(self) -> TensorDictBase:
+        """A replay batch; with ``expert.demonstrations.ratio`` > 0, that share of it drawn
+        uniformly from the demonstrations and the rest from the online buffer."""
+        if self.demos is None:
+            return self.rb.sample()
+        idx = torch.randint(self.demos.shape[0], (demo_rows(self.ex),), generator=self.demo_gen)
+        return torch.cat([self.rb.sample().select(*BATCH_KEYS), self.demos[idx]], 0)
 
     def run_eval(self) -> None:
         """Held-out evaluation of the actor; keeps ``policy_best.pt`` and a snapshot per evaluation."""
