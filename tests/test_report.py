@@ -195,6 +195,11 @@ def test_experiment_sweeps_expand_to_methods_times_seeds(experiment, methods, co
 def test_experiment_budgets_and_task_order_sweep():
     full = compose(["+experiment=scenario_adaptation"])
     assert full.continual.steps_per_task == 5000 and full.continual.eval.episodes == 20
+    assert full.continual.eval.final_episodes == 50  # Table 1's row (issue #13)
+    # `-m` alone runs five seeds of every method
+    jobs = sweep_jobs("+experiment=scenario_adaptation")
+    assert len(jobs) == 7 * 5 and {o for job in jobs for o in job if o.startswith("seed=")} == {
+        f"seed={s}" for s in range(5)}
     assert full.dataset.transitions == 50000 and list(full.tasks.order) == TASKS
     quick = compose(["+experiment=scenario_adaptation_quick"])
     assert quick.continual.steps_per_task < full.continual.steps_per_task

@@ -24,5 +24,11 @@ continual:
   log_every: 50
   eval:
     episodes: 5
+    final_episodes: null
     # One simulator per job: two parallel jobs fill the two cores.
     num_workers: 0
+
+hydra:
+  sweeper:
+    params:
+      seed: 0,1,2
