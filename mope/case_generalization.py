@@ -60,7 +60,7 @@ from mope.experts.checkpoint import file_sha256
 from mope.experts.labelers import LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, aggregate, shipped_paths
 from mope.io import atomic_write, atomic_write_text
 from mope.results import (CHECKPOINTS_DIR, OUTCOMES, RESULTS_FILE, Checkpoints, Results, check_same_run,
-                          learner_identity, load_checkpoint, output_dir)
+                          dataset_keys, learner_identity, load_checkpoint, output_dir)
 from mope.seeding import seeded
 from mope.stream_state import make_method, make_replay, policy_state, replay_state, restore_data_state, restore_policy
 from mope.stream_steps import PolicyActor, evaluate, learn_task, make_datasets
@@ -229,10 +229,11 @@ _TRAIN_KEYS = ("observation", "action", "action_loc", "action_scale")
 
 def case_identity(cfg: DictConfig, spec: ScenarioSpec) -> dict[str, Any]:
     """What decides a case-generalization run's results: the stream, the case scenario, the learner
-    (:func:`mope.results.learner_identity`), ``case_generalization`` (but ``renders``), the labeler's
+    (:func:`mope.results.learner_identity`), the stream's dataset keys, ``case_generalization`` (but ``renders``), the labeler's
     files (by sha256), the env and the seed."""
     cg = cfg.case_generalization
     return {"stream": list(cfg.tasks.order), "scenario": spec.to_dict(), **learner_identity(cfg),
+            "datasets": dataset_keys(cfg, cfg.tasks.order),
             "case_generalization": {k: v for k, v in to_container(cg).items() if k not in ("renders",)},
             "labeler_sha256": {k: file_sha256(v) for k, v in labeler_paths(cfg).items()},
             "env": to_container(cfg.env), "seed": int(cfg.seed)}

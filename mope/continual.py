@@ -38,7 +38,7 @@ from mope.eval import EpisodeRunner
 from mope.io import atomic_write_text
 from mope.metrics import cl_metrics, format_matrix, matrix_csv
 from mope.results import (CHECKPOINTS_DIR, OUTCOMES, RESULTS_FILE, Checkpoints, Results, check_same_run,
-                          learner_identity, matrix_array, matrix_rows, output_dir)
+                          dataset_keys, learner_identity, matrix_array, matrix_rows, output_dir)
 from mope.seeding import seeded
 from mope.stream_state import (make_method, make_policy, make_replay, policy_state, replay_state, restore_data_state,
                                restore_policy)
@@ -111,10 +111,12 @@ def eval_episodes(c: DictConfig, last: bool) -> int:
 
 def continual_identity(cfg: DictConfig) -> dict[str, Any]:
     """What decides a scenario-adaptation run's results: the stream, the evaluation scenarios, the
-    learner (:func:`mope.results.learner_identity`), the env and the seed."""
+    learner (:func:`mope.results.learner_identity`), each task's dataset (its key: the dataset
+    settings, scenario, env and expert), the env and the seed."""
     c = cfg.continual
     return {"tasks": list(cfg.tasks.order), "eval": list(c.eval.scenarios or cfg.tasks.order),
-            **learner_identity(cfg), "env": to_container(cfg.env), "seed": int(cfg.seed)}
+            **learner_identity(cfg), "datasets": dataset_keys(cfg, cfg.tasks.order),
+            "env": to_container(cfg.env), "seed": int(cfg.seed)}
 
 
 # ------------------------------------------------------------------------------------- the loop
@@ -152,6 +154,8 @@ class ContinualRun:
 
     def results(self, complete: bool) -> Results:
         """The results record of the run as it stands (``complete``: the stream is done)."""
+        from mope.experts.datasets import expert_record
+
         cfg, c = self.cfg, self.cfg.continual
         return Results(
             complete=complete, method=cfg.method.name, label=str(cfg.get("label") or cfg.method.name),
@@ -163,7 +167,8 @@ class ContinualRun:
             matrices={k: matrix_rows(m) for k, m in self.mats.items()},
             initial=None if self.R_init is None else {"success": self.R_init.tolist()},
             metrics=cl_metrics(self.mats["success"], self.tasks, self.eval_names, self.R_init),
-            gates=self.gates, task_stats=self.task_stats, identity=self.identity)
+            gates=self.gates, task_stats=self.task_stats, identity=self.identity,
+            experts={name: expert_record(cfg, name) for name in self.tasks})
 
     def log_training(self, step: int, values: dict) -> None:
         """``learn_task``'s ``log_fn``: the training losses at ``step`` of the current task."""

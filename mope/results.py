@@ -44,7 +44,7 @@ CHECKPOINTS_DIR = "checkpoints"
 #: columns: evaluation scenario j) and a case-generalization iteration's row.
 OUTCOMES = ("success", "crash", "out_of_road", "timeout", "route_completion", "return_")
 #: Keys of :class:`Results` that only some records hold; ``to_dict`` leaves them out while ``None``.
-OPTIONAL_KEYS = ("final_eval_episodes", "eval_offset", "protocol", "iterations", "stream", "renders")
+OPTIONAL_KEYS = ("final_eval_episodes", "eval_offset", "protocol", "iterations", "stream", "renders", "experts")
 
 
 # ------------------------------------------------------------------------------ the results record
@@ -89,6 +89,9 @@ class Results:
     identity: dict[str, Any]
     #: Case generalization: the Fig. 7 renders (final record only).
     renders: list[dict[str, Any]] | None = None
+    #: Per task scenario, the expert its dataset came from (:func:`mope.experts.datasets.expert_record`:
+    #: dataset key, expert sha256, the expert's quoted held-out success); absent in older records.
+    experts: dict[str, dict[str, Any]] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -190,6 +193,14 @@ def learner_identity(cfg: DictConfig) -> dict[str, Any]:
     return {"method": to_container(cfg.method), "policy": to_container(cfg.policy),
             "replay": to_container(cfg.replay),
             "continual": {k: v for k, v in to_container(cfg.continual).items() if k not in ("out_dir", "progress")}}
+
+
+def dataset_keys(cfg: DictConfig, tasks) -> dict[str, str]:
+    """Each task's dataset key (:func:`mope.experts.datasets.dataset_path`): it changes with the dataset
+    settings, the scenario, the env and the expert, so a run never resumes on other data."""
+    from mope.experts.datasets import dataset_path
+
+    return {str(name): dataset_path(cfg, str(name)).name for name in tasks}
 
 
 def check_identity(path: Path, prev: dict | None, identity: dict) -> None:

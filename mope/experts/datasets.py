@@ -161,6 +161,25 @@ def dataset_path(cfg: DictConfig, scenario: str | None = None) -> Path:
     return Path(cfg.dataset.root) / str(cfg.env.backend) / str(cfg.scenario) / key
 
 
+def expert_record(cfg: DictConfig, scenario: str | None = None) -> dict:
+    """Which expert ``scenario``'s dataset comes from under this config: the dataset ``key``, the
+    expert file's ``sha256`` and, where the ``eval.json`` beside the expert quotes that very file,
+    its held-out ``success``, ``episodes`` and ``eval_seeds`` (else ``None``): what a cloned
+    policy's success is to be set against. No simulator starts and nothing is collected."""
+    cfg = for_scenario(cfg, scenario)
+    expert = expert_policy_path(cfg)
+    sha = file_sha256(expert)
+    record = {"key": dataset_path(cfg).name, "expert_sha256": sha, "success": None, "episodes": None,
+              "eval_seeds": None}
+    try:
+        ev = json.loads((expert.parent / "eval.json").read_text())
+    except (OSError, ValueError):
+        return record
+    if ev.get("policy_sha256") == sha:
+        record.update(success=ev.get("success"), episodes=ev.get("episodes"), eval_seeds=ev.get("eval_seeds"))
+    return record
+
+
 # -------------------------------------------------------------------------------------- collect
 @torch.no_grad()
 def collect(cfg: DictConfig, out_dir: Path) -> dict:
