@@ -379,6 +379,19 @@ def test_imitation_ceiling_table_sets_bc_beside_the_shipped_expert(tmp_path):
     make_report(root, tmp_path / "out")
     assert (tmp_path / "out" / "imitation_ceiling.md").is_file()
 
+    # a run that records its own expert (results.json's `experts`, since session 8) is set against
+    # that expert, in a row of its own, not against the shipped eval.json
+    newer = dict(single, matrices={"success": [[0.95]]}, seed=5,
+                 experts={"circular": {"key": "k", "expert_sha256": "f" * 64, "success": 1.0, "episodes": 200,
+                                       "eval_seeds": [100100, 100300]}})
+    write(root / "metadrive" / "only_circular" / "joint_new" / "seed=5", newer)
+    text = ceiling_markdown(find_runs(root).finished, experts_root=experts)
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in text.splitlines() if line.startswith("| circular")]
+    new_row = next(r for r in rows if r[1] == "joint · expert ffffffff")
+    assert new_row[2].startswith("100.0 (200, 100100–100299)") and new_row[3].startswith("95.0") and new_row[4] == "0.95"
+    old_row = next(r for r in rows if r[1].startswith("joint · expert") and r[1] != "joint · expert ffffffff")
+    assert old_row[2].startswith("80.0") and old_row[3].startswith("80.0 ±")
+
 
 def test_paired_differences_pair_by_seed_and_say_which_are_resolved(sweep, tmp_path):
     from mope.report import paired_markdown

@@ -26,10 +26,31 @@ def expert_eval(backend: str, scenario: str, root: Path = SHIPPED_EXPERTS) -> di
         return None
 
 
+def run_expert(run: Run, scenario: str, experts_root: Path = SHIPPED_EXPERTS) -> tuple[str | None, dict | None]:
+    """``(sha256, quote)`` of the expert ``run``'s dataset of ``scenario`` came from: the run's own
+    record (``results.json``'s ``experts``, since session 8), else, for older records, the shipped
+    expert's ``eval.json``. ``quote`` holds ``success``, ``episodes``, ``eval_seeds`` (or is ``None``)."""
+    rec = (run.data.get("experts") or {}).get(scenario)
+    if rec is not None:
+        return rec.get("expert_sha256"), (rec if rec.get("success") is not None else None)
+    ev = expert_eval(run.setting[1], scenario, experts_root)
+    return (ev.get("policy_sha256") if ev else None), ev
+
+
+def _expert_text(quote: dict | None) -> tuple[str, float | None]:
+    if quote is None:
+        return DASH, None
+    e = 100 * float(quote["success"])
+    seeds = quote.get("eval_seeds")
+    return (f"{e:.1f} ({quote.get('episodes', '?')}, {seeds[0]}–{seeds[1] - 1})" if seeds else f"{e:.1f}"), e
+
+
 def ceiling_markdown(runs: Sequence[Run], confidence: float = 0.95, experts_root: Path = SHIPPED_EXPERTS) -> str:
-    """The imitation ceiling (``+experiment=imitation_ceiling``): per backend and scenario, the shipped
+    """The imitation ceiling (``+experiment=imitation_ceiling``): per backend and scenario, the
     expert's held-out success beside one-task BC (runs whose stream is that scenario alone) and joint
-    BC (the last row of runs on a stream of several scenarios), with their ratios to the expert."""
+    BC (the last row of runs on a stream of several scenarios), with their ratios to the expert.
+    Each run is set against the expert its own dataset came from (:func:`run_expert`): runs of
+    different experts get rows of their own, named by the expert's sha256 prefix."""
     lines = []
     for backend in sorted({r.setting[1] for r in runs}):
         mine = [r for r in runs if r.setting[1] == backend]
@@ -40,21 +61,21 @@ def ceiling_markdown(runs: Sequence[Run], confidence: float = 0.95, experts_root
                   "| scenario | variant | expert (episodes, seeds) | one-task BC | one-task / expert | joint BC | joint / expert |",
                   "|---|---|---|---|---:|---|---:|"]
         for s in scenarios:
-            ev = expert_eval(backend, s, experts_root)
-            if ev is None:
-                expert_txt, ratio = DASH, lambda st: DASH  # noqa: E731
-            else:
-                e = 100 * float(ev["success"])
-                seeds = ev.get("eval_seeds")
-                expert_txt = f"{e:.1f} ({ev.get('episodes', '?')}, {seeds[0]}–{seeds[1] - 1})" if seeds else f"{e:.1f}"
-                ratio = lambda st, e=e: DASH if st.n == 0 or e == 0 else f"{st.mean / e:.2f}"  # noqa: E731
-            for v in variants:
-                own = [r for r in mine if r.method == v]
-                one = Stat.of([100 * final_success(r, s) for r in own if r.tasks == [s]], confidence)
-                joint = Stat.of([100 * final_success(r, s) for r in own if len(r.tasks) > 1 and s in r.tasks], confidence)
-                if one.n == 0 and joint.n == 0:
-                    continue
-                lines.append(f"| {s} | {v} | {expert_txt} | {one.text(1)} | {ratio(one)} | {joint.text(1)} | {ratio(joint)} |")
+            on_s = [r for r in mine if s in r.tasks]
+            experts = {r.path: run_expert(r, s, experts_root) for r in on_s}
+            shas = list(dict.fromkeys(sha for sha, _ in experts.values()))
+            for sha in shas:
+                quote = next(q for h, q in experts.values() if h == sha)
+                expert_txt, e = _expert_text(quote)
+                ratio = lambda st, e=e: DASH if st.n == 0 or not e else f"{st.mean / e:.2f}"  # noqa: E731
+                for v in variants:
+                    own = [r for r in on_s if r.method == v and experts[r.path][0] == sha]
+                    one = Stat.of([100 * final_success(r, s) for r in own if r.tasks == [s]], confidence)
+                    joint = Stat.of([100 * final_success(r, s) for r in own if len(r.tasks) > 1], confidence)
+                    if one.n == 0 and joint.n == 0:
+                        continue
+                    name = v if len(shas) == 1 else f"{v} · expert {(sha or 'unknown')[:8]}"
+                    lines.append(f"| {s} | {name} | {expert_txt} | {one.text(1)} | {ratio(one)} | {joint.text(1)} | {ratio(joint)} |")
         episodes = sorted({int(r.data.get("final_eval_episodes") or r.data.get("eval_episodes") or 0) for r in mine})
         offsets = sorted({int(r.data.get("eval_offset") or 0) for r in mine})
         lines += ["", f"BC: mean ± {int(confidence * 100)} % interval over seeds, {episodes} final episodes per cell "
