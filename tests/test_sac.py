@@ -39,8 +39,11 @@ def test_fused_losses_equal_sacloss(layer_norm):
     with torch.no_grad():
         loss.log_alpha.fill_(-0.7)
         if layer_norm:  # LayerNorm's affine parameters away from (1, 0), different in the two critics
+            qnet = loss.qvalue_network.module
+            norms = {name for name, m in qnet.named_children() if isinstance(m, torch.nn.LayerNorm)}
+            assert norms == {"1", "4"}
             for k, v in loss.qvalue_network_params.items(True, True):
-                if v.dim() == 2 and v.shape[-1] == 32 and "1" in k or "4" in k:
+                if k[1] in norms:
                     v.copy_(torch.randn_like(v))
     b = 64
     batch = TensorDict(observation=torch.rand(b, 5), action=torch.rand(b, 2) * 2 - 1,
