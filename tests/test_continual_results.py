@@ -101,6 +101,33 @@ def test_the_identity_check_refuses_a_changed_config(continual_run, toy_expert):
         run(two_tasks(out.parent, toy_expert, "continual.lr=0.5"))
 
 
+def test_another_expert_is_another_run_and_the_record_names_its_expert(continual_run, toy_expert, tmp_path):
+    """The identity holds each task's dataset key, so a folder is not resumed on another expert's
+    data; results.json records per task the expert's sha256 (and no quote: the toy expert has no
+    eval.json)."""
+    import shutil
+
+    import torch
+
+    from mope.continual import continual_identity
+    from mope.experts.checkpoint import file_sha256
+
+    cfg, out, returned = continual_run
+    assert set(returned["experts"]) == {"intersection", "circular"}
+    rec = returned["experts"]["circular"]
+    assert rec["expert_sha256"] == file_sha256(toy_expert) and rec["success"] is None
+    assert rec["key"] == returned["identity"]["datasets"]["circular"]
+    other = tmp_path / "other" / "policy.pt"
+    other.parent.mkdir()
+    shutil.copyfile(toy_expert, other)
+    state = torch.load(other, weights_only=True)
+    state["frames"] = 1  # the same actor, another file: another expert as far as the data is concerned
+    torch.save(state, other)
+    changed = continual_identity(two_tasks(out.parent, other))
+    with pytest.raises(ConfigError, match=r"differs in: datasets"):
+        check_same_run(out, changed)
+
+
 def test_a_rerun_resumes_after_the_last_consecutive_checkpoint(tmp_path, toy_expert, capsys):
     cfg = two_tasks(tmp_path, toy_expert, "tasks.order=[intersection,circular,roundabout]")
     unbroken = run(cfg)
