@@ -150,12 +150,12 @@ class ContinualRun:
     gates: dict[str, list] = field(default_factory=dict)
     R_init: np.ndarray | None = None
     task_stats: list[dict] = field(default_factory=list)
+    #: Per task, the expert its dataset came from (:func:`mope.experts.datasets.expert_record`).
+    experts: dict[str, dict] = field(default_factory=dict)
     step0: int = 0
 
     def results(self, complete: bool) -> Results:
         """The results record of the run as it stands (``complete``: the stream is done)."""
-        from mope.experts.datasets import expert_record
-
         cfg, c = self.cfg, self.cfg.continual
         return Results(
             complete=complete, method=cfg.method.name, label=str(cfg.get("label") or cfg.method.name),
@@ -167,8 +167,7 @@ class ContinualRun:
             matrices={k: matrix_rows(m) for k, m in self.mats.items()},
             initial=None if self.R_init is None else {"success": self.R_init.tolist()},
             metrics=cl_metrics(self.mats["success"], self.tasks, self.eval_names, self.R_init),
-            gates=self.gates, task_stats=self.task_stats, identity=self.identity,
-            experts={name: expert_record(cfg, name) for name in self.tasks})
+            gates=self.gates, task_stats=self.task_stats, identity=self.identity, experts=self.experts)
 
     def log_training(self, step: int, values: dict) -> None:
         """``learn_task``'s ``log_fn``: the training losses at ``step`` of the current task."""
@@ -191,6 +190,8 @@ def prepare(cfg: DictConfig, run_dir: Path) -> ContinualRun:
         ConfigError: when the folder was written by a run with another config.
         CheckpointError: when the checkpoint to resume from is unreadable or does not fit.
     """
+    from mope.experts.datasets import expert_record
+
     from mope.logging import make_logger
 
     c = cfg.continual
@@ -215,7 +216,8 @@ def prepare(cfg: DictConfig, run_dir: Path) -> ContinualRun:
                        specs=[scenario_from_config(cfg, n) for n in eval_names], start=start, backend=backend,
                        env_cfg=env_cfg, datasets=datasets, held_out=held_out, obs_dim=obs_dim, action_dim=action_dim, policy=policy,
                        method=method, replay=replay, logger=logger,
-                       mats={k: np.full((len(tasks), len(eval_names)), np.nan) for k in OUTCOMES})
+                       mats={k: np.full((len(tasks), len(eval_names)), np.nan) for k in OUTCOMES},
+                       experts={name: expert_record(cfg, name) for name in tasks})
     if state is not None:
         resume(run, state)
     run.step0 = sum(s.get("steps", 0) + s.get("extra_steps", 0) for s in run.task_stats)

@@ -156,8 +156,12 @@ def check_expert_for(cfg: DictConfig, scenario: str | None = None) -> Path | Non
 def dataset_path(cfg: DictConfig, scenario: str | None = None) -> Path:
     """Where the dataset of this config and expert lives (whether or not it exists yet)."""
     cfg = for_scenario(cfg, scenario)
-    expert = expert_policy_path(cfg)
-    key = config_hash(_identity(cfg, file_sha256(expert)))[:16]
+    return _dataset_dir(cfg, file_sha256(expert_policy_path(cfg)))
+
+
+def _dataset_dir(cfg: DictConfig, expert_sha: str) -> Path:
+    """The dataset folder of a per-scenario ``cfg`` whose expert file has the sha256 ``expert_sha``."""
+    key = config_hash(_identity(cfg, expert_sha))[:16]
     return Path(cfg.dataset.root) / str(cfg.env.backend) / str(cfg.scenario) / key
 
 
@@ -169,7 +173,7 @@ def expert_record(cfg: DictConfig, scenario: str | None = None) -> dict:
     cfg = for_scenario(cfg, scenario)
     expert = expert_policy_path(cfg)
     sha = file_sha256(expert)
-    record = {"key": dataset_path(cfg).name, "expert_sha256": sha, "success": None, "episodes": None,
+    record = {"key": _dataset_dir(cfg, sha).name, "expert_sha256": sha, "success": None, "episodes": None,
               "eval_seeds": None}
     try:
         ev = json.loads((expert.parent / "eval.json").read_text())
