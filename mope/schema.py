@@ -120,6 +120,8 @@ class DemonstrationsSchema:
     source: str = "scripted"
     bc_decay_updates: int = 0
     ratio: float = 0.0
+    policy: Optional[str] = None
+    successful_only: bool = False
 
 
 @dataclass

@@ -46,8 +46,15 @@ demonstrations:
   # (loss_bc = w * ||mean action - demo action||^2; 0: off, the demonstrations are only replay data).
   bc_weight: 0.0
   # Who drives the demonstrations: scripted (the backend's scripted driver) | init_policy (the
-  # warm start's own deterministic actor: with bc_weight it anchors the actor where it started).
+  # warm start's own deterministic actor: with bc_weight it anchors the actor where it started) |
+  # policy (the deterministic actor of demonstrations.policy, e.g. an earlier expert, while the
+  # trained actor starts from scratch or from init_policy).
   source: scripted
+  # The demonstrator's policy.pt for source=policy (null otherwise).
+  policy: null
+  # Keep only the demonstration episodes that reached their destination (episodes counts those
+  # driven; the run prints how many were kept).
+  successful_only: false
   # Anneal bc_weight linearly to 0 over this many actor updates (after any critic pre-training;
   # 0: a fixed weight).
   bc_decay_updates: 0

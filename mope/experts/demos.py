@@ -16,18 +16,24 @@ from tensordict import TensorDict
 from mope.config import ConfigError, to_container
 
 
-def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_path: str | None = None
-                            ) -> tuple[TensorDict, dict]:
+def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_path: str | None = None,
+                            successful_only: bool = False) -> tuple[TensorDict, dict]:
     """Drives ``episodes`` train-split episodes with the scripted driver, or with the deterministic
     (mean) action of the SAC actor in ``policy_path`` (``expert.demonstrations.source=init_policy``:
-    a warm-started run's behaviour-cloning term then anchors the actor to where it started).
+    a warm-started run's behaviour-cloning term then anchors the actor to where it started;
+    ``source=policy``: another trained actor, ``expert.demonstrations.policy``, demonstrates).
+
+    With ``successful_only`` only the episodes that reached their destination are kept (filtered
+    demonstrations: a demonstrator that fails in a third of its episodes otherwise fills the
+    demonstration share of every batch with its failures).
 
     The env is closed before returning, so the calling process can build its own MetaDrive engine.
 
     Returns:
         ``(transitions, stats)``: a TensorDict with the replay-buffer keys (``observation``,
         ``action``, ``next.{observation, reward, terminated, done}``) and
-        ``{"episodes", "frames", "success"}``.
+        ``{"episodes", "frames", "success", "kept_episodes"}`` (``success`` is the demonstrator's
+        success over all ``episodes`` driven; ``frames`` counts the kept transitions).
     """
     from mope.envs.factory import make_gym_env
     from mope.envs.scenarios import scenario_from_config
@@ -52,21 +58,31 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
         def drive(_env, _obs):
             return _env.unwrapped.scripted_action()
     obs_l, act_l, next_l, rew_l, term_l, done_l = [], [], [], [], [], []
-    successes = 0
+    successes = kept = 0
     try:
         for ep in range(episodes):
             obs, info = env.reset(seed=seed + ep)
             terminated = truncated = False
+            start = len(obs_l)
             while not (terminated or truncated):
                 action = np.clip(np.asarray(drive(env, obs), dtype=np.float32), -1.0, 1.0)
                 nobs, reward, terminated, truncated, info = env.step(action)
                 obs_l.append(obs), act_l.append(action), next_l.append(nobs), rew_l.append(reward)
                 term_l.append(terminated), done_l.append(terminated or truncated)
                 obs = nobs
-            successes += int(bool(info["success"]))
+            success = bool(info["success"])
+            successes += int(success)
+            if successful_only and not success:
+                for buf in (obs_l, act_l, next_l, rew_l, term_l, done_l):
+                    del buf[start:]
+            else:
+                kept += 1
     finally:
         env.close()
     n = len(obs_l)
+    if n == 0:
+        raise ConfigError(f"config key `expert.demonstrations.successful_only`: none of the {episodes} demonstration "
+                          "episodes reached its destination; drive more episodes or use a better demonstrator")
     td = TensorDict(
         observation=torch.as_tensor(np.stack(obs_l), dtype=torch.float32),
         action=torch.as_tensor(np.stack(act_l), dtype=torch.float32),
@@ -79,4 +95,4 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
         ),
         batch_size=[n],
     )
-    return td, {"episodes": episodes, "frames": n, "success": successes / max(episodes, 1)}
+    return td, {"episodes": episodes, "frames": n, "success": successes / max(episodes, 1), "kept_episodes": kept}

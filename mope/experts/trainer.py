@@ -65,9 +65,18 @@ def check_expert_config(ex: Any) -> None:
     bc = ex.demonstrations.get("bc_weight", 0.0)
     require(isinstance(bc, (int, float)) and not isinstance(bc, bool) and bc >= 0, "expert.demonstrations.bc_weight",
             f"got {bc!r}; it must be a number >= 0")
-    check_choice(ex.demonstrations.get("source", "scripted"), ("scripted", "init_policy"), "expert.demonstrations.source")
-    require(ex.demonstrations.get("source", "scripted") == "scripted" or ex.get("init_policy"),
+    source = ex.demonstrations.get("source", "scripted")
+    check_choice(source, ("scripted", "init_policy", "policy"), "expert.demonstrations.source")
+    require(source != "init_policy" or ex.get("init_policy"),
             "expert.demonstrations.source", "init_policy demonstrations need expert.init_policy (a policy.pt)")
+    demo_policy = ex.demonstrations.get("policy")
+    require(source != "policy" or (isinstance(demo_policy, str) and Path(demo_policy).is_file()),
+            "expert.demonstrations.policy", f"source=policy needs the path of an existing policy.pt "
+            f"(e.g. experts/<backend>/<scenario>/policy.pt); got {demo_policy!r}")
+    require(source == "policy" or demo_policy is None, "expert.demonstrations.policy",
+            f"is only read with expert.demonstrations.source=policy (source is {source}); set it to null")
+    only = ex.demonstrations.get("successful_only", False)
+    require(isinstance(only, bool), "expert.demonstrations.successful_only", f"got {only!r}; it must be true or false")
     decay = ex.demonstrations.get("bc_decay_updates", 0)
     require(isinstance(decay, int) and not isinstance(decay, bool) and decay >= 0,
             "expert.demonstrations.bc_decay_updates", f"got {decay!r}; it must be an integer >= 0 (0: fixed weight)")
@@ -119,9 +128,14 @@ def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
     demos = sac.get("demonstrations") or {}
     if not demos.get("bc_weight"):
         demos.pop("bc_weight", None)  # off: the identity of runs from before the key existed
-    for key, off in (("source", "scripted"), ("bc_decay_updates", 0), ("ratio", 0.0)):  # defaults: older runs' identity
+    for key, off in (("source", "scripted"), ("bc_decay_updates", 0), ("ratio", 0.0), ("policy", None),
+                     ("successful_only", False)):  # defaults: older runs' identity
         if demos.get(key, off) == off:
             demos.pop(key, None)
+    if demos.get("policy"):
+        from mope.experts.checkpoint import file_sha256
+
+        demos["policy"] = {"path": demos["policy"], "sha256": file_sha256(demos["policy"])}
     for key in ("init_policy", "critic_pretrain_updates", "critic_layer_norm"):  # off: the same identity as before the keys existed
         if not sac.get(key):
             sac.pop(key, None)
@@ -328,20 +342,25 @@ class ExpertTraining:
         episodes = int(ex.demonstrations.episodes)
         if episodes <= 0 or not (self.rng_state is None or self.bc_weight > 0 or self.demo_ratio > 0):
             return
-        by_actor = ex.demonstrations.get("source", "scripted") == "init_policy"
-        demos, stats = scripted_demonstrations(self.cfg, episodes, self.seed + 10_000_019,
-                                               policy_path=ex.init_policy if by_actor else None)
+        source = ex.demonstrations.get("source", "scripted")
+        by_actor = source != "scripted"
+        demos, stats = scripted_demonstrations(
+            self.cfg, episodes, self.seed + 10_000_019,
+            policy_path={"init_policy": ex.get("init_policy"), "policy": ex.demonstrations.get("policy")}.get(source),
+            successful_only=bool(ex.demonstrations.get("successful_only", False)))
+        kept = stats["kept_episodes"]
         if self.demo_ratio > 0:
             self.demos = demos.select(*BATCH_KEYS)
             self.demo_gen = torch.Generator().manual_seed(self.seed + 11)
             if self.saved is not None and self.saved.get("demo_rng") is not None:
                 self.demo_gen.set_state(self.saved["demo_rng"])
             print(f"demonstration buffer: {stats['frames']} {'actor' if by_actor else 'scripted'} frames "
-                  f"({episodes} episodes, success {stats['success']:.2f}), {self.demo_ratio:.0%} of every batch")
+                  f"({kept} of {episodes} episodes kept, success {stats['success']:.2f}), "
+                  f"{self.demo_ratio:.0%} of every batch")
         elif self.rng_state is None:
             self.rb.extend(demos)
             print(f"replay buffer seeded with {stats['frames']} {'actor' if by_actor else 'scripted'} frames "
-                  f"({episodes} episodes, success {stats['success']:.2f})")
+                  f"({kept} of {episodes} episodes kept, success {stats['success']:.2f})")
         if self.bc_weight > 0:
             self.updater.set_demonstrations(demos.get("observation"), demos.get("action"), self.bc_weight,
                                             int(ex.batch_size), self.seed + 7)
