@@ -11,6 +11,8 @@ folders under runs/). Each prints one line per measurement.
     python scripts/diagnose.py offline-vs-closed runs/continual/imitation_ceiling/metadrive
     # why EWC forgets: first-order vs actual output change, inactive units, drift share (an EWC run folder)
     python scripts/diagnose.py ewc-anatomy runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000000/seed=0
+    # how smooth are the experts' labels? action spread, saturation, step-to-step change within episodes
+    python scripts/diagnose.py smoothness metadrive [runs/datasets/metadrive/<scenario>/<key> ...]
     # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
     python scripts/diagnose.py ewc-floor runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000/seed=0 1e4:0.01
 
@@ -238,7 +240,26 @@ def ewc_floor(run: str, *specs: str) -> None:
               f"{new} MSE {mse(net, test[new]):.4f}, loss_ewc {stats.get('loss_ewc', 0):.4f}", flush=True)
 
 
-COMMANDS = {"imitation": imitation, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
+# ----------------------------------------------------------------------------------- smoothness
+def smoothness(backend: str, *folders: str) -> None:
+    """Per dataset: the label actions' std per dimension, the share with |a| > 0.99, and the squared
+    change of the action between consecutive steps of one episode (mean and median). A label that
+    jumps from step to step is a harder function of the state for the same network and budget."""
+    paths = [Path(f) for f in folders] or sorted(Path(f"runs/datasets/{backend}").glob("*/*/"))
+    for folder in paths:
+        td = load_dataset(folder)
+        a, ep = td["action"].float(), td["episode"]
+        same = ep[1:] == ep[:-1]
+        change = (a[1:] - a[:-1]).pow(2).sum(-1)[same]
+        meta = json.loads((folder / "meta.json").read_text())
+        expert = str(meta.get("expert_sha256") or meta.get("expert", {}).get("sha256", ""))[:8]
+        print(f"{folder.parent.name:>12} {folder.name} expert {expert or '?':8}: rows {len(a)}, "
+              f"std steer/throttle {a[:, 0].std():.3f}/{a[:, 1].std():.3f}, "
+              f"|a|>0.99 {(a.abs() > 0.99).float().mean():.3f}, "
+              f"step change mean {change.mean():.4f} median {change.median():.5f}", flush=True)
+
+
+COMMANDS = {"imitation": imitation, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
             "ewc-anatomy": ewc_anatomy,
             "ewc-floor": ewc_floor}
 

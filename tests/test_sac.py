@@ -316,9 +316,9 @@ def test_bc_to_the_warm_start_actor_annealed(tmp_path, monkeypatch):
     demo_calls = []
     original_demos = trainer.scripted_demonstrations
 
-    def spy_demos(cfg, episodes, seed, policy_path=None):
+    def spy_demos(cfg, episodes, seed, policy_path=None, successful_only=False):
         demo_calls.append(policy_path)
-        return original_demos(cfg, episodes, seed, policy_path=policy_path)
+        return original_demos(cfg, episodes, seed, policy_path=policy_path, successful_only=successful_only)
 
     monkeypatch.setattr(trainer, "scripted_demonstrations", spy_demos)
     run(toy_cfg(tmp_path / "b", *common, "expert.frames=1000", f"expert.init_policy={source}",
@@ -331,6 +331,70 @@ def test_bc_to_the_warm_start_actor_annealed(tmp_path, monkeypatch):
     assert all(w == 0.0 for w in weights[250:]) and len(weights) > 300
     with pytest.raises(ConfigError, match=r"expert\.demonstrations\.source"):
         run(toy_cfg(tmp_path / "c", *common, "expert.demonstrations.episodes=5", "expert.demonstrations.source=init_policy"))
+
+
+def test_successful_only_keeps_exactly_the_arriving_episodes(tmp_path):
+    """``demonstrations.successful_only``: the filtered data are the successful episodes of the same
+    drive, whole and in order (a one-step horizon makes about half of the toy's starts unreachable)."""
+    from mope.experts.demos import scripted_demonstrations
+
+    common = ["expert.hidden=[32,32]", "expert.batch_size=64", "expert.eval.episodes=0"]
+    run(toy_cfg(tmp_path / "a", *common, "expert.frames=1000"))
+    demonstrator = str(tmp_path / "a" / "expert" / "policy.pt")
+    cfg = toy_cfg(tmp_path / "b", *common, "env.horizon=1")
+    every, stats = scripted_demonstrations(cfg, 40, seed=3, policy_path=demonstrator)
+    kept, kept_stats = scripted_demonstrations(cfg, 40, seed=3, policy_path=demonstrator, successful_only=True)
+    ends = torch.nonzero(every["next", "done"].squeeze(-1)).squeeze(-1).tolist()
+    starts = [0] + [e + 1 for e in ends[:-1]]
+    arrived = [(a, b) for a, b in zip(starts, ends) if every["next", "reward"][b].item() > 0]  # success adds +1
+    assert 0 < len(arrived) < 40, "the drive must mix successes and failures for the test to mean anything"
+    assert kept_stats["kept_episodes"] == len(arrived) == round(stats["success"] * 40)
+    assert kept_stats["success"] == stats["success"] and stats["kept_episodes"] == 40
+    rows = torch.cat([torch.arange(a, b + 1) for a, b in arrived])
+    assert kept.shape[0] == kept_stats["frames"] == rows.numel()
+    assert torch.equal(kept["observation"], every["observation"][rows])
+    assert torch.equal(kept["action"], every["action"][rows])
+
+
+def test_another_actor_demonstrates_while_the_actor_starts_fresh(tmp_path, monkeypatch):
+    """``demonstrations.source=policy``: ``demonstrations.policy`` drives the demonstrations, the
+    trained actor is not warm-started from it, and the demonstrator's file is part of the identity."""
+    common = ["expert.hidden=[32,32]", "expert.batch_size=64", "expert.eval.episodes=0",
+              "expert.checkpoint_every_frames=1000"]
+    run(toy_cfg(tmp_path / "a", *common, "expert.frames=1000"))
+    demonstrator = str(tmp_path / "a" / "expert" / "policy.pt")
+    calls = []
+    original_demos = trainer.scripted_demonstrations
+
+    def spy_demos(cfg, episodes, seed, policy_path=None, successful_only=False):
+        calls.append((policy_path, successful_only))
+        return original_demos(cfg, episodes, seed, policy_path=policy_path, successful_only=successful_only)
+
+    monkeypatch.setattr(trainer, "scripted_demonstrations", spy_demos)
+    demo = ["expert.demonstrations.episodes=10", "expert.demonstrations.source=policy",
+            f"expert.demonstrations.policy={demonstrator}", "expert.demonstrations.successful_only=true",
+            "expert.demonstrations.ratio=0.5"]
+    cfg = toy_cfg(tmp_path / "b", *common, "expert.frames=600", *demo)
+    starts = []
+    original_init = trainer.ExpertTraining.__init__
+
+    def spy_init(self, *args, **kwargs):
+        original_init(self, *args, **kwargs)
+        starts.append(torch.cat([p.detach().flatten() for p in self.actor.parameters()]))
+
+    monkeypatch.setattr(trainer.ExpertTraining, "__init__", spy_init)
+    run(cfg)
+    assert calls == [(demonstrator, True)]
+    trained_from = torch.cat([v.detach().flatten() for v in load_policy(demonstrator)[0].parameters()])
+    assert starts[0].numel() != trained_from.numel() or not torch.equal(starts[0], trained_from)
+    identity = trainer.expert_identity(cfg)["sac"]["demonstrations"]
+    assert identity["policy"]["sha256"] and identity["successful_only"] is True
+    assert "policy" not in trainer.expert_identity(toy_cfg(tmp_path / "c", *common))["sac"]["demonstrations"]
+    with pytest.raises(ConfigError, match=r"expert\.demonstrations\.policy"):
+        run(toy_cfg(tmp_path / "d", *common, "expert.demonstrations.episodes=5", "expert.demonstrations.source=policy"))
+    with pytest.raises(ConfigError, match=r"expert\.demonstrations\.policy.*source=policy"):
+        run(toy_cfg(tmp_path / "e", *common, "expert.demonstrations.episodes=5",
+                    f"expert.demonstrations.policy={demonstrator}"))
 
 
 def test_buffer_file_round_trips_items_writer_and_the_buffers_own_generator(tmp_path):
