@@ -189,13 +189,13 @@ def test_symmetric_demonstration_sampling_and_exact_resume(tmp_path, monkeypatch
     """``demonstrations.ratio``: that share of every batch comes from the demonstrations (kept in their
     own buffer, never in the online one), with LayerNorm critics; a resume after a kill continues
     with the same losses (the demonstrations are rebuilt and their sampler's state restored)."""
-    def fake_demos(cfg, episodes, seed, policy_path=None):
+    def fake_demos(cfg, episodes, seed, policy_path=None, successful_only=False):
         n = 300
         td = TensorDict(observation=torch.full((n, 4), 9.0), action=torch.zeros(n, 1),
                         next=TensorDict(observation=torch.full((n, 4), 9.0), reward=torch.ones(n, 1),
                                         terminated=torch.zeros(n, 1, dtype=torch.bool),
                                         done=torch.zeros(n, 1, dtype=torch.bool), batch_size=[n]), batch_size=[n])
-        return td, {"episodes": episodes, "frames": n, "success": 1.0}
+        return td, {"episodes": episodes, "frames": n, "success": 1.0, "kept_episodes": episodes}
 
     monkeypatch.setattr(trainer, "scripted_demonstrations", fake_demos)
     common = ["expert.frames=1500", "expert.checkpoint_every_frames=1000", "expert.eval.episodes=0",
