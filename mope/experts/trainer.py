@@ -34,7 +34,7 @@ from tensordict import TensorDictBase
 from mope.config import ConfigError, check_choice, require, to_container
 from mope.envs.factory import episode_cap, make_env_factory, make_isolated_env, task_identity
 from mope.io import atomic_write_text
-from mope.experts.checkpoint import (atomic_torch_save, changed_keys, config_hash, publish_dir,
+from mope.experts.checkpoint import (atomic_torch_save, changed_keys, config_hash, file_sha256, publish_dir,
                                     recover_published, save_policy)
 from mope.experts.buffer_io import load_buffer, save_buffer
 from mope.experts.demos import scripted_demonstrations
@@ -133,17 +133,18 @@ def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
         if demos.get(key, off) == off:
             demos.pop(key, None)
     if demos.get("policy"):
-        from mope.experts.checkpoint import file_sha256
-
-        demos["policy"] = {"path": demos["policy"], "sha256": file_sha256(demos["policy"])}
+        demos["policy"] = _file_identity(demos["policy"])
     for key in ("init_policy", "critic_pretrain_updates", "critic_layer_norm"):  # off: the same identity as before the keys existed
         if not sac.get(key):
             sac.pop(key, None)
     if sac.get("init_policy"):
-        from mope.experts.checkpoint import file_sha256
-
-        sac["init_policy"] = {"path": sac["init_policy"], "sha256": file_sha256(sac["init_policy"])}
+        sac["init_policy"] = _file_identity(sac["init_policy"])
     return {"scenario": scenario or cfg.scenario, "task": task_identity(cfg, scenario), "sac": sac, "seed": int(cfg.seed)}
+
+
+def _file_identity(path: str) -> dict:
+    """A policy file in an identity: its path and its content's sha256 (another file is another run)."""
+    return {"path": path, "sha256": file_sha256(path)}
 
 
 def _config_key(identity_key: str, cfg: DictConfig) -> str:
