@@ -86,6 +86,9 @@ continual:
   lr_final_ratio: 0.01
   weight_decay: 0.0
   grad_clip: null
+  # Polyak averaging: an exponential moving average of the trained weights (decay, e.g. 0.999)
+  # replaces the last iterate at the end of every task (null: off). Not with validation.keep_best.
+  ema_decay: null
   log_every: 100
   # Held-out episodes for a validation loss (TensorBoard: val/loss_bc/<scenario>). The last
   # `fraction` of each dataset's episodes are kept out of training and out of the reservoir

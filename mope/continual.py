@@ -72,6 +72,11 @@ def check_continual_config(cfg: DictConfig) -> None:
             f"got {c.weight_decay!r}; it must be a number >= 0")
     require(c.grad_clip is None or (number(c.grad_clip) and c.grad_clip > 0), "continual.grad_clip",
             f"got {c.grad_clip!r}; it must be a number > 0 (the largest gradient norm) or null (no clipping)")
+    ema = c.get("ema_decay")
+    require(ema is None or (number(ema) and 0 < ema < 1), "continual.ema_decay",
+            f"got {ema!r}; it must be in (0, 1) (e.g. 0.999: Polyak averaging of the weights) or null (off)")
+    require(ema is None or not c.validation.keep_best, "continual.ema_decay",
+            "and continual.validation.keep_best both choose the final weights of a task; set one of them")
     check_choice(c.lr_schedule, LR_SCHEDULES, "continual.lr_schedule")
     require(number(c.lr_final_ratio) and 0 <= c.lr_final_ratio <= 1, "continual.lr_final_ratio",
             f"got {c.lr_final_ratio!r}; it must be a number in [0, 1] (the last rate / continual.lr)")

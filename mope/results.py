@@ -186,13 +186,20 @@ def output_dir(cfg: DictConfig, run_dir: Path) -> Path:
     return Path(cfg.continual.out_dir) if cfg.continual.get("out_dir") else Path(run_dir)
 
 
+#: ``continual`` keys added after run folders were written, with their off value: left out of the
+#: identity while off, so those folders still resume (and a run that turns one on is a new run).
+LATER_CONTINUAL_KEYS = {"ema_decay": None}
+
+
 def learner_identity(cfg: DictConfig) -> dict[str, Any]:
     """The identity entries of what the learner is and how it trains, the same for every stream loop:
     ``method``, ``policy``, ``replay`` and ``continual`` (without ``out_dir`` and ``progress``, which
-    do not change results)."""
+    do not change results, nor the :data:`LATER_CONTINUAL_KEYS` at their off value)."""
+    continual = {k: v for k, v in to_container(cfg.continual).items()
+                 if k not in ("out_dir", "progress")
+                 and not (k in LATER_CONTINUAL_KEYS and v == LATER_CONTINUAL_KEYS[k])}
     return {"method": to_container(cfg.method), "policy": to_container(cfg.policy),
-            "replay": to_container(cfg.replay),
-            "continual": {k: v for k, v in to_container(cfg.continual).items() if k not in ("out_dir", "progress")}}
+            "replay": to_container(cfg.replay), "continual": continual}
 
 
 def dataset_keys(cfg: DictConfig, tasks) -> dict[str, str]:

@@ -91,6 +91,7 @@ class ContinualSchema:
     lr_final_ratio: float = 0.01
     weight_decay: float = 0.0
     grad_clip: Optional[float] = None
+    ema_decay: Optional[float] = None
     log_every: int = 100
     out_dir: Optional[str] = None
     progress: bool = True

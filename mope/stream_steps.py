@@ -246,7 +246,8 @@ def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, met
                                 grad_clip=None if c.grad_clip is None else float(c.grad_clip),
                                 log_every=int(c.log_every), log_fn=log, lr_schedule=str(c.lr_schedule),
                                 lr_final_ratio=float(c.lr_final_ratio), validate=validate,
-                                validate_every=int(v.every), keep_best=bool(v.keep_best))
+                                validate_every=int(v.every), keep_best=bool(v.keep_best),
+                                ema_decay=None if c.get("ema_decay") is None else float(c.ema_decay))
             except TrainingError as err:
                 raise TrainingError(f"task {t}: {err}") from err
 

@@ -172,3 +172,44 @@ def test_dagger_rows_are_part_of_the_task_on_resume(tmp_path, toy_expert):
     (out / "checkpoints" / "task_1.pt").unlink()
     (out / "dagger" / "task_0.pt").unlink()  # the control: without task 0's rows the reservoir differs
     assert _untimed(run(cfg)) != _untimed(unbroken)
+
+
+def test_ema_puts_the_moving_average_of_the_iterates_into_the_policy():
+    train = _regression(256, 0)
+
+    def run(ema_decay):
+        torch.manual_seed(0)
+        policy = make_policy(name="mlp", obs_dim=4, action_dim=1, hidden_sizes=[16])
+        iterates = [[p.detach().clone() for p in policy.parameters()]]
+        fit_task(policy, Finetune(seed=0, name="finetune"), make_task_buffer(train, seed=0), steps=60,
+                 batch_size=32, lr=3e-2, log_every=1, ema_decay=ema_decay,
+                 log_fn=lambda step, values: iterates.append([p.detach().clone() for p in policy.parameters()]))
+        return policy, iterates
+
+    averaged, _ = run(0.9)
+    last, iterates = run(None)  # the same batches, so the same iterates
+    ema = [p.clone() for p in iterates[0]]
+    for t, params in enumerate(iterates[1:]):
+        decay = min(0.9, (1 + t) / (10 + t))
+        ema = [decay * e + (1 - decay) * p for e, p in zip(ema, params)]
+    for got, want, final in zip(averaged.parameters(), ema, last.parameters()):
+        assert torch.allclose(got, want, atol=1e-6)
+    assert not all(torch.allclose(a, b) for a, b in zip(averaged.parameters(), last.parameters()))
+
+
+def test_ema_is_checked_and_left_out_of_old_run_identities():
+    from mope.config import compose
+    from mope.continual import check_continual_config
+    from mope.results import learner_identity
+
+    cfg = compose(["env=toy"])
+    assert "ema_decay" not in learner_identity(cfg)["continual"]  # folders written before the key still resume
+    on = compose(["env=toy", "continual.ema_decay=0.999"])
+    assert learner_identity(on)["continual"]["ema_decay"] == 0.999
+    for bad in ("continual.ema_decay=1.0", "continual.ema_decay=0"):
+        with pytest.raises(ConfigError, match="continual.ema_decay"):
+            check_continual_config(compose(["env=toy", bad]))
+    both = compose(["env=toy", "continual.ema_decay=0.99", "continual.validation.fraction=0.1",
+                    "continual.validation.keep_best=true"])
+    with pytest.raises(ConfigError, match="keep_best"):
+        check_continual_config(both)

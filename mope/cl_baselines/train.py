@@ -100,6 +100,7 @@ def fit_task(
     validate: Callable[[], dict[str, float]] | None = None,
     validate_every: int = 500,
     keep_best: bool = False,
+    ema_decay: float | None = None,
 ) -> dict[str, float]:
     """Trains ``policy`` on one task with ``method``'s losses; then applies the method's Γ.
 
@@ -124,6 +125,10 @@ def fit_task(
             passed to ``log_fn``.
         keep_best: at the end, put back the weights of the validation with the lowest ``val/loss_bc``
             (early stopping without stopping: the budget is fixed, the weights are the best seen).
+        ema_decay: keep an exponential moving average of the trained parameters (Polyak averaging,
+            decay ``min(ema_decay, (1 + t) / (10 + t))`` at step ``t``, so early steps are not
+            dominated by the initial weights) and put it into the policy at the end of the fit, after
+            Γ's extra steps (``None``: the last iterate). Not with ``keep_best``.
 
     Returns:
         ``steps`` and ``extra_steps`` (Γ), ``loss_*`` means over the last ``log_every`` steps,
@@ -135,6 +140,11 @@ def fit_task(
     """
     params = [p for p in policy.parameters() if p.requires_grad]
     require(len(params) > 0, "policy", "no trainable parameters (was everything frozen?)")
+    require(ema_decay is None or 0.0 < ema_decay < 1.0, "continual.ema_decay",
+            f"got {ema_decay!r}; it must be in (0, 1) (e.g. 0.999) or null (no averaging)")
+    require(ema_decay is None or not keep_best, "continual.ema_decay",
+            "and continual.validation.keep_best both choose the final weights; set one of them")
+    ema = None if ema_decay is None else [p.detach().clone() for p in params]
     optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
     schedule = None if lr_schedule == "constant" else torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: lr_at(step, steps, 1.0, lr_schedule, lr_final_ratio))
@@ -175,6 +185,10 @@ def fit_task(
             optimizer.step()
             if schedule is not None:
                 schedule.step()
+            if ema is not None:
+                with torch.no_grad():
+                    decay = min(ema_decay, (1 + state["step"]) / (10 + state["step"]))
+                    torch._foreach_lerp_(ema, [p.detach() for p in params], 1.0 - decay)
             state["step"] += 1
             for k, v in values.items():
                 window[k].append(v)
@@ -206,6 +220,11 @@ def fit_task(
         stats.update(val, best_step=best["step"], best_val_loss_bc=best["loss"])
         if keep_best and best["weights"] is not None and best["step"] != state["step"]:
             policy.load_state_dict(best["weights"])
+    if ema is not None:
+        with torch.no_grad():
+            for p, avg in zip(params, ema):
+                p.copy_(avg)
+        stats["ema_decay"] = float(ema_decay)
     seconds = time.perf_counter() - start
     if window:
         last = {k: sum(v) / len(v) for k, v in window.items()}
