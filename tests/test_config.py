@@ -160,8 +160,9 @@ def test_protocols_name_their_folders_and_the_paper_protocol_sets_the_authors_en
         spec = scenario_from_config(paper, name)
         assert (spec.map_seed, spec.traffic_density, spec.horizon, spec.reward.lateral) == (5, 0.2, 1000, True)
         assert scenario_from_config(heldout, name).map_seed is None
-    # the shipped experts' eval.json quote the held-out protocol: the paper protocol does not overwrite them
-    assert not paper.expert_eval.write_eval_json and not paper.expert_select.ship
+    # the shipped experts are the held-out protocol's: selection under the paper protocol does not ship
+    # over them (its expert_eval writes eval-paper.json: tests/test_expert_eval.py)
+    assert not paper.expert_select.ship
     with pytest.raises(ConfigError, match=r"scenarios\.circular\.map_seed"):
         scenario_from_config(compose(["protocol=paper", "scenarios.circular.map_seed=-1"]), "circular")
     with pytest.raises(ConfigError, match=r"scenarios\.circular\.reward\.lateral"):

@@ -22,6 +22,27 @@ def test_expert_eval_writes_rates_next_to_the_policy(tmp_path, random_experts):
     assert saved["success"] + saved["timeout"] + saved["crash"] + saved["out_of_road"] >= 1.0 - 1e-9
 
 
+def test_each_protocol_quotes_the_expert_in_its_own_file_and_datasets_cite_it(tmp_path, random_experts):
+    """protocol=paper writes eval-paper.json beside the policy and leaves eval.json (the held-out
+    quote) alone; the expert record a continual run keeps is the quote of its own protocol."""
+    from mope.experts.checkpoint import eval_file_name
+    from mope.experts.datasets import expert_record
+
+    assert eval_file_name("heldout") == "eval.json" and eval_file_name("paper") == "eval-paper.json"
+    policy = random_experts / "circular" / "policy.pt"
+    base = ["stage=expert_eval", "scenario=circular", f"expert_eval.policy={policy}", "expert_eval.num_workers=0"]
+    run(compose([*base, "expert_eval.episodes=2", f"+run_dir={tmp_path / 'heldout'}"]))
+    heldout = (policy.parent / "eval.json").read_text()
+    out = run(compose([*base, "protocol=paper", "expert_eval.episodes=3", f"+run_dir={tmp_path / 'paper'}"]))
+    assert (policy.parent / "eval.json").read_text() == heldout
+    quote = json.loads((policy.parent / "eval-paper.json").read_text())
+    assert quote == json.loads(json.dumps(out)) and quote["protocol"] == "paper" and quote["episodes"] == 3
+    assert json.loads(heldout)["protocol"] == "heldout" and json.loads(heldout)["episodes"] == 2
+    cfg = lambda *extra: compose(["scenario=circular", f"dataset.expert={policy}", *extra])  # noqa: E731
+    assert expert_record(cfg())["episodes"] == 2
+    assert expert_record(cfg("protocol=paper"))["episodes"] == 3
+
+
 def test_expert_eval_refuses_a_bad_episode_count(tmp_path, random_experts):
     cfg = compose(["stage=expert_eval", "expert_eval.episodes=0", f"+run_dir={tmp_path}"])
     with pytest.raises(ConfigError, match="`expert_eval.episodes`"):

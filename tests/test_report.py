@@ -393,6 +393,36 @@ def test_imitation_ceiling_table_sets_bc_beside_the_shipped_expert(tmp_path):
     assert old_row[2].startswith("80.0") and old_row[3].startswith("80.0 ±")
 
 
+def test_imitation_ceiling_under_another_protocol_is_set_against_that_protocols_expert_quote(tmp_path):
+    """Runs under protocol=paper get their own section, beside the expert's eval-paper.json; a record
+    that kept the held-out quote (as the paper-protocol runs before session 10 did) is not used."""
+    from mope.report import ceiling_markdown, find_runs
+
+    root, experts = tmp_path / "ic", tmp_path / "experts"
+    (experts / "metadrive" / "circular").mkdir(parents=True)
+    sha = "a" * 64
+    (experts / "metadrive" / "circular" / "eval.json").write_text(json.dumps(
+        {"policy_sha256": sha, "success": 0.5, "episodes": 100, "eval_seeds": [100100, 100200]}))
+    (experts / "metadrive" / "circular" / "eval-paper.json").write_text(json.dumps(
+        {"policy_sha256": sha, "success": 1.0, "episodes": 100, "eval_seeds": [100100, 100200], "protocol": "paper"}))
+    held_quote = {"key": "k", "expert_sha256": sha, "success": 0.5, "episodes": 100, "eval_seeds": [100100, 100200]}
+    for protocol, success in (("heldout", 0.4), ("paper", 0.9)):
+        run = results("joint", 0, np.full((3, 3), success), experiment="imitation_ceiling")
+        run.update(tasks=["circular"], eval_scenarios=["circular"], task_order="only_circular", protocol=protocol,
+                   matrices={"success": [[success]]}, initial=None, final_eval_episodes=100, eval_offset=100,
+                   experts={"circular": held_quote})
+        write(root / f"metadrive{'' if protocol == 'heldout' else '-paper'}" / "only_circular" / "joint" / "seed=0", run)
+    text = ceiling_markdown(find_runs(root).finished, experts_root=experts)
+    held, paper = text.split("**metadrive, paper protocol**")
+    assert held.startswith("**metadrive**")
+    row = lambda part: next([c.strip() for c in line.strip("|").split("|")]  # noqa: E731
+                            for line in part.splitlines() if line.startswith("| circular"))
+    assert row(held)[2].startswith("50.0 (100") and row(held)[3].startswith("40.0") and row(held)[4] == "0.80"
+    assert row(paper)[2].startswith("100.0 (100") and row(paper)[3].startswith("90.0") and row(paper)[4] == "0.90"
+    make_report(root, tmp_path / "out")
+    assert "paper protocol" in (tmp_path / "out" / "imitation_ceiling.md").read_text()
+
+
 def test_paired_differences_pair_by_seed_and_say_which_are_resolved(sweep, tmp_path):
     from mope.report import paired_markdown
     from mope.report.runs import Run

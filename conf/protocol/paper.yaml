@@ -13,6 +13,6 @@ scenarios:
   circular: {map_seed: 5, traffic_density: 0.2, horizon: 1000, reward: {lateral: true}}
   roundabout: {map_seed: 5, traffic_density: 0.2, horizon: 1000, reward: {lateral: true}}
 # The shipped experts' eval.json files quote the held-out protocol: an evaluation under this one
-# writes only its run folder's expert_eval.json, and expert_select does not ship over them.
-expert_eval: {write_eval_json: false}
+# writes eval-paper.json beside the policy (what the imitation ceiling under this protocol sets its
+# clones against), and expert_select does not ship over the held-out experts.
 expert_select: {ship: false}

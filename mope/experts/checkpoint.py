@@ -26,6 +26,13 @@ def config_hash(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def eval_file_name(protocol: str = "heldout") -> str:
+    """The name of the success quote beside a ``policy.pt`` for an evaluation ``protocol``
+    (``conf/protocol/``): ``eval.json`` for the held-out protocol, ``eval-<protocol>.json`` otherwise
+    (e.g. ``eval-paper.json``), so a quote of one protocol never overwrites another's."""
+    return "eval.json" if protocol in ("heldout", "", None) else f"eval-{protocol}.json"
+
+
 def file_sha256(path: str | Path) -> str:
     """The sha256 of a file's bytes."""
     h = hashlib.sha256()

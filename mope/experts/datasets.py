@@ -34,7 +34,7 @@ from tensordict.nn import TensorDictModule
 
 from mope.config import require, to_container
 from mope.errors import DatasetError
-from mope.experts.checkpoint import config_hash, file_sha256, load_policy, load_policy_info
+from mope.experts.checkpoint import config_hash, eval_file_name, file_sha256, load_policy, load_policy_info
 from mope.experts.sac import ExpertPolicy  # noqa: F401 (its former home: tests and callers import it here)
 
 FORMAT = "mope-expert-dataset-v1"
@@ -167,20 +167,23 @@ def _dataset_dir(cfg: DictConfig, expert_sha: str) -> Path:
 
 def expert_record(cfg: DictConfig, scenario: str | None = None) -> dict:
     """Which expert ``scenario``'s dataset comes from under this config: the dataset ``key``, the
-    expert file's ``sha256`` and, where the ``eval.json`` beside the expert quotes that very file,
-    its held-out ``success``, ``episodes`` and ``eval_seeds`` (else ``None``): what a cloned
-    policy's success is to be set against. No simulator starts and nothing is collected."""
+    expert file's ``sha256`` and, where the quote beside the expert for this config's protocol
+    (``eval.json``, or ``eval-<protocol>.json``: :func:`~mope.experts.checkpoint.eval_file_name`)
+    quotes that very file, its ``success``, ``episodes`` and ``eval_seeds`` (else ``None``): what a
+    cloned policy's success is to be set against. No simulator starts and nothing is collected."""
     cfg = for_scenario(cfg, scenario)
     expert = expert_policy_path(cfg)
     sha = file_sha256(expert)
     record = {"key": _dataset_dir(cfg, sha).name, "expert_sha256": sha, "success": None, "episodes": None,
               "eval_seeds": None}
     try:
-        ev = json.loads((expert.parent / "eval.json").read_text())
+        protocol = str(cfg.protocol.name) if "protocol" in cfg else "heldout"
+        ev = json.loads((expert.parent / eval_file_name(protocol)).read_text())
     except (OSError, ValueError):
         return record
     if ev.get("policy_sha256") == sha:
-        record.update(success=ev.get("success"), episodes=ev.get("episodes"), eval_seeds=ev.get("eval_seeds"))
+        record.update(success=ev.get("success"), episodes=ev.get("episodes"), eval_seeds=ev.get("eval_seeds"),
+                      protocol=ev.get("protocol", "heldout"))
     return record
 
 

@@ -19,7 +19,7 @@ from omegaconf import DictConfig
 from mope.config import require, to_container
 from mope.envs.scenarios import scenario_from_config
 from mope.eval import EpisodeRunner, eval_jobs, summarize
-from mope.experts.checkpoint import file_sha256, load_policy
+from mope.experts.checkpoint import eval_file_name, file_sha256, load_policy
 # ExpertActor lives with the labelers; it is imported from here too (expert selection, the benchmarks).
 from mope.experts.labelers import ExpertActor, RoutedLabeler, shipped_paths
 from mope.io import atomic_write_text
@@ -56,8 +56,11 @@ def run_expert_eval(cfg: DictConfig, run_dir: Path) -> dict:
         "scenario": spec.name, "backend": backend,
         "eval_seeds": [spec.eval_seeds.start + offset, spec.eval_seeds.start + offset + int(ev.episodes)], **row,
     }
+    protocol = str(cfg.protocol.name) if "protocol" in cfg else "heldout"
+    out["protocol"] = protocol
     if ev.get("write_eval_json", True) and path != "routed":  # `routed` has no policy file to sit beside
-        atomic_write_text(path.with_name("eval.json"), json.dumps(out, indent=2))
+        # eval.json under the held-out protocol, eval-<protocol>.json under another one
+        atomic_write_text(path.with_name(eval_file_name(protocol)), json.dumps(out, indent=2))
     atomic_write_text(Path(run_dir) / "expert_eval.json", json.dumps(out, indent=2))
     print(f"expert {path} ({out['frames']} frames) on {spec.name} / {backend}, {row['episodes']} held-out episodes: "
           f"success {row['success']:.3f}, crash {row['crash']:.3f}, out of road {row['out_of_road']:.3f}, "

@@ -113,7 +113,7 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
             files.append(write_png(out / fname, make(), dpi=DPI))
             md += [f"### {caption}", "", f"![{caption}]({fname})", ""]
 
-    ceiling = [r for r in found.finished if r.setting[0] == "imitation_ceiling"]
+    ceiling = [r for r in found.finished if str(r.data.get("experiment")) == "imitation_ceiling"]  # every protocol
     if ceiling:
         text = ceiling_markdown(ceiling, confidence)
         files.append(atomic_write_text(out / "imitation_ceiling.md", f"# The imitation ceiling (`{folder}`)\n\n{text}"))

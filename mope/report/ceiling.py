@@ -1,7 +1,7 @@
 """The imitation ceiling (``+experiment=imitation_ceiling``): behaviour cloning against the expert it clones.
 
-Per backend and scenario, the shipped expert's held-out success (its ``eval.json``) beside one-task
-and joint BC, with their ratios to the expert.
+Per backend, protocol and scenario, the expert's success under that protocol (its ``eval.json``, or
+``eval-<protocol>.json``) beside one-task and joint BC, with their ratios to the expert.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 from typing import Sequence
 
+from mope.experts.checkpoint import eval_file_name
 from mope.report.runs import Run
 from mope.report.stats import DASH, Stat, final_success
 
@@ -17,9 +18,10 @@ from mope.report.stats import DASH, Stat, final_success
 SHIPPED_EXPERTS = Path(__file__).resolve().parents[2] / "experts"
 
 
-def expert_eval(backend: str, scenario: str, root: Path = SHIPPED_EXPERTS) -> dict | None:
-    """The shipped expert's ``eval.json`` (``None`` where there is none)."""
-    path = Path(root) / backend / scenario / "eval.json"
+def expert_eval(backend: str, scenario: str, root: Path = SHIPPED_EXPERTS, protocol: str = "heldout") -> dict | None:
+    """The shipped expert's quote under ``protocol``: ``eval.json`` or ``eval-<protocol>.json``
+    (``None`` where there is none)."""
+    path = Path(root) / backend / scenario / eval_file_name(protocol)
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError):
@@ -29,12 +31,20 @@ def expert_eval(backend: str, scenario: str, root: Path = SHIPPED_EXPERTS) -> di
 def run_expert(run: Run, scenario: str, experts_root: Path = SHIPPED_EXPERTS) -> tuple[str | None, dict | None]:
     """``(sha256, quote)`` of the expert ``run``'s dataset of ``scenario`` came from: the run's own
     record (``results.json``'s ``experts``, since session 8), else, for older records, the shipped
-    expert's ``eval.json``. ``quote`` holds ``success``, ``episodes``, ``eval_seeds`` (or is ``None``)."""
+    expert's ``eval.json``. ``quote`` holds ``success``, ``episodes``, ``eval_seeds`` (or is ``None``)
+    and is always one of the run's own protocol: a record that quotes another protocol (the runs
+    under ``protocol=paper`` before session 10 kept the held-out quote) gives way to the shipped
+    expert's ``eval-<protocol>.json`` where that quotes the same file."""
+    backend = run.setting[1]
     rec = (run.data.get("experts") or {}).get(scenario)
-    if rec is not None:
-        return rec.get("expert_sha256"), (rec if rec.get("success") is not None else None)
-    ev = expert_eval(run.setting[1], scenario, experts_root)
-    return (ev.get("policy_sha256") if ev else None), ev
+    if rec is None:
+        ev = expert_eval(backend, scenario, experts_root, run.protocol)
+        return (ev.get("policy_sha256") if ev else None), ev
+    sha = rec.get("expert_sha256")
+    if rec.get("success") is not None and rec.get("protocol", "heldout") == run.protocol:
+        return sha, rec
+    ev = expert_eval(backend, scenario, experts_root, run.protocol)
+    return sha, (ev if ev is not None and ev.get("policy_sha256") == sha else None)
 
 
 def _expert_text(quote: dict | None) -> tuple[str, float | None]:
@@ -52,12 +62,13 @@ def ceiling_markdown(runs: Sequence[Run], confidence: float = 0.95, experts_root
     Each run is set against the expert its own dataset came from (:func:`run_expert`): runs of
     different experts get rows of their own, named by the expert's sha256 prefix."""
     lines = []
-    for backend in sorted({r.setting[1] for r in runs}):
-        mine = [r for r in runs if r.setting[1] == backend]
+    for backend, protocol in sorted({(r.setting[1], r.protocol) for r in runs}, key=lambda bp: (bp[0], bp[1] != "heldout", bp[1])):
+        mine = [r for r in runs if (r.setting[1], r.protocol) == (backend, protocol)]
         # the stream's order (the longest run's tasks first), then any scenario only one-task runs have
         scenarios = list(dict.fromkeys(s for r in sorted(mine, key=lambda r: -len(r.tasks)) for s in r.tasks))
         variants = list(dict.fromkeys(r.method for r in mine))  # one row per label (a lever's setting)
-        lines += [f"**{backend}**", "",
+        title = backend if protocol == "heldout" else f"{backend}, {protocol} protocol"
+        lines += [f"**{title}**", "",
                   "| scenario | variant | expert (episodes, seeds) | one-task BC | one-task / expert | joint BC | joint / expert |",
                   "|---|---|---|---|---:|---|---:|"]
         for s in scenarios:
