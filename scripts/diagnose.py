@@ -1,5 +1,5 @@
-"""Offline diagnoses behind docs/results.md's session-7 sections (no simulator; datasets and run
-folders under runs/). Each prints one line per measurement.
+"""Diagnoses behind docs/results.md's analysis sections (datasets and run folders under runs/; all
+offline except `handover`, which plays the simulator). Each prints one line per measurement.
 
     # how well BC fits the expert: held-out-episode MSE, one-task vs joint, per budget/width/schedule
     python scripts/diagnose.py imitation metadrive intersection:256x256:5000:constant joint:256x256:20000:cosine
@@ -13,6 +13,10 @@ folders under runs/). Each prints one line per measurement.
     python scripts/diagnose.py ewc-anatomy runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000000/seed=0
     # how smooth are the experts' labels? action spread, saturation, step-to-step change within episodes
     python scripts/diagnose.py smoothness metadrive [runs/datasets/metadrive/<scenario>/<key> ...]
+    # are early-episode states shared between scenarios? nearest other-scenario state and label gap per step
+    python scripts/diagnose.py shared-start metadrive [runs/datasets/metadrive/<scenario>/<key> ...]
+    # does a cloned policy fail in the shared first steps? its first K steps driven by an expert instead (simulator)
+    python scripts/diagnose.py handover <run folder> <task> <scenario> <K> <expert scenario|clone> <episodes> [override ...]
     # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
     python scripts/diagnose.py ewc-floor runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000/seed=0 1e4:0.01
 
@@ -259,7 +263,79 @@ def smoothness(backend: str, *folders: str) -> None:
               f"step change mean {change.mean():.4f} median {change.median():.5f}", flush=True)
 
 
-COMMANDS = {"imitation": imitation, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
+# --------------------------------------------------------------------------------- shared start
+def _step_in_episode(episode: torch.Tensor) -> torch.Tensor:
+    """Each row's step index within its episode (rows of an episode are contiguous)."""
+    idx = torch.zeros(len(episode), dtype=torch.long)
+    bounds = [0, *(torch.nonzero(torch.diff(episode)).squeeze(-1) + 1).tolist(), len(episode)]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        idx[a:b] = torch.arange(b - a)
+    return idx
+
+
+def shared_start(backend: str, *folders: str) -> None:
+    """Per scenario and step k of an episode (150 episodes): the median distance from its state to the
+    nearest state of the *other* scenarios' datasets and the gap between the two labels (L2 over the
+    action), beside the same for the nearest state of another episode of its own dataset. A distance
+    near 0 with a label gap > 0 is a state no task-agnostic policy can get right for every scenario."""
+    paths = [Path(f) for f in folders] or [next(iter(sorted(Path(f"runs/datasets/{backend}/{s}").glob("*/"))))
+                                           for s in SCENARIOS]
+    data = {p.parent.name: load_dataset(p)[:50000] for p in paths}
+    steps = {s: _step_in_episode(d["episode"]) for s, d in data.items()}
+    for s, d in data.items():
+        others = torch.cat([o["observation"] for k, o in data.items() if k != s])
+        other_y = torch.cat([o["action"] for k, o in data.items() if k != s])
+        row = []
+        for k in (0, 1, 2, 3, 5, 8, 12, 20, 40):
+            sel = (steps[s] == k).nonzero().squeeze(-1)[:150]
+            if not len(sel):
+                continue
+            obs, y = d["observation"][sel], d["action"][sel]
+            dist, j = torch.cdist(obs, others).min(1)
+            gap = (y - other_y[j]).norm(dim=-1)
+            own = torch.cdist(obs, d["observation"])
+            own[d["episode"][sel][:, None] == d["episode"][None, :]] = float("inf")
+            own_dist, jo = own.min(1)
+            own_gap = (y - d["action"][jo]).norm(dim=-1)
+            row.append(f"k{k}: other {dist.median():.3f}/{gap.median():.2f} own {own_dist.median():.3f}/{own_gap.median():.2f}")
+        print(f"{s} ({paths[list(data).index(s)].name}): " + " | ".join(row), flush=True)
+
+
+def handover(run: str, task: str, scenario: str, steps: str, expert: str, episodes: str, *overrides: str) -> None:
+    """A continual run's policy after ``task`` plays ``episodes`` eval episodes of ``scenario`` (the
+    seeds of the run's final evaluation: offset ``eval_offset``), its first ``steps`` steps driven by
+    the shipped ``expert`` of that name (``clone``: none); the run's protocol is read from its
+    results.json. Prints the success count."""
+    import numpy as np
+
+    from mope.envs.factory import make_gym_env
+    from mope.envs.scenarios import scenario_from_config
+    from mope.experts.labelers import Labeler
+
+    run_dir = Path(run)
+    res = json.loads((run_dir / "results.json").read_text())
+    cfg = compose([f"env={res['backend']}", "+experiment=imitation_ceiling", f"protocol={res.get('protocol', 'heldout')}",
+                   *overrides])
+    net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
+    prefix = None if expert == "clone" else Labeler(f"experts/{res['backend']}/{expert}/policy.pt")
+    spec = scenario_from_config(cfg, scenario)
+    env_cfg = {k: v for k, v in cfg.env.items() if k != "backend"}
+    wins, start = 0, spec.eval_seeds.start + int(res.get("eval_offset") or 0)
+    for i in range(int(episodes)):
+        env = make_gym_env(spec, backend=res["backend"], split="eval", env_cfg=env_cfg)
+        obs, info = env.reset(options={"scenario_seed": start + i})
+        for k in range(spec.horizon):
+            o = np.asarray(obs, dtype=np.float32)[None]
+            a = prefix.act(o, [0])[0] if prefix is not None and k < int(steps) else actions(net, torch.as_tensor(o))[0].numpy()
+            obs, _, terminated, truncated, info = env.step(a)
+            if terminated or truncated:
+                break
+        wins += bool(info.get("arrive_dest"))
+        env.close()
+    print(f"{run_dir} task {task}, {scenario}: first {steps} steps by {expert}: success {wins}/{episodes}", flush=True)
+
+
+COMMANDS = {"imitation": imitation, "shared-start": shared_start, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
             "ewc-anatomy": ewc_anatomy,
             "ewc-floor": ewc_floor}
 
