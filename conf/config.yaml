@@ -77,12 +77,15 @@ label: ${method.name}
 # (group conf/tasks/: `tasks=reverse`, or `tasks.order=[circular,roundabout]`).
 continual:
   # Gradient steps per task (before Algorithm 1's tolerance, if the method sets one), batch size, Adam.
-  steps_per_task: 5000
+  # 20000 steps with a cosine rate since session 10 (before: 5000, constant): joint BC on MetaDrive went
+  # from 0.83 / 0.75 / 0.37 x its experts to 1.10 / 0.91 / 0.99 x (3 seeds; docs/results.md, session 10).
+  steps_per_task: 20000
   batch_size: 512
   lr: 1.0e-3
   # constant | cosine (half a cosine down to lr * lr_final_ratio over each task's steps) |
-  # step (x sqrt(lr_final_ratio) at 50 % and at 75 % of the steps).
-  lr_schedule: constant
+  # step (x sqrt(lr_final_ratio) at 50 % and at 75 % of the steps). Per fit: with MoPE's
+  # method.schedule=phased the gate phase (the last steps) trains at the low end of the cosine.
+  lr_schedule: cosine
   lr_final_ratio: 0.01
   weight_decay: 0.0
   grad_clip: null

@@ -84,10 +84,10 @@ class ContinualDaggerSchema:
 
 @dataclass
 class ContinualSchema:
-    steps_per_task: int = 5000
+    steps_per_task: int = 20000
     batch_size: int = 512
     lr: float = 1e-3
-    lr_schedule: str = "constant"
+    lr_schedule: str = "cosine"
     lr_final_ratio: float = 0.01
     weight_decay: float = 0.0
     grad_clip: Optional[float] = None

@@ -194,7 +194,8 @@ def test_experiment_sweeps_expand_to_methods_times_seeds(experiment, methods, co
 
 def test_experiment_budgets_and_task_order_sweep():
     full = compose(["+experiment=scenario_adaptation"])
-    assert full.continual.steps_per_task == 5000 and full.continual.eval.episodes == 20
+    assert full.continual.steps_per_task == 20000 and full.continual.lr_schedule == "cosine"  # session 10
+    assert full.continual.eval.episodes == 20
     assert full.continual.eval.final_episodes == 50  # Table 1's row (issue #13)
     # `-m` alone runs five seeds of every method
     jobs = sweep_jobs("+experiment=scenario_adaptation")
