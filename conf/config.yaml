@@ -78,7 +78,8 @@ label: ${method.name}
 continual:
   # Gradient steps per task (before Algorithm 1's tolerance, if the method sets one), batch size, Adam.
   # 20000 steps with a cosine rate since session 10 (before: 5000, constant): joint BC on MetaDrive went
-  # from 0.83 / 0.75 / 0.37 x its experts to 1.10 / 0.91 / 0.99 x (3 seeds; docs/results.md, session 10).
+  # from 0.83 / 0.75 / 0.37 x its experts to 1.10 / 0.91 / 0.99 x (3 seeds; docs/results.md, session 10:
+  # the budget is the lever; cosine against a constant rate at 20000 steps is not separated).
   steps_per_task: 20000
   batch_size: 512
   lr: 1.0e-3
