@@ -51,7 +51,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
 from mope import safe_io
-from mope.config import ConfigError, require, to_container
+from mope.config import ConfigError, protocol_name, require, to_container
 from mope.continual import run_continual
 from mope.envs.scenarios import ScenarioSpec, scenario_from_config
 from mope.errors import CheckpointError
@@ -281,7 +281,7 @@ class CaseRun:
             complete=complete, method=cfg.method.name, label=str(cfg.get("label") or cfg.method.name),
             policy=cfg.policy.name, seed=int(cfg.seed), backend=self.backend, tasks=self.tasks,
             task_order=cfg.tasks.get("name", "custom"), experiment=cfg.get("experiment_name", "default"),
-            protocol=str(cfg.protocol.name) if cfg.get("protocol") else None,
+            protocol=protocol_name(cfg, None),
             eval_scenarios=[name], eval_episodes=int(cg.eval_episodes), matrices=mats,
             initial={"success": succ[:1]} if succ else None, metrics={}, gates=gates if gates[name] else {},
             task_stats=[it["train_stats"] for it in its[1:] if it.get("train_stats")], iterations=its,

@@ -35,6 +35,12 @@ def check_choice(value: Any, choices: Iterable[str], key: str) -> str:
     return value
 
 
+def protocol_name(cfg: Any, default: str | None = "heldout") -> str | None:
+    """The evaluation protocol of a composed config (``protocol.name``: ``conf/protocol/``), or
+    ``default`` for a config without one."""
+    return str(cfg.protocol.name) if cfg.get("protocol") else default
+
+
 def to_container(cfg: Any) -> Any:
     """Returns a plain (picklable, resolved) Python container for an OmegaConf node."""
     if isinstance(cfg, DictConfig) or OmegaConf.is_config(cfg):

@@ -30,7 +30,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDict
 
 from mope.cl_baselines.train import LR_SCHEDULES
-from mope.config import check_choice, require, to_container
+from mope.config import check_choice, protocol_name, require, to_container
 from mope.dagger import check_dagger_config, dagger_path, load_rows, make_aggregator, save_rows
 from mope.envs.scenarios import ScenarioSpec, scenario_from_config
 from mope.errors import CheckpointError
@@ -167,7 +167,7 @@ class ContinualRun:
             final_eval_episodes=eval_episodes(c, last=True), eval_offset=int(c.eval.get("offset", 0)),
             policy=cfg.policy.name, seed=int(cfg.seed), backend=self.backend, tasks=self.tasks,
             task_order=cfg.tasks.get("name", "custom"), experiment=cfg.get("experiment_name", "default"),
-            protocol=str(cfg.protocol.name) if cfg.get("protocol") else None,
+            protocol=protocol_name(cfg, None),
             eval_scenarios=self.eval_names, eval_episodes=int(c.eval.episodes),
             matrices={k: matrix_rows(m) for k, m in self.mats.items()},
             initial=None if self.R_init is None else {"success": self.R_init.tolist()},

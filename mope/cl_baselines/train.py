@@ -145,6 +145,7 @@ def fit_task(
     require(ema_decay is None or not keep_best, "continual.ema_decay",
             "and continual.validation.keep_best both choose the final weights; set one of them")
     ema = None if ema_decay is None else [p.detach().clone() for p in params]
+    live = [p.detach() for p in params]  # views of the parameters (they follow every step)
     optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
     schedule = None if lr_schedule == "constant" else torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: lr_at(step, steps, 1.0, lr_schedule, lr_final_ratio))
@@ -188,7 +189,7 @@ def fit_task(
             if ema is not None:
                 with torch.no_grad():
                     decay = min(ema_decay, (1 + state["step"]) / (10 + state["step"]))
-                    torch._foreach_lerp_(ema, [p.detach() for p in params], 1.0 - decay)
+                    torch._foreach_lerp_(ema, live, 1.0 - decay)
             state["step"] += 1
             for k, v in values.items():
                 window[k].append(v)

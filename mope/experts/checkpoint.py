@@ -30,7 +30,7 @@ def eval_file_name(protocol: str = "heldout") -> str:
     """The name of the success quote beside a ``policy.pt`` for an evaluation ``protocol``
     (``conf/protocol/``): ``eval.json`` for the held-out protocol, ``eval-<protocol>.json`` otherwise
     (e.g. ``eval-paper.json``), so a quote of one protocol never overwrites another's."""
-    return "eval.json" if protocol in ("heldout", "", None) else f"eval-{protocol}.json"
+    return "eval.json" if protocol == "heldout" else f"eval-{protocol}.json"
 
 
 def file_sha256(path: str | Path) -> str:

@@ -32,7 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from mope.config import require, to_container
+from mope.config import protocol_name, require, to_container
 from mope.errors import DatasetError
 from mope.experts.checkpoint import config_hash, eval_file_name, file_sha256, load_policy, load_policy_info
 from mope.experts.sac import ExpertPolicy  # noqa: F401 (its former home: tests and callers import it here)
@@ -177,8 +177,7 @@ def expert_record(cfg: DictConfig, scenario: str | None = None) -> dict:
     record = {"key": _dataset_dir(cfg, sha).name, "expert_sha256": sha, "success": None, "episodes": None,
               "eval_seeds": None}
     try:
-        protocol = str(cfg.protocol.name) if "protocol" in cfg else "heldout"
-        ev = json.loads((expert.parent / eval_file_name(protocol)).read_text())
+        ev = json.loads((expert.parent / eval_file_name(protocol_name(cfg))).read_text())
     except (OSError, ValueError):
         return record
     if ev.get("policy_sha256") == sha:

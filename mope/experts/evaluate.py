@@ -16,7 +16,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from mope.config import require, to_container
+from mope.config import protocol_name, require, to_container
 from mope.envs.scenarios import scenario_from_config
 from mope.eval import EpisodeRunner, eval_jobs, summarize
 from mope.experts.checkpoint import eval_file_name, file_sha256, load_policy
@@ -56,8 +56,7 @@ def run_expert_eval(cfg: DictConfig, run_dir: Path) -> dict:
         "scenario": spec.name, "backend": backend,
         "eval_seeds": [spec.eval_seeds.start + offset, spec.eval_seeds.start + offset + int(ev.episodes)], **row,
     }
-    protocol = str(cfg.protocol.name) if "protocol" in cfg else "heldout"
-    out["protocol"] = protocol
+    out["protocol"] = protocol = protocol_name(cfg)
     if ev.get("write_eval_json", True) and path != "routed":  # `routed` has no policy file to sit beside
         # eval.json under the held-out protocol, eval-<protocol>.json under another one
         atomic_write_text(path.with_name(eval_file_name(protocol)), json.dumps(out, indent=2))
