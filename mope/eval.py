@@ -357,6 +357,14 @@ def summarize(results: Iterable[EpisodeResult]) -> dict[str, dict[str, float]]:
     return out
 
 
+def episode_details(results: Iterable[EpisodeResult]) -> list[dict[str, Any]]:
+    """One record per episode (held-out seed, outcome flags, return, length), in play order: what
+    ``episodes_task_<t>.json`` and an expert's ``eval.json`` keep so that two policies can be compared
+    on the very same episodes (:mod:`mope.report`)."""
+    return [dict(seed=r.scenario_seed, success=r.success, crash=r.crash, out_of_road=r.out_of_road,
+                 timeout=r.timeout, return_=round(r.return_, 3), length=r.length) for r in results]
+
+
 def eval_jobs(specs: Sequence[ScenarioSpec], episodes: int, offset: int = 0) -> list[tuple[ScenarioSpec, int]]:
     """The held-out seeds ``offset … offset + episodes - 1`` of every spec (by default the first
     ``episodes``): the same episodes for every method."""

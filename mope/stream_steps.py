@@ -19,7 +19,7 @@ from torch import nn
 
 from mope.config import ConfigError
 from mope.envs.scenarios import ScenarioSpec
-from mope.eval import EpisodeResult, EpisodeRunner, eval_jobs, summarize
+from mope.eval import EpisodeResult, EpisodeRunner, episode_details, eval_jobs, summarize
 from mope.seeding import seeded
 
 
@@ -190,9 +190,7 @@ def evaluate(policy: nn.Module, method: Any, runner: EpisodeRunner, specs: Seque
             row["gate_entropy"] = float(np.mean([r.extra["gate_entropy"] for r in results]))
             counts = np.sum([r.extra["gate_argmax"] for r in results if "gate_argmax" in r.extra], 0)
             row["gate_argmax_share"] = (counts / max(1, counts.sum())).tolist()  # over every step of every episode
-        row["episodes_detail"] = [
-            dict(seed=r.scenario_seed, success=r.success, crash=r.crash, out_of_road=r.out_of_road,
-                 timeout=r.timeout, return_=round(r.return_, 3), length=r.length) for r in results]
+        row["episodes_detail"] = episode_details(results)
         out[spec.name] = row
     policy.train()
     return out

@@ -20,6 +20,11 @@ def test_expert_eval_writes_rates_next_to_the_policy(tmp_path, random_experts):
         assert 0.0 <= saved[k] <= 1.0
     # every episode ends by arrival, crash, leaving the road or time-out (crash and out of road may coincide)
     assert saved["success"] + saved["timeout"] + saved["crash"] + saved["out_of_road"] >= 1.0 - 1e-9
+    # every episode by seed, in the order played, and the rates are theirs
+    detail = saved["episodes_detail"]
+    assert [e["seed"] for e in detail] == [100000, 100001, 100002]
+    assert saved["success"] == pytest.approx(sum(e["success"] for e in detail) / 3)
+    assert saved["crash"] == pytest.approx(sum(e["crash"] for e in detail) / 3)
 
 
 def test_each_protocol_quotes_the_expert_in_its_own_file_and_datasets_cite_it(tmp_path, random_experts):

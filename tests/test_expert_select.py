@@ -37,6 +37,7 @@ def test_expert_select_plays_the_top_candidates_and_ships_the_winner(tmp_path, m
     assert played == ["policy_00001000.pt", "policy_00003000.pt"]  # policy.pt is the 3000 actor again
     assert result["selection"]["eval_seeds"] == [100000, 100002] and result["eval_seeds"] == [100002, 100005]
     assert result["episodes"] == 3
+    assert [e["seed"] for e in result["episodes_detail"]] == [100002, 100003, 100004]  # the quoted block, by episode
     best = max(result["selection"]["candidates"], key=lambda c: (c["success"], c["return_"], c["frames"]))
     assert result["source"] == best["file"]
     shipped = tmp_path / "shipped" / "metadrive" / "circular" / "policy.pt"

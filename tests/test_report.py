@@ -372,10 +372,11 @@ def test_imitation_ceiling_table_sets_bc_beside_the_shipped_expert(tmp_path):
     rows = [[c.strip() for c in line.strip("|").split("|")] for line in text.splitlines() if line.startswith("| circular")]
     cells = next(r for r in rows if r[1] == "joint")
     assert cells[2].startswith("80.0 (100, 100100–100199)")
-    assert cells[3].startswith("80.0 ±") and cells[4] == "1.00"  # one-task BC: mean of 70 and 90
-    assert cells[5].startswith("60.0 ±") and cells[6] == "0.75"  # joint BC: mean of 50 and 70
+    assert cells[3] == "—"  # the quote keeps no per-episode outcomes: the ratios are to the quote
+    assert cells[4].startswith("80.0 ±") and cells[5] == "1.00"  # one-task BC: mean of 70 and 90
+    assert cells[6].startswith("60.0 ±") and cells[7] == "0.75"  # joint BC: mean of 50 and 70
     lever_row = next(r for r in rows if r[1] == "joint_20k")
-    assert lever_row[3] == "—" and lever_row[5].startswith("80.0") and lever_row[6] == "1.00"
+    assert lever_row[4] == "—" and lever_row[6].startswith("80.0") and lever_row[7] == "1.00"
     assert "[100] final episodes" in text and "offset [100]" in text
     make_report(root, tmp_path / "out")
     assert (tmp_path / "out" / "imitation_ceiling.md").is_file()
@@ -389,9 +390,9 @@ def test_imitation_ceiling_table_sets_bc_beside_the_shipped_expert(tmp_path):
     text = ceiling_markdown(find_runs(root).finished, experts_root=experts)
     rows = [[c.strip() for c in line.strip("|").split("|")] for line in text.splitlines() if line.startswith("| circular")]
     new_row = next(r for r in rows if r[1] == "joint · expert ffffffff")
-    assert new_row[2].startswith("100.0 (200, 100100–100299)") and new_row[3].startswith("95.0") and new_row[4] == "0.95"
+    assert new_row[2].startswith("100.0 (200, 100100–100299)") and new_row[4].startswith("95.0") and new_row[5] == "0.95"
     old_row = next(r for r in rows if r[1].startswith("joint · expert") and r[1] != "joint · expert ffffffff")
-    assert old_row[2].startswith("80.0") and old_row[3].startswith("80.0 ±")
+    assert old_row[2].startswith("80.0") and old_row[4].startswith("80.0 ±")
 
 
 def test_imitation_ceiling_under_another_protocol_is_set_against_that_protocols_expert_quote(tmp_path):
@@ -418,10 +419,46 @@ def test_imitation_ceiling_under_another_protocol_is_set_against_that_protocols_
     assert held.startswith("**metadrive**")
     row = lambda part: next([c.strip() for c in line.strip("|").split("|")]  # noqa: E731
                             for line in part.splitlines() if line.startswith("| circular"))
-    assert row(held)[2].startswith("50.0 (100") and row(held)[3].startswith("40.0") and row(held)[4] == "0.80"
-    assert row(paper)[2].startswith("100.0 (100") and row(paper)[3].startswith("90.0") and row(paper)[4] == "0.90"
+    assert row(held)[2].startswith("50.0 (100") and row(held)[4].startswith("40.0") and row(held)[5] == "0.80"
+    assert row(paper)[2].startswith("100.0 (100") and row(paper)[4].startswith("90.0") and row(paper)[5] == "0.90"
     make_report(root, tmp_path / "out")
     assert "paper protocol" in (tmp_path / "out" / "imitation_ceiling.md").read_text()
+
+
+def test_imitation_ceiling_ratio_is_to_the_expert_on_the_bc_runs_own_episodes(tmp_path):
+    """An expert quote that keeps every episode's outcome (``episodes_detail``, since session 11) is
+    cut to the seeds the BC runs played: 200 quoted episodes at 0.25, of which the BC runs' 100 hold
+    all 50 successes, give the expert 50 % on those episodes, and the ratio is to that."""
+    from mope.report import ceiling_markdown, find_runs
+
+    root, experts = tmp_path / "ic", tmp_path / "experts"
+    (experts / "metadrive" / "circular").mkdir(parents=True)
+    sha = "b" * 64
+    detail = [{"seed": 100100 + i, "success": i < 50} for i in range(200)]
+    (experts / "metadrive" / "circular" / "eval.json").write_text(json.dumps(
+        {"policy_sha256": sha, "success": 0.25, "episodes": 200, "eval_seeds": [100100, 100300],
+         "episodes_detail": detail}))
+    quote = {"key": "k", "expert_sha256": sha, "success": 0.25, "episodes": 200, "eval_seeds": [100100, 100300]}
+    for seed, success in enumerate((0.4, 0.5)):
+        run = results("joint", seed, np.full((3, 3), success), experiment="imitation_ceiling")
+        run.update(tasks=["circular"], eval_scenarios=["circular"], task_order="only_circular",
+                   matrices={"success": [[success]]}, initial=None, final_eval_episodes=100, experts={"circular": quote})
+        folder = root / "metadrive" / "only_circular" / "joint" / f"seed={seed}"
+        write(folder, run)
+        played = [{"seed": 100100 + i, "success": i < 100 * success} for i in range(100)]
+        (folder / "episodes_task_0.json").write_text(json.dumps({"circular": played}))
+    text = ceiling_markdown(find_runs(root).finished, experts_root=experts)
+    cells = next([c.strip() for c in line.strip("|").split("|")] for line in text.splitlines() if line.startswith("| circular"))
+    assert cells[2].startswith("25.0 (200, 100100–100299)")
+    assert cells[3] == "50.0 (100)"
+    assert cells[4].startswith("45.0 ±") and cells[5] == "0.90"  # 45 / 50, not 45 / 25
+
+    # a run whose episodes are not all in the quote falls back to the quote
+    for i, folder in enumerate(sorted((root / "metadrive" / "only_circular" / "joint").iterdir())):
+        (folder / "episodes_task_0.json").write_text(json.dumps({"circular": [{"seed": 200000 + i, "success": True}]}))
+    text = ceiling_markdown(find_runs(root).finished, experts_root=experts)
+    cells = next([c.strip() for c in line.strip("|").split("|")] for line in text.splitlines() if line.startswith("| circular"))
+    assert cells[3] == "—" and cells[5] == "1.80"
 
 
 def test_paired_differences_pair_by_seed_and_say_which_are_resolved(sweep, tmp_path):

@@ -5,8 +5,8 @@
 Plays ``expert_eval.episodes`` episodes on the scenario's held-out seeds (from the
 ``expert_eval.offset``-th on: select among snapshots on one block of seeds, report on another) with
 the expert's deterministic action and writes ``eval.json`` next to its ``policy.pt`` (success, crash,
-out-of-road and time-out rates, mean return, the frames it was trained on, its sha256): the
-figures a shipped expert is quoted with.
+out-of-road and time-out rates, mean return, the frames it was trained on, its sha256, and every
+episode's outcome by seed in ``episodes_detail``): the figures a shipped expert is quoted with.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from omegaconf import DictConfig
 
 from mope.config import protocol_name, require, to_container
 from mope.envs.scenarios import scenario_from_config
-from mope.eval import EpisodeRunner, eval_jobs, summarize
+from mope.eval import EpisodeRunner, episode_details, eval_jobs, summarize
 from mope.experts.checkpoint import eval_file_name, file_sha256, load_policy
 # ExpertActor lives with the labelers; it is imported from here too (expert selection, the benchmarks).
 from mope.experts.labelers import ExpertActor, RoutedLabeler, shipped_paths
@@ -55,6 +55,8 @@ def run_expert_eval(cfg: DictConfig, run_dir: Path) -> dict:
         "policy": str(path), "policy_sha256": sha, "frames": int(info.get("frames", 0)),
         "scenario": spec.name, "backend": backend,
         "eval_seeds": [spec.eval_seeds.start + offset, spec.eval_seeds.start + offset + int(ev.episodes)], **row,
+        # every episode's outcome, so that a cloned policy is set against the expert on its very episodes
+        "episodes_detail": episode_details(results),
     }
     out["protocol"] = protocol = protocol_name(cfg)
     if ev.get("write_eval_json", True) and path != "routed":  # `routed` has no policy file to sit beside

@@ -25,7 +25,7 @@ from omegaconf import DictConfig
 
 from mope.config import ConfigError, require, to_container
 from mope.envs.scenarios import scenario_from_config
-from mope.eval import EpisodeRunner, eval_jobs, summarize
+from mope.eval import EpisodeRunner, episode_details, eval_jobs, summarize
 from mope.experts.checkpoint import file_sha256, load_policy
 from mope.experts.evaluate import ExpertActor
 from mope.io import atomic_write, atomic_write_text
@@ -104,7 +104,8 @@ def run_expert_select(cfg: DictConfig, run_dir: Path) -> dict:
         best = max(range(len(rows)), key=lambda i: (rows[i]["success"], rows[i]["return_"], rows[i]["frames"]))
         best_path, best_info = chosen[best]
         actor, _ = load_policy(best_path)
-        report = summarize(runner.run(ExpertActor(actor), report_jobs, desc=f"report {best_path.name}"))[spec.name]
+        played = runner.run(ExpertActor(actor), report_jobs, desc=f"report {best_path.name}")
+        report = {**summarize(played)[spec.name], "episodes_detail": episode_details(played)}
     result = {
         "scenario": spec.name, "backend": backend, "frames": best_info["frames"],
         "policy_sha256": best_info["sha256"], "source": best_path.name,

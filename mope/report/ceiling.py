@@ -47,6 +47,29 @@ def run_expert(run: Run, scenario: str, experts_root: Path = SHIPPED_EXPERTS) ->
     return sha, (ev if ev is not None and ev.get("policy_sha256") == sha else None)
 
 
+def expert_outcomes(backend: str, scenario: str, sha: str | None, protocol: str = "heldout",
+                    root: Path = SHIPPED_EXPERTS) -> dict[int, bool] | None:
+    """Per held-out seed, whether the shipped expert ``sha`` succeeded, from its quote's
+    ``episodes_detail`` under ``protocol`` (``None`` when the quote is of another file or has none,
+    as quotes written before session 11 do)."""
+    ev = expert_eval(backend, scenario, root, protocol)
+    if not ev or sha is None or ev.get("policy_sha256") != sha or not ev.get("episodes_detail"):
+        return None
+    return {int(e["seed"]): bool(e["success"]) for e in ev["episodes_detail"]}
+
+
+def _bc_seeds(runs: Sequence[Run], scenario: str) -> set[int] | None:
+    """The held-out seeds the final evaluation of ``runs`` played on ``scenario`` (their union;
+    ``None`` if a run's ``episodes_task_<t>.json`` is missing)."""
+    seeds: set[int] = set()
+    for r in runs:
+        eps = r.episodes(len(r.tasks) - 1)
+        if not eps or scenario not in eps:
+            return None
+        seeds |= set(eps[scenario])
+    return seeds
+
+
 def _expert_text(quote: dict | None) -> tuple[str, float | None]:
     if quote is None:
         return DASH, None
@@ -69,26 +92,37 @@ def ceiling_markdown(runs: Sequence[Run], confidence: float = 0.95, experts_root
         variants = list(dict.fromkeys(r.method for r in mine))  # one row per label (a lever's setting)
         title = backend if protocol == "heldout" else f"{backend}, {protocol} protocol"
         lines += [f"**{title}**", "",
-                  "| scenario | variant | expert (episodes, seeds) | one-task BC | one-task / expert | joint BC | joint / expert |",
-                  "|---|---|---|---|---:|---|---:|"]
+                  "| scenario | variant | expert (episodes, seeds) | expert on BC's episodes | one-task BC | one-task / expert | joint BC | joint / expert |",
+                  "|---|---|---|---:|---|---:|---|---:|"]
         for s in scenarios:
             on_s = [r for r in mine if s in r.tasks]
             experts = {r.path: run_expert(r, s, experts_root) for r in on_s}
             shas = list(dict.fromkeys(sha for sha, _ in experts.values()))
             for sha in shas:
                 quote = next(q for h, q in experts.values() if h == sha)
-                expert_txt, e = _expert_text(quote)
-                ratio = lambda st, e=e: DASH if st.n == 0 or not e else f"{st.mean / e:.2f}"  # noqa: E731
+                expert_txt, quoted = _expert_text(quote)
+                outcomes = expert_outcomes(backend, s, sha, protocol, experts_root)
                 for v in variants:
                     own = [r for r in on_s if r.method == v and experts[r.path][0] == sha]
                     one = Stat.of([100 * final_success(r, s) for r in own if r.tasks == [s]], confidence)
                     joint = Stat.of([100 * final_success(r, s) for r in own if len(r.tasks) > 1], confidence)
                     if one.n == 0 and joint.n == 0:
                         continue
+                    # the ratios are to the expert on the BC runs' own episodes where its quote has them
+                    seeds = _bc_seeds(own, s) if outcomes else None
+                    if seeds and seeds <= outcomes.keys():
+                        e = 100 * sum(outcomes[k] for k in seeds) / len(seeds)
+                        same_txt = f"{e:.1f} ({len(seeds)})"
+                    else:
+                        e, same_txt = quoted, DASH
+                    ratio = lambda st, e=e: DASH if st.n == 0 or not e else f"{st.mean / e:.2f}"  # noqa: E731
                     name = v if len(shas) == 1 else f"{v} · expert {(sha or 'unknown')[:8]}"
-                    lines.append(f"| {s} | {name} | {expert_txt} | {one.text(1)} | {ratio(one)} | {joint.text(1)} | {ratio(joint)} |")
+                    lines.append(f"| {s} | {name} | {expert_txt} | {same_txt} | {one.text(1)} | {ratio(one)} | "
+                                 f"{joint.text(1)} | {ratio(joint)} |")
         episodes = sorted({int(r.data.get("final_eval_episodes") or r.data.get("eval_episodes") or 0) for r in mine})
         offsets = sorted({int(r.data.get("eval_offset") or 0) for r in mine})
         lines += ["", f"BC: mean ± {int(confidence * 100)} % interval over seeds, {episodes} final episodes per cell "
-                      f"from held-out seed offset {offsets}.", ""]
+                      f"from held-out seed offset {offsets}. The ratios are to the expert on the BC runs' own "
+                      "episodes (the union of their seeds) where its quote keeps every episode's outcome, "
+                      "else to the quote (`—` in that column).", ""]
     return "\n".join(lines) + "\n"
