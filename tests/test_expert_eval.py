@@ -27,6 +27,30 @@ def test_expert_eval_writes_rates_next_to_the_policy(tmp_path, random_experts):
     assert saved["crash"] == pytest.approx(sum(e["crash"] for e in detail) / 3)
 
 
+def test_quoting_an_expert_again_keeps_its_selection_and_earlier_quotes(tmp_path, random_experts):
+    """A new quote of the same file keeps how it was chosen and the figures it replaces; a quote of
+    another file (a new expert) starts afresh."""
+    from mope.experts.checkpoint import file_sha256
+
+    policy = random_experts / "circular" / "policy.pt"
+    quote = policy.parent / "eval.json"
+    selection = {"eval_seeds": [100000, 100100], "candidates": [{"file": "policy.pt", "success": 0.5}]}
+    quote.write_text(json.dumps({"policy_sha256": file_sha256(policy), "source": "policy_best.pt", "selection": selection,
+                                 "success": 0.5, "crash": 0.5, "episodes": 100, "eval_seeds": [100100, 100200]}))
+    args = ["stage=expert_eval", "scenario=circular", f"expert_eval.policy={policy}", "expert_eval.episodes=2",
+            "expert_eval.num_workers=0", f"+run_dir={tmp_path}"]
+    run(compose(args))
+    saved = json.loads(quote.read_text())
+    assert saved["episodes"] == 2 and saved["source"] == "policy_best.pt" and saved["selection"] == selection
+    assert saved["earlier_quotes"] == [{"success": 0.5, "crash": 0.5, "episodes": 100, "eval_seeds": [100100, 100200]}]
+    run(compose(args))  # a third quote: both earlier ones, oldest first
+    assert [q["episodes"] for q in json.loads(quote.read_text())["earlier_quotes"]] == [100, 2]
+    quote.write_text(json.dumps({"policy_sha256": "0" * 64, "selection": selection, "success": 0.1}))
+    run(compose(args))
+    saved = json.loads(quote.read_text())
+    assert "selection" not in saved and "earlier_quotes" not in saved
+
+
 def test_each_protocol_quotes_the_expert_in_its_own_file_and_datasets_cite_it(tmp_path, random_experts):
     """protocol=paper writes eval-paper.json beside the policy and leaves eval.json (the held-out
     quote) alone; the expert record a continual run keeps is the quote of its own protocol."""

@@ -61,9 +61,32 @@ def run_expert_eval(cfg: DictConfig, run_dir: Path) -> dict:
     out["protocol"] = protocol = protocol_name(cfg)
     if ev.get("write_eval_json", True) and path != "routed":  # `routed` has no policy file to sit beside
         # eval.json under the held-out protocol, eval-<protocol>.json under another one
-        atomic_write_text(path.with_name(eval_file_name(protocol)), json.dumps(out, indent=2))
+        target = path.with_name(eval_file_name(protocol))
+        out.update(_kept_from(target, sha))
+        atomic_write_text(target, json.dumps(out, indent=2))
     atomic_write_text(Path(run_dir) / "expert_eval.json", json.dumps(out, indent=2))
     print(f"expert {path} ({out['frames']} frames) on {spec.name} / {backend}, {row['episodes']} held-out episodes: "
           f"success {row['success']:.3f}, crash {row['crash']:.3f}, out of road {row['out_of_road']:.3f}, "
           f"timeout {row['timeout']:.3f}, return {row['return_']:.1f}")
     return out
+
+
+#: What a new quote of the same policy file keeps from the quote it replaces.
+_KEPT = ("source", "selection")
+_EARLIER = ("success", "crash", "out_of_road", "timeout", "episodes", "eval_seeds")
+
+
+def _kept_from(target: Path, sha: str) -> dict:
+    """From the quote ``target`` holds now, when it quotes the same file (``sha``): how the file was
+    chosen (``source``, ``selection``) and, in ``earlier_quotes``, the earlier quotes' figures (newest
+    last), so that quoting an expert again loses nothing written before."""
+    try:
+        old = json.loads(target.read_text())
+    except (OSError, ValueError):
+        return {}
+    if old.get("policy_sha256") != sha:
+        return {}
+    kept = {k: old[k] for k in _KEPT if k in old}
+    kept["earlier_quotes"] = list(old.get("earlier_quotes", [])) + [
+        {k: old[k] for k in _EARLIER if k in old}]
+    return kept
