@@ -17,6 +17,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py shared-start metadrive [runs/datasets/metadrive/<scenario>/<key> ...]
     # does a cloned policy fail in the shared first steps? its first K steps driven by an expert instead (simulator)
     python scripts/diagnose.py handover <run folder> <task> <scenario> <K> <expert scenario|clone> <episodes> [override ...]
+    # gate or expert? a MoPE run's row replayed on its own episodes with one expert acting (or `gate`; simulator)
+    python scripts/diagnose.py oracle-route <MoPE run folder> <task> <scenario> <expert index|gate> [override ...]
     # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
     python scripts/diagnose.py ewc-floor runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000/seed=0 1e4:0.01
 
@@ -335,7 +337,46 @@ def handover(run: str, task: str, scenario: str, steps: str, expert: str, episod
     print(f"{run_dir} task {task}, {scenario}: first {steps} steps by {expert}: success {wins}/{episodes}", flush=True)
 
 
-COMMANDS = {"imitation": imitation, "shared-start": shared_start, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
+def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: str) -> None:
+    """A MoPE run's policy after ``task`` plays ``scenario`` on the very episodes that row evaluated
+    (its ``episodes_task_<task>.json``) with one expert acting on every step (``gate``: the run's own
+    routing), so a drop can be laid on the gate (misrouting) or on the expert itself. Prints the
+    success count beside the row's recorded one on the same episodes."""
+    import numpy as np
+
+    from mope.envs.scenarios import scenario_from_config
+    from mope.eval import EpisodeRunner
+
+    run_dir = Path(run)
+    res = json.loads((run_dir / "results.json").read_text())
+    cfg = compose([f"env={res['backend']}", "method=mope", f"protocol={res.get('protocol', 'heldout')}", *overrides])
+    net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
+    net.eval()
+    recorded = {int(e["seed"]): bool(e["success"])
+                for e in json.loads((run_dir / f"episodes_task_{int(task)}.json").read_text())[scenario]}
+
+    class OneExpert:
+        def act(self, obs: np.ndarray, slots) -> np.ndarray:
+            with torch.no_grad():
+                action, _, expert_actions, _ = net(torch.as_tensor(obs))
+            return (action if expert == "gate" else expert_actions[:, int(expert)]).numpy()
+
+        def begin_episode(self, slot: int) -> None:
+            pass
+
+        def end_episode(self, slot: int, result) -> None:
+            pass
+
+    spec = scenario_from_config(cfg, scenario)
+    env_cfg = {k: v for k, v in cfg.env.items() if k != "backend"}
+    with EpisodeRunner(res["backend"], env_cfg, 0) as runner:
+        results = runner.run(OneExpert(), [(spec, seed) for seed in recorded], progress=False)
+    wins = sum(r.success for r in results)
+    print(f"{run_dir} task {task}, {scenario}: acting {'gate' if expert == 'gate' else f'expert {expert}'}: success "
+          f"{wins}/{len(results)}; the row recorded {sum(recorded.values())}/{len(recorded)} on the same episodes", flush=True)
+
+
+COMMANDS = {"imitation": imitation, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
             "ewc-anatomy": ewc_anatomy,
             "ewc-floor": ewc_floor}
 
