@@ -18,7 +18,7 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     # does a cloned policy fail in the shared first steps? its first K steps driven by an expert instead (simulator)
     python scripts/diagnose.py handover <run folder> <task> <scenario> <K> <expert scenario|clone> <episodes> [override ...]
     # gate or expert? a MoPE run's row replayed on its own episodes with one expert acting (or `gate`; simulator)
-    python scripts/diagnose.py oracle-route <MoPE run folder> <task> <scenario> <expert index|gate> [override ...]
+    python scripts/diagnose.py oracle-route <MoPE run folder> <task> <scenario> <expert index|gate|sticky> [override ...]
     # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
     python scripts/diagnose.py ewc-floor runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000/seed=0 1e4:0.01
 
@@ -356,13 +356,26 @@ def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: st
                 for e in json.loads((run_dir / f"episodes_task_{int(task)}.json").read_text())[scenario]}
 
     class OneExpert:
+        """``gate``: the run's routing; ``sticky``: the expert with the largest gate weight averaged
+        over the episode so far (soft weights); an index: that expert alone."""
+        running: dict = {}
+
         def act(self, obs: np.ndarray, slots) -> np.ndarray:
             with torch.no_grad():
-                action, _, expert_actions, _ = net(torch.as_tensor(obs))
-            return (action if expert == "gate" else expert_actions[:, int(expert)]).numpy()
+                if expert != "sticky":
+                    action, _, expert_actions, _ = net(torch.as_tensor(obs))
+                    return (action if expert == "gate" else expert_actions[:, int(expert)]).numpy()
+                routing, net.routing = net.routing, "soft"
+                _, weights, expert_actions, _ = net(torch.as_tensor(obs))
+                net.routing = routing
+            out = []
+            for k, slot in enumerate(slots):
+                total = self.running[slot] = self.running.get(slot, 0) + weights[k].numpy()
+                out.append(expert_actions[k, int(total.argmax())].numpy())
+            return np.stack(out)
 
         def begin_episode(self, slot: int) -> None:
-            pass
+            self.running.pop(slot, None)
 
         def end_episode(self, slot: int, result) -> None:
             pass
@@ -372,7 +385,7 @@ def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: st
     with EpisodeRunner(res["backend"], env_cfg, 0) as runner:
         results = runner.run(OneExpert(), [(spec, seed) for seed in recorded], progress=False)
     wins = sum(r.success for r in results)
-    print(f"{run_dir} task {task}, {scenario}: acting {'gate' if expert == 'gate' else f'expert {expert}'}: success "
+    print(f"{run_dir} task {task}, {scenario}: acting {expert if expert in ('gate', 'sticky') else f'expert {expert}'}: success "
           f"{wins}/{len(results)}; the row recorded {sum(recorded.values())}/{len(recorded)} on the same episodes", flush=True)
 
 
