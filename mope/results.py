@@ -23,7 +23,7 @@ import json
 import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 from omegaconf import DictConfig
@@ -299,3 +299,10 @@ class Checkpoints:
     def save(self, i: int, **state: Any) -> None:
         """Writes checkpoint ``i`` (see :func:`save_checkpoint`), creating the folder if needed."""
         save_checkpoint(self.path(i), **state)
+
+
+def episode_outcomes(details: Iterable[dict[str, Any]]) -> dict[int, bool]:
+    """Per held-out seed, whether the episode succeeded, from per-episode records
+    (:func:`mope.eval.episode_details`: ``episodes_task_<t>.json``, an expert's ``eval.json``);
+    records without a seed or an outcome are skipped."""
+    return {int(e["seed"]): bool(e["success"]) for e in details if "seed" in e and "success" in e}

@@ -346,19 +346,21 @@ def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: st
 
     from mope.envs.scenarios import scenario_from_config
     from mope.eval import EpisodeRunner
+    from mope.results import episode_outcomes
 
     run_dir = Path(run)
     res = json.loads((run_dir / "results.json").read_text())
     cfg = compose([f"env={res['backend']}", "method=mope", f"protocol={res.get('protocol', 'heldout')}", *overrides])
     net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
     net.eval()
-    recorded = {int(e["seed"]): bool(e["success"])
-                for e in json.loads((run_dir / f"episodes_task_{int(task)}.json").read_text())[scenario]}
+    recorded = episode_outcomes(json.loads((run_dir / f"episodes_task_{int(task)}.json").read_text())[scenario])
 
     class OneExpert:
         """``gate``: the run's routing; ``sticky``: the expert with the largest gate weight averaged
         over the episode so far (soft weights); an index: that expert alone."""
-        running: dict = {}
+
+        def __init__(self) -> None:
+            self.running: dict[int, np.ndarray] = {}
 
         def act(self, obs: np.ndarray, slots) -> np.ndarray:
             with torch.no_grad():

@@ -12,6 +12,7 @@ from typing import Sequence
 
 from mope.experts.checkpoint import eval_file_name
 from mope.report.runs import Run
+from mope.results import episode_outcomes
 from mope.report.stats import DASH, Stat, final_success
 
 #: The repository's shipped experts (``experts/<backend>/<scenario>/eval.json``).
@@ -55,7 +56,7 @@ def expert_outcomes(backend: str, scenario: str, sha: str | None, protocol: str 
     ev = expert_eval(backend, scenario, root, protocol)
     if not ev or sha is None or ev.get("policy_sha256") != sha or not ev.get("episodes_detail"):
         return None
-    return {int(e["seed"]): bool(e["success"]) for e in ev["episodes_detail"]}
+    return episode_outcomes(ev["episodes_detail"])
 
 
 def _bc_seeds(runs: Sequence[Run], scenario: str) -> set[int] | None:

@@ -14,7 +14,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from mope.results import FORMAT, RESULTS_FILE
+from mope.results import FORMAT, RESULTS_FILE, episode_outcomes
 
 #: Row order of the tables and figures (methods not listed follow, sorted).
 METHOD_ORDER = ("finetune", "joint", "er", "ewc", "owl", "owl (oracle)", "pen", "mope")
@@ -50,8 +50,7 @@ class Run:
             data = json.loads(path.read_text())
         except (OSError, ValueError):
             return None
-        return {s: {int(e["seed"]): bool(e["success"]) for e in rows if "seed" in e and "success" in e}
-                for s, rows in data.items() if isinstance(rows, list)}
+        return {s: episode_outcomes(rows) for s, rows in data.items() if isinstance(rows, list)}
 
     @property
     def method(self) -> str:
