@@ -612,3 +612,56 @@ def test_mope_gate_balance_weighs_every_task_in_the_batch_equally():
     row0, row1 = -math.log(0.75), -math.log(0.5)
     assert float(plain.loss(batch, output, None)["loss_gate"].detach()) == pytest.approx((row0 + 3 * row1) / 4)
     assert float(balanced.loss(batch, output, None)["loss_gate"].detach()) == pytest.approx((row0 + row1) / 2)
+
+
+def _gate_split_after_tasks(structure: str, seed: int = 0):
+    """Trains MoPE (default method) on three overlapping tasks and returns, on every task's states,
+    how the gate splits expert 0 against expert 1 (ω₀ / (ω₀ + ω₁)) after task 1 and after task 2."""
+    torch.manual_seed(seed)
+    policy = make_policy("mope", OBS, ACT, hidden_sizes=[16], gate_hidden=[16], gate_structure=structure)
+    method = make_method("mope")
+    replay = ContinualReplay(history_size=256, seed=seed)
+    probe = torch.cat([_buffer(128, shift=0.5 * t, seed=10 + t).sample(128)["observation"] for t in range(3)])
+    splits = []
+    for t in range(3):
+        current = replay.task_buffer(t, _buffer(512, shift=0.5 * t, seed=t).sample(512))
+        policy = method.before_task(t, policy)
+        fit_task(policy, method, method.train_data(t, current, replay.history if t else None), steps=150,
+                 batch_size=64, lr=1e-2)
+        method.after_task(t, policy, current)
+        replay.add_to_history(t)
+        if t:
+            with torch.no_grad():
+                w = forward(policy, TensorDict({"observation": probe}, [len(probe)]))["gate_weights"]
+            splits.append(w[:, 0] / (w[:, 0] + w[:, 1]))
+    return splits
+
+
+def test_cascade_gate_weights_are_the_chain_of_its_binary_decisions_and_sum_to_one():
+    net = make_policy("mope", OBS, ACT, hidden_sizes=[8], gate_hidden=[16], gate_structure="cascade").module
+    x = torch.randn(7, OBS)
+    assert torch.equal(net(x)[1], torch.ones(7, 1))  # one expert: no decision to make
+    net.add_expert()
+    assert torch.allclose(net(x)[1], torch.full((7, 2), 0.5))  # the new decision starts at its prior, 1/2
+    with torch.no_grad():
+        net.gate.discriminators[0][-1].weight.normal_()
+    net.add_expert()
+    d1, d2 = (torch.sigmoid(d(x)) for d in net.gate.discriminators)
+    w = net(x)[1]
+    torch.testing.assert_close(w, torch.cat([(1 - d1) * (1 - d2), d1 * (1 - d2), d2], -1))
+    torch.testing.assert_close(w.sum(-1), torch.ones(7))
+    assert torch.allclose(d2, torch.full_like(d2, 1 / 3))  # the prior of the third expert, 1/M
+    assert [p.requires_grad for p in net.gate.discriminators[0].parameters()] == [False] * 4
+    assert all(p.requires_grad for p in net.gate.discriminators[1].parameters())
+    with pytest.raises(ConfigError, match="gate_input"):
+        make_policy("mope", OBS, ACT, gate_input="actions", gate_hidden=[], gate_structure="cascade")
+
+
+def test_cascade_gate_keeps_how_older_experts_split_a_state_while_the_softmax_gate_moves_it():
+    """A later task can take states away from the older experts but, with the cascade, cannot move a
+    state from one older expert to another; the flat softmax gate retrains the old logits."""
+    before, after = _gate_split_after_tasks("cascade")
+    torch.testing.assert_close(after, before)
+    assert float(before.std()) > 0.05  # the split is not a constant: task 1's decision was learnt
+    before, after = _gate_split_after_tasks("softmax")
+    assert float((after - before).abs().max()) > 0.05

@@ -13,6 +13,10 @@ new_expert_prior: null
 # Hidden ReLU widths of the gate before its softmax layer ([]: the paper's linear gate; hidden layers need
 # gate_input=state, so give gate_hidden=[] with gate_input=actions or both). Default since session 6: [256].
 gate_hidden: [256]
+# softmax (eq. 11: one softmax layer over the experts; every later task retrains the old experts'
+# logits) | cascade (one binary "this task, not an earlier one" decision per added expert, frozen
+# after its task: later tasks can take states from older experts but not move them between them).
+gate_structure: softmax
 # How the gate acts at test time: soft (eq. 12's mixture) | top1 (the largest-weight expert alone).
 routing: top1
 squash: tanh

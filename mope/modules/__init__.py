@@ -17,7 +17,7 @@ from torch import nn
 
 from mope.config import check_choice
 from mope.modules.mlp import MLPPolicyNet, MultiHeadNet
-from mope.modules.mope_net import Gate, MoPENet, least_squares_output_update
+from mope.modules.mope_net import CascadeGate, Gate, MoPENet, least_squares_output_update
 from mope.modules.progressive import PENNet, ProgressiveColumns
 
 #: Network classes by the name a ``conf/policy/*.yaml`` gives.
@@ -58,6 +58,7 @@ def unwrap(policy: nn.Module) -> nn.Module:
 
 __all__ = [
     "NETWORKS",
+    "CascadeGate",
     "Gate",
     "MLPPolicyNet",
     "MoPENet",

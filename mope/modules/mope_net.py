@@ -22,6 +22,18 @@ GATE_INPUTS = ("state", "actions", "both")
 MIXES = ("squashed", "raw")
 #: How the gate's weights act at test time: ``soft`` (the convex mixture, eq. 12) or ``top1``.
 ROUTINGS = ("soft", "top1")
+#: How the gate is built (see :class:`Gate` and :class:`CascadeGate`).
+GATE_STRUCTURES = ("softmax", "cascade")
+
+
+def _state_body(obs_dim: int, hidden_sizes: Sequence[int]) -> tuple[nn.Sequential, int]:
+    """ReLU layers on the state; returns them and their output width."""
+    layers: list[nn.Module] = []
+    width = obs_dim
+    for h in hidden_sizes:
+        layers += [nn.Linear(width, int(h)), nn.ReLU()]
+        width = int(h)
+    return nn.Sequential(*layers), width
 
 
 class Gate(nn.Module):
@@ -52,14 +64,8 @@ class Gate(nn.Module):
         hidden = [int(h) for h in hidden_sizes]
         require(not hidden or self.gate_input == "state", "policy.gate_hidden",
                 "a gate with hidden layers reads the state only: set policy.gate_input=state")
-        layers: list[nn.Module] = []
-        width = obs_dim
-        for h in hidden:
-            layers += [nn.Linear(width, h), nn.ReLU()]
-            width = h
         #: State features the gate's last (growing) layer reads: empty for the paper's linear gate.
-        self.body = nn.Sequential(*layers)
-        self.feature_dim = width
+        self.body, self.feature_dim = _state_body(obs_dim, hidden)
         require(
             new_expert_prior is None or 0.0 < new_expert_prior < 1.0,
             "policy.new_expert_prior",
@@ -121,6 +127,96 @@ class Gate(nn.Module):
         return torch.softmax(self.linear(x), -1)
 
 
+class CascadeGate(nn.Module):
+    """A gate that grows one frozen-after-its-task binary decision per added expert.
+
+    Expert ``k ≥ 1`` owns a discriminator ``d_k(x) = σ(s_k(x))``, "is this state from task ``k``
+    rather than an earlier one?", trained during task ``k`` and frozen when the next expert is added.
+    The weights are the chain of those decisions, newest first:
+
+        ω_{M−1} = d_{M−1},   ω_k = d_k · Π_{j>k} (1 − d_j),   d_0 ≡ 1,
+
+    so they sum to 1 and a later task can only take states *away from* the older experts where its
+    own discriminator claims them; it cannot move states between older experts. With the flat
+    softmax gate (:class:`Gate`) every later task retrains the shared logits of the older ones
+    (measured on MetaDrive, session 11: the roundabout task moved 6–17 % of circular states to the
+    intersection expert). The ``task`` gate loss (``−log ω_own``) is, for the one trainable
+    discriminator, the binary cross-entropy of "task ``k``" against "an earlier task".
+
+    Args:
+        obs_dim: observation size.
+        action_dim: action size (unused: the cascade reads the state).
+        num_experts: outputs now (``num_experts − 1`` discriminators; only the newest trains).
+        new_expert_prior: the probability ``d_k`` starts with (its bias); ``None`` gives ``1 / M``.
+        hidden_sizes: ReLU layers of each discriminator (``()``: a linear one).
+    """
+
+    gate_input = "state"
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        num_experts: int = 1,
+        new_expert_prior: float | None = None,
+        hidden_sizes: Sequence[int] = (),
+    ) -> None:
+        super().__init__()
+        require(
+            new_expert_prior is None or 0.0 < new_expert_prior < 1.0,
+            "policy.new_expert_prior",
+            f"must be null or in (0, 1), got {new_expert_prior}",
+        )
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.new_expert_prior = new_expert_prior
+        self.hidden_sizes = [int(h) for h in hidden_sizes]
+        self.discriminators = nn.ModuleList()
+        for _ in range(num_experts - 1):
+            self.add_expert()
+
+    @property
+    def num_experts(self) -> int:
+        return len(self.discriminators) + 1
+
+    def _init_head(self, head: nn.Linear) -> None:
+        n = self.num_experts
+        prior = self.new_expert_prior if self.new_expert_prior is not None else 1.0 / n
+        with torch.no_grad():
+            head.weight.zero_()
+            head.bias.fill_(math.log(prior / (1.0 - prior)))
+
+    def reset(self) -> None:
+        """Re-initialises the newest discriminator's output layer (zero weights, the prior's bias)."""
+        if self.discriminators:
+            self._init_head(self.discriminators[-1][-1])
+
+    def add_expert(self) -> None:
+        """Freezes every existing discriminator and adds one for the new expert."""
+        for p in self.discriminators.parameters():
+            p.requires_grad_(False)
+            p.grad = None
+        device = next(self.discriminators.parameters()).device if len(self.discriminators) else None
+        body, width = _state_body(self.obs_dim, self.hidden_sizes)
+        head = nn.Linear(width, 1)
+        disc = nn.Sequential(*body, head)
+        if device is not None:
+            disc = disc.to(device)
+        self.discriminators.append(disc)
+        self._init_head(head)
+
+    def forward(self, observation: torch.Tensor, expert_actions: torch.Tensor) -> torch.Tensor:
+        """Returns gate weights ``[..., num_experts]`` summing to 1."""
+        if not self.discriminators:
+            return torch.ones(*observation.shape[:-1], 1, dtype=observation.dtype, device=observation.device)
+        s = torch.cat([d(observation) for d in self.discriminators], -1)  # [..., M-1]: s_1 … s_{M-1}
+        log_yes, log_no = nn.functional.logsigmoid(s), nn.functional.logsigmoid(-s)
+        # log ω_k = log d_k + Σ_{j>k} log(1 − d_j), with log d_0 = 0.
+        later = torch.flip(torch.cumsum(torch.flip(log_no, [-1]), -1), [-1])  # Σ_{j>=k} log(1-d_j)
+        later = torch.cat([later[..., 1:], torch.zeros_like(later[..., :1])], -1)  # Σ_{j>k}, k = 1…M-1
+        log_w = torch.cat([later[..., :1] + log_no[..., :1], log_yes + later], -1)
+        return log_w.exp()
+
+
 class MoPENet(PENNet):
     """Progressive columns whose squashed actions are mixed by a softmax gate (eq. 12): PENNet's
     columns plus the gate (PENNet's ``freeze`` leaves the gate trainable).
@@ -145,6 +241,9 @@ class MoPENet(PENNet):
             gate on the state).
         routing: ``soft`` (eq. 12's mixture) | ``top1``: in eval mode only the expert with the
             largest gate weight acts (its one-hot weights are what ``gate_weights`` reports).
+        gate_structure: ``softmax`` (:class:`Gate`, eq. 11: one softmax layer whose old rows keep
+            training) | ``cascade`` (:class:`CascadeGate`: one binary decision per added expert,
+            frozen after its task; reads the state).
     """
 
     out_keys = ("action", "gate_weights", "expert_actions", "expert_outputs")
@@ -161,11 +260,18 @@ class MoPENet(PENNet):
         mix: str = "squashed",
         gate_hidden: Sequence[int] = (),
         routing: str = "soft",
+        gate_structure: str = "softmax",
     ) -> None:
         super().__init__(obs_dim, action_dim, hidden_sizes, num_experts, squash)
         self.mix = check_choice(mix, MIXES, "policy.mix")
         self.routing = check_choice(routing, ROUTINGS, "policy.routing")
-        self.gate = Gate(obs_dim, action_dim, num_experts, gate_input, new_expert_prior, gate_hidden)
+        self.gate_structure = check_choice(gate_structure, GATE_STRUCTURES, "policy.gate_structure")
+        if self.gate_structure == "cascade":
+            require(gate_input == "state", "policy.gate_input",
+                    "the cascade gate reads the state: set policy.gate_input=state or policy.gate_structure=softmax")
+            self.gate = CascadeGate(obs_dim, action_dim, num_experts, new_expert_prior, gate_hidden)
+        else:
+            self.gate = Gate(obs_dim, action_dim, num_experts, gate_input, new_expert_prior, gate_hidden)
 
     def add_expert(self) -> int:
         """Adds a column (zero output) and a gate output; returns the new expert's index."""
