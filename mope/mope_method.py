@@ -14,10 +14,12 @@ What trains on what is the method's ``schedule``:
 - ``phased``: the same two losses one after the other: the column phase first (the gate does
   not move), then ``gate_phase`` of the steps for the gate alone, on experts that no longer move.
 
-With ``split`` / ``phased`` the gate's loss (``loss``) is ``classify`` (default: cross-entropy
-against each row's lowest-error expert), ``weighted`` (eq. 13 on the detached experts) or ``mixed``
-(the MSE of the mixture, as the authors' code), or ``task`` (cross-entropy against the expert of the
-row's own task: a task recogniser over states, no task label at test time). On MetaDrive eq. 13 still collapsed the gate onto
+With ``split`` / ``phased`` the gate's loss (``loss``) is ``task`` (default: cross-entropy against
+the expert of the row's own task, a task recogniser over states with no task label at test time),
+``classify`` (cross-entropy against each row's lowest-error expert), ``weighted`` (eq. 13 on the
+detached experts) or ``mixed`` (the MSE of the mixture, as the authors' code). The gate's form is
+the policy's (``policy.gate_structure``: a softmax layer, or a cascade of per-task binary decisions
+frozen after their task). On MetaDrive eq. 13 still collapsed the gate onto
 one expert: a new column starts as the worst expert everywhere, eq. 13 drives its weight to ~0 and
 its gradient (∝ the weight) vanishes there; the cross-entropy's does not (docs/results.md).
 """
