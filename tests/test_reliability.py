@@ -396,11 +396,13 @@ def test_a_kill_between_checkpoint_and_results_resumes_to_the_unbroken_results(t
     assert on_disk["complete"] and all(x is not None for row in on_disk["matrices"]["success"] for x in row)
 
 
-@pytest.mark.parametrize("method", sorted(method_classes()))  # every conf/method/*.yaml, end to end on the toy env
+@pytest.mark.parametrize("method", [*sorted(method_classes()), "mope policy.gate_structure=cascade"])
 def test_every_method_resumes_from_its_tensor_only_checkpoint(tmp_path, toy_expert, method):
-    """Each method's state (EWC's Fisher, OWL's bandit and heads, PEN / MoPE's grown columns) goes
-    through the tensor-only checkpoint and back: a resume from task 0 equals the unbroken run."""
-    cfg = toy(tmp_path, toy_expert, f"method={method}")
+    """Each method's state (EWC's Fisher, OWL's bandit and heads, PEN / MoPE's grown columns and the
+    cascade gate's frozen decisions) goes through the tensor-only checkpoint and back: a resume from
+    task 0 equals the unbroken run. Every conf/method/*.yaml, end to end on the toy env."""
+    name, *overrides = method.split()
+    cfg = toy(tmp_path, toy_expert, f"method={name}", *overrides)
     unbroken = run(cfg)
     for t in (1, 2):
         (tmp_path / "run" / "checkpoints" / f"task_{t}.pt").unlink()
