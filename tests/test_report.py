@@ -121,6 +121,21 @@ def test_unfinished_run_is_listed_and_figures_are_valid_pngs(sweep, tmp_path, ca
     assert not list((tmp_path / "out").glob(".*tmp*"))  # no temporary file left behind
 
 
+def test_every_mope_variant_gets_its_own_fig6_and_a_line_in_fig5(sweep, tmp_path):
+    for seed in SEEDS:
+        data = results("mope", seed, success_matrix("mope", seed))
+        data["label"] = "mope_cascade"
+        write(sweep / "metadrive" / "paper" / "mope_cascade" / f"seed={seed}", data)
+    make_report(sweep, tmp_path / "out")
+    report_md = (tmp_path / "out" / "report.md").read_text()
+    name = "scenario_adaptation_metadrive_paper"
+    for fname, caption in [(f"fig6_{name}.png", "Fig. 6: mope gate weights"),
+                           (f"fig6_{name}_mope_cascade.png", "Fig. 6: mope_cascade gate weights")]:
+        assert (tmp_path / "out" / fname).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"![{caption}]({fname})" in report_md
+    assert "| mope_cascade | mope | 3 |" in report_md  # paired against the base MoPE row too
+
+
 def test_the_report_never_modifies_run_results_and_defaults_to_folder_report(sweep):
     before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in sweep.rglob("results.json")}
     first = make_report(sweep)

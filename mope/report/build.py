@@ -88,12 +88,15 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
         figs = [(f"fig3_{name}.png", "Fig. 3: final success", lambda: plot_final_success(rows, scenarios, title)),
                 (f"success_matrices_{name}.png", "Success matrices",
                  lambda: plot_success_matrices(by_method, scenarios, title))]
-        if "mope" in by_method and "pen" in by_method:
-            figs.append((f"fig5_{name}.png", "Fig. 5: MoPE vs PEN", lambda: plot_mope_vs_pen(by_method, scenarios, title)))
+        mope_labels = [m for m in by_method if is_mope_label(m)]  # mope first, then its variants
+        mope_labels.sort(key=lambda m: m != "mope")
+        if mope_labels and "pen" in by_method:
+            figs.append((f"fig5_{name}.png", "Fig. 5: MoPE vs PEN",
+                         lambda: plot_mope_vs_pen(by_method, scenarios, title, methods=(*mope_labels, "pen"))))
         else:
             notes.append(f"Fig. 5 skipped for {title}: it needs finished mope and pen runs "
                          f"(found: {', '.join(by_method)})")
-        mope_runs = [r for r in by_method.get("mope", []) if r.data.get("gates")]
+        gated = {m: [r for r in by_method[m] if r.data.get("gates")] for m in mope_labels}
         records = [rec for m, runs in by_method.items() for rec in gate_records(m, runs, scenarios, tasks)]
         gate_csv += [{"experiment": setting[0], "backend": setting[1], "order": setting[2], **rec} for rec in records]
         if records:
@@ -105,9 +108,12 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
         if grown:
             md += ["### No forgetting by design: R[j, j] against R[T−1, j]", "",
                    forgetting_markdown(by_method, tasks, scenarios, methods=grown, confidence=confidence)]
-        if mope_runs:
-            figs.append((f"fig6_{name}.png", "Fig. 6: MoPE gate weights", lambda: plot_gates(mope_runs, scenarios, title)))
-        else:
+        for m, runs in gated.items():
+            if runs:  # fig6_<setting>.png for mope, fig6_<setting>_<label>.png for each variant
+                fname = f"fig6_{name}.png" if m == "mope" else f"fig6_{slug(name, m)}.png"
+                figs.append((fname, f"Fig. 6: {m} gate weights",
+                             lambda runs=runs, m=m: plot_gates(runs, scenarios, f"{title} ({m})")))
+        if not any(gated.values()):
             notes.append(f"Fig. 6 skipped for {title}: no finished mope run with gate weights")
         for fname, caption, make in figs:
             files.append(write_png(out / fname, make(), dpi=DPI))
