@@ -36,6 +36,13 @@ def _state_body(obs_dim: int, hidden_sizes: Sequence[int]) -> tuple[nn.Sequentia
     return nn.Sequential(*layers), width
 
 
+def _checked_prior(new_expert_prior: float | None) -> float | None:
+    """``policy.new_expert_prior``: null or a probability in (0, 1)."""
+    require(new_expert_prior is None or 0.0 < new_expert_prior < 1.0, "policy.new_expert_prior",
+            f"must be null or in (0, 1), got {new_expert_prior}")
+    return new_expert_prior
+
+
 class Gate(nn.Module):
     """One linear layer and a softmax over experts (eq. 11).
 
@@ -66,13 +73,8 @@ class Gate(nn.Module):
                 "a gate with hidden layers reads the state only: set policy.gate_input=state")
         #: State features the gate's last (growing) layer reads: empty for the paper's linear gate.
         self.body, self.feature_dim = _state_body(obs_dim, hidden)
-        require(
-            new_expert_prior is None or 0.0 < new_expert_prior < 1.0,
-            "policy.new_expert_prior",
-            f"must be null or in (0, 1), got {new_expert_prior}",
-        )
         self.obs_dim, self.action_dim = obs_dim, action_dim
-        self.new_expert_prior = new_expert_prior
+        self.new_expert_prior = _checked_prior(new_expert_prior)
         self.linear = nn.Linear(self._in_features(num_experts), num_experts)
         # One expert: its weight is always 1, so the logits start at 0 rather than at random.
         nn.init.zeros_(self.linear.weight)
@@ -162,13 +164,8 @@ class CascadeGate(nn.Module):
         hidden_sizes: Sequence[int] = (),
     ) -> None:
         super().__init__()
-        require(
-            new_expert_prior is None or 0.0 < new_expert_prior < 1.0,
-            "policy.new_expert_prior",
-            f"must be null or in (0, 1), got {new_expert_prior}",
-        )
         self.obs_dim, self.action_dim = obs_dim, action_dim
-        self.new_expert_prior = new_expert_prior
+        self.new_expert_prior = _checked_prior(new_expert_prior)
         self.hidden_sizes = [int(h) for h in hidden_sizes]
         self.discriminators = nn.ModuleList()
         for _ in range(num_experts - 1):
