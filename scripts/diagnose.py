@@ -5,7 +5,7 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py imitation metadrive intersection:256x256:5000:constant joint:256x256:20000:cosine
     # can a state tell its task? a 3-way classifier's held-out accuracy, per episode third
     python scripts/diagnose.py recogniser metadrive
-    # a finished MoPE run's gate on held-out dataset states, beside its closed-loop routing
+    # a MoPE run's gate after every task on held-out dataset states, beside its closed-loop routing
     python scripts/diagnose.py gate runs/continual/scenario_adaptation/metadrive/paper/mope/seed=0 [override ...]
     # does the imitation MSE predict closed-loop success? every one-task run of an imitation-ceiling folder
     python scripts/diagnose.py offline-vs-closed runs/continual/imitation_ceiling/metadrive
@@ -48,12 +48,34 @@ SCENARIOS = ["intersection", "circular", "roundabout"]
 torch.set_num_threads(1)
 
 
-def dataset(backend: str, scenario: str, noise: float = 0.0):
-    for folder in sorted(Path(f"runs/datasets/{backend}/{scenario}").glob("*/")):
+def dataset(backend: str, scenario: str, noise: float = 0.0, run: Path | None = None):
+    """The dataset a run trained on (``run``'s results.json names it), else the one the shipped expert
+    (``experts/<backend>/<scenario>/policy.pt``) collected with ``noise_std`` ``noise``: a folder of an
+    older expert is never picked."""
+    root = Path(f"runs/datasets/{backend}/{scenario}")
+    if run is not None:
+        name = json.loads((Path(run) / "results.json").read_text()).get("identity", {}).get("datasets", {}).get(scenario)
+        if name and (root / name).is_dir():
+            return load_dataset(root / name)
+        sys.exit(f"{run}/results.json names no {scenario} dataset under {root}; collect it first")
+    from mope.experts.checkpoint import file_sha256
+
+    sha = file_sha256(Path("experts") / backend / scenario / "policy.pt")
+    for folder in sorted(root.glob("*/")):
         meta = json.loads((folder / "meta.json").read_text())
-        if float(meta["config"]["dataset"].get("noise_std", 0.0)) == noise:
+        if float(meta["config"]["dataset"].get("noise_std", 0.0)) == noise and meta.get("expert", {}).get("sha256") == sha:
             return load_dataset(folder)
-    sys.exit(f"no {backend} {scenario} dataset with noise_std {noise} under runs/datasets; collect it first")
+    sys.exit(f"no {backend} {scenario} dataset of the shipped expert with noise_std {noise} under {root}; collect it first")
+
+
+def run_config(run_dir: Path, *overrides: str):
+    """The config of a run folder: its backend, method, protocol and the policy options its results.json
+    records (so a run with, e.g., ``policy.gate_structure=cascade`` is rebuilt as it was), then ``overrides``."""
+    res = json.loads((Path(run_dir) / "results.json").read_text())
+    policy = res.get("identity", {}).get("policy", {})
+    keep = [f"policy.{k}={json.dumps(v)}" for k, v in policy.items() if not k.startswith("_") and k != "name"]
+    return compose([f"env={res['backend']}", f"method={res.get('method', 'mope')}",
+                    f"protocol={res.get('protocol', 'heldout')}", *keep, *overrides])
 
 
 def actions(net, obs):
@@ -138,22 +160,30 @@ def recogniser(backend: str, hidden: str = "256", steps: str = "4000") -> None:
 
 # ----------------------------------------------------------------------------------------- gate
 def gate(run: str, *overrides: str) -> None:
+    """After every task with a gate (task 1 on), per scenario learnt so far: the gate's argmax share of
+    each expert and routing accuracy on the held-out 10 % of the run's own dataset of that scenario (the
+    expert's states), beside the closed-loop figures results.json recorded for that phase. The rows of
+    one scenario across phases show whether later tasks moved its states (drift)."""
     run_dir = Path(run)
     res = json.loads((run_dir / "results.json").read_text())
     backend, tasks = res["backend"], res["tasks"]
-    cfg = compose([f"env={backend}", "method=mope", *overrides])
-    last = len(tasks) - 1
-    net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{last}.pt")["policy"], run_dir))
-    for k, s in enumerate(tasks):
-        _, held = split_episodes(dataset(backend, s), 0.1)
-        with torch.no_grad():
-            weights = net(held["observation"][:])[1]
-        top = weights.argmax(-1)
-        share = [round(float((top == j).float().mean()), 3) for j in range(weights.shape[-1])]
-        closed = (res.get("gates", {}).get(s) or [{}])[-1].get("argmax_share")
-        closed_acc = None if closed is None else round(sum(closed[k:]), 3)
-        print(f"{run_dir}: {s}: dataset states argmax share {share}, routing accuracy {float((top >= k).float().mean()):.3f}; "
-              f"closed loop argmax share {None if closed is None else [round(c, 3) for c in closed]}, routing accuracy {closed_acc}")
+    cfg = run_config(run_dir, *overrides)
+    held = {s: split_episodes(dataset(backend, s, run=run_dir), 0.1)[1]["observation"][:] for s in tasks}
+    for t in range(1, len(tasks)):
+        path = run_dir / "checkpoints" / f"task_{t}.pt"
+        if not path.is_file():
+            break
+        net = unwrap(restore_policy(cfg, load_checkpoint(path)["policy"], run_dir))
+        for k, s in enumerate(tasks[: t + 1]):
+            with torch.no_grad():
+                top = net(held[s])[1].argmax(-1)
+            share = [round(float((top == j).float().mean()), 3) for j in range(t + 1)]
+            phase = [g for g in res.get("gates", {}).get(s, []) if g.get("after_task") == t]
+            closed = phase[0].get("argmax_share") if phase else None
+            closed_acc = None if closed is None else round(sum(closed[k:]), 3)
+            print(f"{run_dir}: after task {t}: {s}: dataset states argmax share {share}, routing accuracy "
+                  f"{float((top >= k).float().mean()):.3f}; closed loop argmax share "
+                  f"{None if closed is None else [round(c, 3) for c in closed]}, routing accuracy {closed_acc}")
 
 
 # ---------------------------------------------------------------------------- offline vs closed
@@ -350,7 +380,7 @@ def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: st
 
     run_dir = Path(run)
     res = json.loads((run_dir / "results.json").read_text())
-    cfg = compose([f"env={res['backend']}", "method=mope", f"protocol={res.get('protocol', 'heldout')}", *overrides])
+    cfg = run_config(run_dir, *overrides)
     net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
     net.eval()
     recorded = episode_outcomes(json.loads((run_dir / f"episodes_task_{int(task)}.json").read_text())[scenario])
