@@ -515,7 +515,8 @@ def test_mope_joint_schedule_collapses_onto_the_newest_expert(routing_default):
     """The first implementation (one loss through gate and column) sends task 0's states to a later
     expert that learnt task 0 only from the replay, and forgets it: the test above can fail."""
     R, routing, own = _routing_run({"schedule": "joint", "loss": "weighted", "history_ratio": None, "gate_balance": False},
-                                   policy_overrides=("policy.gate_hidden=[]", "policy.routing=soft"))
+                                   policy_overrides=("policy.gate_hidden=[]", "policy.routing=soft",
+                                                     "policy.gate_structure=softmax"))
     assert own[0] < 0.6, own
     assert R[-1, 0] < R[0, 0] - 0.5, R  # task 0 forgotten (0.92 -> 0.15 at this seed)
     assert routing_default[2][0] >= 0.9  # while the default gate keeps task 0 on its own expert

@@ -16,7 +16,9 @@ gate_hidden: [256]
 # softmax (eq. 11: one softmax layer over the experts; every later task retrains the old experts'
 # logits) | cascade (one binary "this task, not an earlier one" decision per added expert, frozen
 # after its task: later tasks can take states from older experts but not move them between them).
-gate_structure: softmax
+# Default since session 12: cascade. MetaDrive, 3 seeds: final 85.1 +- 14.5 against 78.9 +- 24.4 for
+# softmax; circular's R[T-1,1] - R[1,1] -1.0 +- 15.5 against -14.7 +- 40.2 (docs/results.md "session 12").
+gate_structure: cascade
 # How the gate acts at test time: soft (eq. 12's mixture) | top1 (the largest-weight expert alone).
 routing: top1
 squash: tanh
