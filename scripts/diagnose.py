@@ -40,7 +40,7 @@ from torch import nn
 from mope.config import compose
 from mope.experts.datasets import load_dataset
 from mope.modules import unwrap
-from mope.results import load_checkpoint
+from mope.results import episode_outcomes, load_checkpoint
 from mope.stream_state import make_method, make_policy, restore_policy
 from mope.stream_steps import split_episodes
 
@@ -376,7 +376,6 @@ def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: st
 
     from mope.envs.scenarios import scenario_from_config
     from mope.eval import EpisodeRunner
-    from mope.results import episode_outcomes
 
     run_dir = Path(run)
     res = json.loads((run_dir / "results.json").read_text())

@@ -206,12 +206,10 @@ class CascadeGate(nn.Module):
         if not self.discriminators:
             return torch.ones(*observation.shape[:-1], 1, dtype=observation.dtype, device=observation.device)
         s = torch.cat([d(observation) for d in self.discriminators], -1)  # [..., M-1]: s_1 … s_{M-1}
-        log_yes, log_no = nn.functional.logsigmoid(s), nn.functional.logsigmoid(-s)
-        # log ω_k = log d_k + Σ_{j>k} log(1 − d_j), with log d_0 = 0.
-        later = torch.flip(torch.cumsum(torch.flip(log_no, [-1]), -1), [-1])  # Σ_{j>=k} log(1-d_j)
-        later = torch.cat([later[..., 1:], torch.zeros_like(later[..., :1])], -1)  # Σ_{j>k}, k = 1…M-1
-        log_w = torch.cat([later[..., :1] + log_no[..., :1], log_yes + later], -1)
-        return log_w.exp()
+        zero = torch.zeros_like(s[..., :1])
+        # log ω_k = log d_k + Σ_{j>k} log(1 − d_j), with log d_0 = 0: the suffix sums of log(1 − d_j).
+        later = nn.functional.logsigmoid(-s).flip(-1).cumsum(-1).flip(-1)  # column i: Σ_{j>i} (experts 0…M-2)
+        return (torch.cat([zero, nn.functional.logsigmoid(s)], -1) + torch.cat([later, zero], -1)).exp()
 
 
 class MoPENet(PENNet):

@@ -12,8 +12,8 @@ from typing import Sequence
 
 from mope.experts.checkpoint import eval_file_name
 from mope.report.runs import Run
-from mope.results import episode_outcomes
 from mope.report.stats import DASH, Stat, final_success
+from mope.results import episode_outcomes
 
 #: The repository's shipped experts (``experts/<backend>/<scenario>/eval.json``).
 SHIPPED_EXPERTS = Path(__file__).resolve().parents[2] / "experts"
