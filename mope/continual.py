@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -158,6 +159,8 @@ class ContinualRun:
     #: Per task, the expert its dataset came from (:func:`mope.experts.datasets.expert_record`).
     experts: dict[str, dict] = field(default_factory=dict)
     step0: int = 0
+    #: The initial evaluation's cost (:func:`measured`), added to task 0's ``task_stats`` row.
+    initial_cost: dict[str, float] = field(default_factory=dict)
 
     def results(self, complete: bool) -> Results:
         """The results record of the run as it stands (``complete``: the stream is done)."""
@@ -262,13 +265,43 @@ def resume(run: ContinualRun, state: dict) -> None:
     print(f"resuming {run.out} at task {start} ({run.tasks[start] if start < len(run.tasks) else 'done'})")
 
 
+class measured:
+    """Wall and CPU time of a block: ``with measured("eval") as cost: ...`` fills ``cost`` with
+    ``eval_wall_seconds`` and ``eval_cpu_seconds``.
+
+    The CPU time is this process's (``time.process_time``: every thread, no child process). The
+    stream runs single-threaded (``num_threads: 1``) with in-process evaluation by default, so it
+    is the core-seconds a job costs, which a shared machine's load does not change; the wall time
+    does change with it.
+    """
+
+    def __init__(self, prefix: str):
+        self.prefix, self.cost = prefix, {}
+
+    def __enter__(self) -> dict[str, float]:
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+        return self.cost
+
+    def __exit__(self, *exc) -> None:
+        self.cost[f"{self.prefix}_wall_seconds"] = time.perf_counter() - self._wall
+        self.cost[f"{self.prefix}_cpu_seconds"] = time.process_time() - self._cpu
+
+
+def episode_cost(ev: dict, names: Sequence[str], prefix: str) -> dict[str, float]:
+    """The number of episodes and env steps an evaluation played (``<prefix>_episodes``, ``…_env_steps``)."""
+    episodes = [e for n in names for e in ev[n].get("episodes_detail", [])]
+    return {f"{prefix}_episodes": float(len(episodes)),
+            f"{prefix}_env_steps": float(sum(int(e.get("length", 0)) for e in episodes))}
+
+
 def evaluate_initial(run: ContinualRun, runner: EpisodeRunner) -> None:
     """``R_init``, the success before any task (``continual.eval.initial``; a fresh run only)."""
     c = run.cfg.continual
     if c.eval.initial and run.R_init is None and c.eval.episodes > 0 and run.start == 0:
-        with seeded(run.cfg.seed, "eval", -1):
+        with seeded(run.cfg.seed, "eval", -1), measured("initial_eval") as cost:
             init = evaluate(run.policy, run.method, runner, run.specs, int(c.eval.episodes), progress=c.progress,
                             tasks=run.tasks, offset=int(c.eval.get("offset", 0)))
+        run.initial_cost = {**cost, **episode_cost(init, run.eval_names, "initial_eval")}
         run.R_init = np.array([init[n]["success"] for n in run.eval_names])
 
 
@@ -279,16 +312,19 @@ def train_task(run: ContinualRun, t: int, runner: EpisodeRunner | None = None) -
     task's expert, join the task's data (:mod:`mope.dagger`); they are saved for a resume.
 
     Returns:
-        The task's row of ``task_stats``: ``{"task": name, steps, losses…}``.
+        The task's row of ``task_stats``: ``{"task": name, steps, losses…}``, with the task's
+        ``train_wall_seconds`` and ``train_cpu_seconds`` (the fit and any DAgger rounds).
     """
     aggregate = on_aggregated = None
     if runner is not None and int(run.cfg.continual.dagger.rounds) > 0:
         spec = scenario_from_config(run.cfg, run.tasks[t])
         aggregate = make_aggregator(run.cfg, spec, t, runner)
         on_aggregated = lambda rows: save_rows(dagger_path(run.out, t), rows)  # noqa: E731
-    run.policy, stats = learn_task(run.cfg, t, run.datasets[t], run.policy, run.method, run.replay, run.log_training,
-                                   held_out=list(zip(run.tasks[: t + 1], run.held_out[: t + 1])),
-                                   aggregate=aggregate, on_aggregated=on_aggregated)
+    with measured("train") as cost:
+        run.policy, stats = learn_task(run.cfg, t, run.datasets[t], run.policy, run.method, run.replay,
+                                       run.log_training, held_out=list(zip(run.tasks[: t + 1], run.held_out[: t + 1])),
+                                       aggregate=aggregate, on_aggregated=on_aggregated)
+    stats = {**stats, **cost, **(run.initial_cost if t == 0 else {})}
     run.step0 += stats.get("steps", 0) + stats.get("extra_steps", 0)
     number = lambda v: None if v is None else float(v)  # noqa: E731
     stats = {"task": run.tasks[t], **{k: [number(x) for x in v] if isinstance(v, list) else float(v)
@@ -298,15 +334,19 @@ def train_task(run: ContinualRun, t: int, runner: EpisodeRunner | None = None) -
 
 
 def evaluate_task(run: ContinualRun, runner: EpisodeRunner, t: int) -> None:
-    """The evaluation after task ``t``: row ``t`` of every matrix, the gates, the logger and
-    ``episodes_task_<t>.json`` (nothing when the evaluation has 0 episodes)."""
+    """The evaluation after task ``t``: row ``t`` of every matrix, the gates, the logger,
+    ``episodes_task_<t>.json`` and the evaluation's cost in task ``t``'s ``task_stats`` row
+    (``eval_wall_seconds``, ``eval_cpu_seconds``, ``eval_episodes``, ``eval_env_steps``; nothing when
+    the evaluation has 0 episodes)."""
     c = run.cfg.continual
     episodes = eval_episodes(c, last=t == len(run.tasks) - 1)
     if episodes <= 0:
         return
-    with seeded(run.cfg.seed, "eval", t):
+    with seeded(run.cfg.seed, "eval", t), measured("eval") as cost:
         ev = evaluate(run.policy, run.method, runner, run.specs, episodes, progress=c.progress, tasks=run.tasks,
                       offset=int(c.eval.get("offset", 0)))
+    if run.task_stats and run.task_stats[-1].get("task") == run.tasks[t]:
+        run.task_stats[-1].update(cost, **episode_cost(ev, run.eval_names, "eval"))
     for j, name in enumerate(run.eval_names):
         for k in OUTCOMES:
             run.mats[k][t, j] = ev[name][k]

@@ -50,6 +50,21 @@ def test_a_continual_record_round_trips_to_the_same_bytes(continual_run):
     assert first.matrices["success"][1] == [None, None]
 
 
+def test_every_task_row_records_what_its_training_and_evaluation_cost(continual_run):
+    """The cost keys the report's sweep plan reads: CPU and wall seconds of each task's training and
+    evaluation, and the episodes and env steps each evaluation played (the initial one in task 0's row)."""
+    _, out, returned = continual_run
+    rows = returned["task_stats"]
+    for t, row in enumerate(rows):
+        for key in ("train_cpu_seconds", "train_wall_seconds", "eval_cpu_seconds", "eval_wall_seconds"):
+            assert row[key] > 0, (t, key)
+        played = json.loads((out / f"episodes_task_{t}.json").read_text())
+        assert row["eval_episodes"] == sum(len(v) for v in played.values()) == 2 * 2
+        assert row["eval_env_steps"] == sum(e["length"] for v in played.values() for e in v) > 0
+    assert rows[0]["initial_eval_episodes"] == 2 * 2 and rows[0]["initial_eval_cpu_seconds"] > 0
+    assert not any(k.startswith("initial_eval") for k in rows[1])
+
+
 def test_a_case_generalization_record_round_trips_with_its_iterations(tmp_path, toy_expert):
     cfg = toy_case(tmp_path, toy_expert, "method=er", "case_generalization.iterations=1",
                    "continual.eval.episodes=2", "case_generalization.eval_episodes=2",

@@ -36,10 +36,11 @@ def toy_expert(tmp_path_factory):
 
 
 def untimed(results: dict) -> dict:
-    """A results record without wall-clock figures and without the folder it was written to."""
+    """A results record without wall-clock or CPU-time figures and without the folder it was written to."""
     out = json.loads(json.dumps(results))
     for s in out.get("task_stats", []):
-        s.pop("seconds", None), s.pop("samples_per_s", None)
+        for key in [k for k in s if k.endswith("seconds") or k == "samples_per_s"]:
+            s.pop(key)
     for it in out.get("iterations", []):
         for s in (it.get("train_stats") or {},):
             s.pop("seconds", None), s.pop("samples_per_s", None)

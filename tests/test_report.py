@@ -136,6 +136,36 @@ def test_every_mope_variant_gets_its_own_fig6_and_a_line_in_fig5(sweep, tmp_path
     assert "| mope_cascade | mope | 3 |" in report_md  # paired against the base MoPE row too
 
 
+def test_the_cost_table_sums_each_jobs_cpu_seconds_and_leaves_out_runs_without_them(sweep, tmp_path):
+    """er seeds carry the per-task CPU keys (seed k: training 60·(k+1) s and evaluation 120·(k+1) s per
+    task); mope's runs predate them, and one er seed evaluated in worker processes."""
+    for seed in SEEDS:
+        data = results("er", seed, success_matrix("er", seed))
+        data["task_stats"] = [{"task": s, "train_cpu_seconds": 60.0 * (seed + 1), "eval_cpu_seconds": 120.0 * (seed + 1),
+                               "eval_env_steps": 2400.0 * (seed + 1)} for s in TASKS]
+        data["task_stats"][0].update(initial_eval_cpu_seconds=30.0, initial_eval_env_steps=600.0)
+        write(sweep / "metadrive" / "paper" / "er" / f"seed={seed}", data)
+    workers = results("er", 4, success_matrix("er", 1))
+    workers["task_stats"] = [{"task": s, "train_cpu_seconds": 1.0, "eval_cpu_seconds": 1.0} for s in TASKS]
+    workers["identity"] = {"eval": {"num_workers": 2}}
+    write(sweep / "metadrive" / "paper" / "er" / "seed=4", workers)
+    make_report(sweep, tmp_path / "out")
+    records = {r["method"]: r for r in csv.DictReader((tmp_path / "out" / "cost.csv").open())}
+    totals = [(3 * 60 * (k + 1) + 3 * 120 * (k + 1) + 30) / 60 for k in SEEDS]
+    mean, half = t_interval(totals)
+    er = records["er"]
+    assert (int(er["jobs"]), int(er["jobs_without_cost"])) == (3, 1)
+    assert float(er["total_core_min_mean"]) == pytest.approx(mean, abs=1e-4)
+    assert float(er["total_core_min_ci_high"]) == pytest.approx(mean + half, abs=1e-4)
+    assert float(er["train_core_min_mean"]) == pytest.approx(np.mean([3 * (k + 1) for k in SEEDS]), abs=1e-4)
+    speeds = [(3 * 2400 * (k + 1) + 600) / (3 * 120 * (k + 1) + 30) for k in SEEDS]
+    assert float(er["eval_steps_per_cpu_s_mean"]) == pytest.approx(np.mean(speeds), abs=1e-4)
+    assert (int(records["mope"]["jobs"]), records["mope"]["total_core_min_mean"]) == (0, "")
+    report_md = (tmp_path / "out" / "report.md").read_text()
+    assert "### What a job costs" in report_md
+    assert f"5 seeds of the 1 method(s) with cost data: {5 * mean / 60:.1f} core-hours" in report_md
+
+
 def test_the_report_never_modifies_run_results_and_defaults_to_folder_report(sweep):
     before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in sweep.rglob("results.json")}
     first = make_report(sweep)

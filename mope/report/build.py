@@ -13,6 +13,7 @@ from pathlib import Path
 from mope.io import atomic_write_text
 from mope.plotting import write_png
 from mope.report.ceiling import ceiling_markdown
+from mope.report.cost import cost_csv_rows, cost_markdown, cost_records
 from mope.report.figures import (DPI, plot_final_success, plot_gates, plot_iterations, plot_mope_vs_pen,
                                  plot_success_matrices)
 from mope.report.gates import gate_records, routing_markdown
@@ -66,7 +67,7 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
     md = [f"# mope report: `{folder}`", "",
           f"{len(found.finished)} finished runs, {len(found.unfinished) + len(found.started)} unfinished, "
           f"{len(found.skipped)} skipped.", ""]
-    table_md, csv_records, gate_csv = [], [], []
+    table_md, csv_records, gate_csv, cost_csv = [], [], [], []
 
     for setting, by_method in group_by_setting(found.finished).items():
         scenarios = scenarios_of(by_method)
@@ -104,6 +105,10 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
                    "Mean over seeds. `routing acc.`: share of the scenario's evaluation steps whose largest gate "
                    "weight is on an expert trained on that scenario's task or later; `own expert`: on the expert "
                    "added for that very task. Every phase is in `gates.csv`.", "", routing_markdown(records, tasks)]
+        costs = cost_records(setting, by_method, confidence)
+        cost_csv += cost_csv_rows(costs)
+        if any(r["jobs"] for r in costs):
+            md += ["### What a job costs", "", cost_markdown(costs, confidence=confidence)]
         grown = [m for m in by_method if is_mope_label(m) or m == "pen"]
         if grown:
             md += ["### No forgetting by design: R[j, j] against R[T−1, j]", "",
@@ -147,6 +152,8 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
     files.append(atomic_write_text(out / "table1.csv", csv_text(csv_records)))
     if gate_csv:
         files.append(atomic_write_text(out / "gates.csv", csv_text(gate_csv)))
+    if cost_csv:
+        files.append(atomic_write_text(out / "cost.csv", csv_text(cost_csv)))
 
     md += ["## Unfinished runs", ""]
     md += [f"- `{p}`: {how}" for p, how in unfinished_runs(found)] or ["None."]
