@@ -63,7 +63,7 @@ from mope.results import (CHECKPOINTS_DIR, OUTCOMES, RESULTS_FILE, Checkpoints, 
                           dataset_keys, learner_identity, load_checkpoint, output_dir)
 from mope.seeding import seeded
 from mope.stream_state import make_method, make_replay, policy_state, replay_state, restore_data_state, restore_policy
-from mope.stream_steps import PolicyActor, evaluate, learn_task, make_datasets
+from mope.stream_steps import PolicyActor, episode_cost, evaluate, learn_task, make_datasets, measured
 
 #: The format of ``datasets/W_<k>.pt`` (tensors only, loaded with ``weights_only=True``).
 AGGREGATED_FORMAT = "mope-aggregated-dataset-v1"
@@ -410,7 +410,8 @@ def evaluate_iteration(run: CaseRun, runner: EpisodeRunner, k: int, data_info: d
         ev = evaluate(run.policy, run.method, runner, [spec], int(cfg.case_generalization.eval_episodes),
                       progress=cfg.continual.progress)[spec.name]
     atomic_write_text(run.out / f"episodes_iter_{k}.json", json.dumps(ev["episodes_detail"]))
-    row = {"iteration": k, **{key: ev[key] for key in OUTCOMES}, "episodes": ev["episodes"]}
+    row = {"iteration": k, **{key: ev[key] for key in OUTCOMES}, "episodes": ev["episodes"],
+           **episode_cost({spec.name: ev}, [spec.name], "eval")}
     if "gate_weights" in ev:
         row["gate_weights"], row["gate_entropy"] = ev["gate_weights"], ev["gate_entropy"]
         row["gate_argmax_share"] = ev.get("gate_argmax_share")
@@ -469,8 +470,11 @@ def run_case_generalization(cfg: DictConfig, run_dir: Path) -> dict:
     cg = cfg.case_generalization
     with EpisodeRunner(run.backend, run.env_cfg, int(cg.num_workers)) as runner:
         for k in range(run.start, int(cg.iterations) + 1):
-            data_info = improve(run, runner, k) if k > 0 else None
-            row = evaluate_iteration(run, runner, k, data_info)
+            with measured("improve") as improve_cost:  # probe, labeler episodes, W_k, training
+                data_info = improve(run, runner, k) if k > 0 else None
+            with measured("eval") as eval_cost:
+                row = evaluate_iteration(run, runner, k, data_info)
+            row.update(eval_cost, **(improve_cost if k > 0 else {}))
             write_iteration(run, k)
             print(f"iteration {k}: {run.spec.name} success {row['success']:.2f} over {row['episodes']} held-out episodes"
                   + ("" if data_info is None else f"; trained on {data_info['dataset_size']} states from "

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -43,7 +42,8 @@ from mope.results import (CHECKPOINTS_DIR, OUTCOMES, RESULTS_FILE, Checkpoints, 
 from mope.seeding import seeded
 from mope.stream_state import (make_method, make_policy, make_replay, policy_state, replay_state, restore_data_state,
                                restore_policy)
-from mope.stream_steps import PolicyActor, evaluate, learn_task, make_datasets, make_split_datasets
+from mope.stream_steps import (PolicyActor, episode_cost, evaluate, learn_task, make_datasets, make_split_datasets,
+                               measured)
 
 # The loop's steps, plus the recipe parts and metric helpers it uses, still importable from here
 # (mope.report.stats reads cl_metrics through this module).
@@ -263,35 +263,6 @@ def resume(run: ContinualRun, state: dict) -> None:
             run.datasets[t] = torch.cat([run.datasets[t], load_rows(dagger_path(run.out, t))])
     restore_data_state(run.method, run.replay, list(enumerate(run.datasets[:start])), state.get("replay"))
     print(f"resuming {run.out} at task {start} ({run.tasks[start] if start < len(run.tasks) else 'done'})")
-
-
-class measured:
-    """Wall and CPU time of a block: ``with measured("eval") as cost: ...`` fills ``cost`` with
-    ``eval_wall_seconds`` and ``eval_cpu_seconds``.
-
-    The CPU time is this process's (``time.process_time``: every thread, no child process). The
-    stream runs single-threaded (``num_threads: 1``) with in-process evaluation by default, so it
-    is the core-seconds a job costs, which a shared machine's load does not change; the wall time
-    does change with it.
-    """
-
-    def __init__(self, prefix: str):
-        self.prefix, self.cost = prefix, {}
-
-    def __enter__(self) -> dict[str, float]:
-        self._wall, self._cpu = time.perf_counter(), time.process_time()
-        return self.cost
-
-    def __exit__(self, *exc) -> None:
-        self.cost[f"{self.prefix}_wall_seconds"] = time.perf_counter() - self._wall
-        self.cost[f"{self.prefix}_cpu_seconds"] = time.process_time() - self._cpu
-
-
-def episode_cost(ev: dict, names: Sequence[str], prefix: str) -> dict[str, float]:
-    """The number of episodes and env steps an evaluation played (``<prefix>_episodes``, ``…_env_steps``)."""
-    episodes = [e for n in names for e in ev[n].get("episodes_detail", [])]
-    return {f"{prefix}_episodes": float(len(episodes)),
-            f"{prefix}_env_steps": float(sum(int(e.get("length", 0)) for e in episodes))}
 
 
 def evaluate_initial(run: ContinualRun, runner: EpisodeRunner) -> None:

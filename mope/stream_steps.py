@@ -9,6 +9,7 @@ with :func:`evaluate` through a :class:`PolicyActor` (no task label is given at 
 
 from __future__ import annotations
 
+import time
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -271,3 +272,33 @@ def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, met
         method.after_task(t, policy, current)
         replay.add_to_history(t)
     return policy, stats
+
+
+# ------------------------------------------------------------------------------------------ cost
+class measured:
+    """Wall and CPU time of a block: ``with measured("eval") as cost: ...`` fills ``cost`` with
+    ``eval_wall_seconds`` and ``eval_cpu_seconds``.
+
+    The CPU time is this process's (``time.process_time``: every thread, no child process). The
+    stream runs single-threaded (``num_threads: 1``) with in-process evaluation by default, so it
+    is the core-seconds a job costs, which a shared machine's load does not change; the wall time
+    does change with it.
+    """
+
+    def __init__(self, prefix: str):
+        self.prefix, self.cost = prefix, {}
+
+    def __enter__(self) -> dict[str, float]:
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+        return self.cost
+
+    def __exit__(self, *exc) -> None:
+        self.cost[f"{self.prefix}_wall_seconds"] = time.perf_counter() - self._wall
+        self.cost[f"{self.prefix}_cpu_seconds"] = time.process_time() - self._cpu
+
+
+def episode_cost(ev: dict, names: Sequence[str], prefix: str) -> dict[str, float]:
+    """The number of episodes and env steps an evaluation played (``<prefix>_episodes``, ``…_env_steps``)."""
+    episodes = [e for n in names for e in ev[n].get("episodes_detail", [])]
+    return {f"{prefix}_episodes": float(len(episodes)),
+            f"{prefix}_env_steps": float(sum(int(e.get("length", 0)) for e in episodes))}

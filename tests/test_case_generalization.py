@@ -260,6 +260,7 @@ def test_rerun_after_deleting_the_last_iteration_checkpoint_gives_identical_resu
 
 
 def untimed(iterations):
-    """The iterations without wall-clock figures (training time differs between two runs)."""
-    return [{**it, "train_stats": {k: v for k, v in it.get("train_stats", {}).items()
-                                   if k not in ("seconds", "samples_per_s")}} for it in iterations]
+    """The iterations without wall-clock or CPU-time figures (they differ between two runs)."""
+    timed = lambda k: k.endswith("seconds") or k == "samples_per_s"  # noqa: E731
+    return [{**{k: v for k, v in it.items() if not timed(k)},
+             "train_stats": {k: v for k, v in it.get("train_stats", {}).items() if not timed(k)}} for it in iterations]

@@ -76,6 +76,12 @@ def test_a_case_generalization_record_round_trips_with_its_iterations(tmp_path, 
     assert [it["iteration"] for it in record.iterations] == [0, 1] and record.stream["tasks"] == ["intersection"]
     assert record.final_eval_episodes is None and "final_eval_episodes" not in record.to_dict()
     assert record.to_dict() == returned
+    # Each iteration row carries its cost: the evaluation's, and from iteration 1 the improvement's.
+    for it in record.iterations:
+        played = json.loads((tmp_path / "run" / f"episodes_iter_{it['iteration']}.json").read_text())
+        assert it["eval_cpu_seconds"] > 0 and it["eval_episodes"] == len(played) == 2
+        assert it["eval_env_steps"] == sum(e["length"] for e in played) > 0
+        assert ("improve_cpu_seconds" in it) == (it["iteration"] > 0)
 
 
 def test_unknown_keys_are_kept_and_written_after_the_fields(continual_run):
