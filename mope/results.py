@@ -186,20 +186,30 @@ def output_dir(cfg: DictConfig, run_dir: Path) -> Path:
     return Path(cfg.continual.out_dir) if cfg.continual.get("out_dir") else Path(run_dir)
 
 
-#: ``continual`` keys added after run folders were written, with their off value: left out of the
-#: identity while off, so those folders still resume (and a run that turns one on is a new run).
-LATER_CONTINUAL_KEYS = {"ema_decay": None}
+#: Keys added after run folders were written, per config section, with the value that behaves as
+#: the code did before them: left out of the identity at that value, so those folders still resume
+#: (and a run with another value is a new run). ``policy.gate_structure`` arrived in session 12 (the
+#: softmax gate is what came before), ``policy.route_threshold`` in session 13.
+LATER_KEYS: dict[str, dict[str, Any]] = {
+    "continual": {"ema_decay": None},
+    "policy": {"gate_structure": "softmax", "route_threshold": None},
+}
+#: The ``continual`` entries of :data:`LATER_KEYS` (the name earlier code imported).
+LATER_CONTINUAL_KEYS = LATER_KEYS["continual"]
+
+
+def _without_later_keys(section: str, values: dict[str, Any]) -> dict[str, Any]:
+    later = LATER_KEYS.get(section, {})
+    return {k: v for k, v in values.items() if not (k in later and v == later[k])}
 
 
 def learner_identity(cfg: DictConfig) -> dict[str, Any]:
     """The identity entries of what the learner is and how it trains, the same for every stream loop:
     ``method``, ``policy``, ``replay`` and ``continual`` (without ``out_dir`` and ``progress``, which
-    do not change results, nor the :data:`LATER_CONTINUAL_KEYS` at their off value)."""
-    continual = {k: v for k, v in to_container(cfg.continual).items()
-                 if k not in ("out_dir", "progress")
-                 and not (k in LATER_CONTINUAL_KEYS and v == LATER_CONTINUAL_KEYS[k])}
-    return {"method": to_container(cfg.method), "policy": to_container(cfg.policy),
-            "replay": to_container(cfg.replay), "continual": continual}
+    do not change results, nor the :data:`LATER_KEYS` at their earlier behaviour)."""
+    continual = {k: v for k, v in to_container(cfg.continual).items() if k not in ("out_dir", "progress")}
+    return {"method": to_container(cfg.method), "policy": _without_later_keys("policy", to_container(cfg.policy)),
+            "replay": to_container(cfg.replay), "continual": _without_later_keys("continual", continual)}
 
 
 def dataset_keys(cfg: DictConfig, tasks) -> dict[str, str]:

@@ -40,7 +40,7 @@ from torch import nn
 from mope.config import compose
 from mope.experts.datasets import load_dataset
 from mope.modules import unwrap
-from mope.results import episode_outcomes, load_checkpoint
+from mope.results import LATER_KEYS, episode_outcomes, load_checkpoint
 from mope.stream_state import make_method, make_policy, restore_policy
 from mope.stream_steps import split_episodes
 
@@ -72,7 +72,8 @@ def run_config(run_dir: Path, *overrides: str):
     """The config of a run folder: its backend, method, protocol and the policy options its results.json
     records (so a run with, e.g., ``policy.gate_structure=cascade`` is rebuilt as it was), then ``overrides``."""
     res = json.loads((Path(run_dir) / "results.json").read_text())
-    policy = res.get("identity", {}).get("policy", {})
+    # Keys the identity leaves out at their earlier behaviour (a softmax gate recorded no gate_structure).
+    policy = {**LATER_KEYS["policy"], **res.get("identity", {}).get("policy", {})}
     keep = [f"policy.{k}={json.dumps(v)}" for k, v in policy.items() if not k.startswith("_") and k != "name"]
     return compose([f"env={res['backend']}", f"method={res.get('method', 'mope')}",
                     f"protocol={res.get('protocol', 'heldout')}", *keep, *overrides])

@@ -658,6 +658,47 @@ def test_cascade_gate_weights_are_the_chain_of_its_binary_decisions_and_sum_to_o
         make_policy("mope", OBS, ACT, gate_input="actions", gate_hidden=[], gate_structure="cascade")
 
 
+def test_route_threshold_acts_with_the_newest_expert_whose_decision_reaches_it():
+    """policy.route_threshold: top1 picks the newest k with d_k >= threshold (expert 0 when none),
+    which differs from the largest chain weight; it is refused off the cascade or off top1."""
+    net = make_policy("mope", OBS, ACT, hidden_sizes=[8], gate_hidden=[16], gate_structure="cascade",
+                      routing="top1", route_threshold=0.3).module
+    net.add_expert(), net.add_expert()
+    x = torch.randn(64, OBS)
+    with torch.no_grad():
+        for d in net.gate.discriminators:
+            d[-1].weight.normal_(std=3.0)
+    net.eval()
+    d = net.gate.decisions(x)
+    torch.testing.assert_close(d, torch.cat([torch.sigmoid(k(x)) for k in net.gate.discriminators], -1))
+    want = torch.where(d[:, 1] >= 0.3, 2, torch.where(d[:, 0] >= 0.3, 1, 0))
+    _, weights, _, _ = net(x)
+    assert torch.equal(weights.argmax(-1), want) and torch.equal(weights.sum(-1), torch.ones(64))
+    assert len(set(want.tolist())) == 3  # all three cases occur
+    net.route_threshold = None
+    chain = net.gate(x, None)
+    assert torch.equal(net(x)[1].argmax(-1), chain.argmax(-1))
+    assert not torch.equal(chain.argmax(-1), want)  # the threshold changes which expert acts
+    net.train()
+    torch.testing.assert_close(net(x)[1], chain)  # training keeps the soft chain weights
+    for kwargs in ({"gate_structure": "softmax", "routing": "top1"}, {"gate_structure": "cascade", "routing": "soft"}):
+        with pytest.raises(ConfigError, match="route_threshold"):
+            make_policy("mope", OBS, ACT, gate_hidden=[16], route_threshold=0.3, **kwargs)
+    with pytest.raises(ConfigError, match="strictly between 0 and 1"):
+        make_policy("mope", OBS, ACT, gate_hidden=[16], gate_structure="cascade", routing="top1", route_threshold=1.0)
+
+
+def test_later_policy_keys_at_their_earlier_value_leave_the_identity_unchanged():
+    """Folders written before policy.gate_structure / policy.route_threshold existed still resume."""
+    from mope.config import compose
+    from mope.results import learner_identity
+
+    softmax = learner_identity(compose(["method=mope", "policy.gate_structure=softmax"]))["policy"]
+    assert "gate_structure" not in softmax and "route_threshold" not in softmax
+    cascade = learner_identity(compose(["method=mope", "policy.route_threshold=0.2"]))["policy"]
+    assert cascade["gate_structure"] == "cascade" and cascade["route_threshold"] == 0.2
+
+
 def test_cascade_gate_keeps_how_older_experts_split_a_state_while_the_softmax_gate_moves_it():
     """A later task can take states away from the older experts but, with the cascade, cannot move a
     state from one older expert to another; the flat softmax gate retrains the old logits."""

@@ -21,6 +21,10 @@ gate_hidden: [256]
 gate_structure: cascade
 # How the gate acts at test time: soft (eq. 12's mixture) | top1 (the largest-weight expert alone).
 routing: top1
+# With the cascade and top1: the newest expert whose decision d_k reaches this value acts (null: the
+# largest chain weight). Below 0.5 ambiguous states go to the newer expert; meant for
+# method.column_data=all, whose newer columns also learnt the earlier tasks (docs/results.md, session 13).
+route_threshold: null
 squash: tanh
 # squashed (each expert squashed, then mixed) | raw (authors' code: linear outputs mixed, then squashed)
 mix: squashed

@@ -201,6 +201,12 @@ class CascadeGate(nn.Module):
         self.discriminators.append(disc)
         self._init_head(head)
 
+    def decisions(self, observation: torch.Tensor) -> torch.Tensor:
+        """The binary decisions ``d_1 … d_{M−1}`` ``[..., M − 1]`` (empty with one expert)."""
+        if not self.discriminators:
+            return observation.new_zeros(*observation.shape[:-1], 0)
+        return torch.sigmoid(torch.cat([d(observation) for d in self.discriminators], -1))
+
     def forward(self, observation: torch.Tensor, expert_actions: torch.Tensor) -> torch.Tensor:
         """Returns gate weights ``[..., num_experts]`` summing to 1."""
         if not self.discriminators:
@@ -239,6 +245,11 @@ class MoPENet(PENNet):
         gate_structure: ``softmax`` (:class:`Gate`, eq. 11: one softmax layer whose old rows keep
             training) | ``cascade`` (:class:`CascadeGate`: one binary decision per added expert,
             frozen after its task; reads the state).
+        route_threshold: with ``routing=top1`` and the cascade, the expert that acts is the newest
+            ``k`` whose decision ``d_k ≥ route_threshold`` (expert 0 when none is): below 0.5 a
+            state the decisions find ambiguous goes to the newer expert, which with
+            ``method.column_data=all`` was trained on every earlier task too. ``None`` (default):
+            the largest chain weight acts.
     """
 
     out_keys = ("action", "gate_weights", "expert_actions", "expert_outputs")
@@ -256,6 +267,7 @@ class MoPENet(PENNet):
         gate_hidden: Sequence[int] = (),
         routing: str = "soft",
         gate_structure: str = "softmax",
+        route_threshold: float | None = None,
     ) -> None:
         super().__init__(obs_dim, action_dim, hidden_sizes, num_experts, squash)
         self.mix = check_choice(mix, MIXES, "policy.mix")
@@ -267,6 +279,14 @@ class MoPENet(PENNet):
             self.gate = CascadeGate(obs_dim, action_dim, num_experts, new_expert_prior, gate_hidden)
         else:
             self.gate = Gate(obs_dim, action_dim, num_experts, gate_input, new_expert_prior, gate_hidden)
+        if route_threshold is not None:
+            require(self.gate_structure == "cascade" and self.routing == "top1", "policy.route_threshold",
+                    "a routing threshold acts on the cascade's decisions at top1 routing: set "
+                    "policy.gate_structure=cascade and policy.routing=top1, or policy.route_threshold=null")
+            require(isinstance(route_threshold, (int, float)) and not isinstance(route_threshold, bool)
+                    and 0.0 < float(route_threshold) < 1.0, "policy.route_threshold",
+                    f"must be a probability strictly between 0 and 1 (or null), got {route_threshold!r}")
+        self.route_threshold = None if route_threshold is None else float(route_threshold)
 
     def add_expert(self) -> int:
         """Adds a column (zero output) and a gate output; returns the new expert's index."""
@@ -278,10 +298,20 @@ class MoPENet(PENNet):
         expert_actions = self._squash(raw)
         weights = self.gate(observation, expert_actions if self.mix == "squashed" else raw)
         if self.routing == "top1" and not self.training:
-            # Acting (eval mode): the expert with the largest weight acts alone; training keeps the
-            # soft weights, whose gradients the gate needs.
-            weights = torch.nn.functional.one_hot(weights.argmax(-1), weights.shape[-1]).to(weights.dtype)
+            # Acting (eval mode): one expert acts alone; training keeps the soft weights, whose
+            # gradients the gate needs.
+            weights = torch.nn.functional.one_hot(self._acting_expert(observation, weights),
+                                                  weights.shape[-1]).to(weights.dtype)
         return self.mix_experts(weights, expert_actions, raw), weights, expert_actions, raw
+
+    def _acting_expert(self, observation: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """Top1's expert per row: the largest weight, or with ``route_threshold`` the newest ``k``
+        whose cascade decision reaches it (0 when none does)."""
+        if self.route_threshold is None or weights.shape[-1] == 1:
+            return weights.argmax(-1)
+        passed = self.gate.decisions(observation) >= self.route_threshold  # [..., M-1]: experts 1 … M-1
+        index = torch.arange(1, weights.shape[-1], device=weights.device)
+        return (passed * index).amax(-1)
 
     def mix_experts(self, weights: torch.Tensor, expert_actions: torch.Tensor, expert_outputs: torch.Tensor) -> torch.Tensor:
         """The mixed action (eq. 12) from gate weights ``[..., M]`` and the experts' squashed
