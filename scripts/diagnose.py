@@ -19,6 +19,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py handover <run folder> <task> <scenario> <K> <expert scenario|clone> <episodes> [override ...]
     # gate or expert? a MoPE run's row replayed on its own episodes with one expert acting (or `gate`; simulator)
     python scripts/diagnose.py oracle-route <MoPE run folder> <task> <scenario> <expert index|gate|sticky> [override ...]
+    # a test-time policy option on a finished run: its row's episodes (or the validation block), beside the record
+    python scripts/diagnose.py reroute <MoPE run folder> <task> <test|validation> <episodes> policy.route_threshold=0.2
     # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
     python scripts/diagnose.py ewc-floor runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000/seed=0 1e4:0.01
 
@@ -421,7 +423,41 @@ def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: st
           f"{wins}/{len(results)}; the row recorded {sum(recorded.values())}/{len(recorded)} on the same episodes", flush=True)
 
 
-COMMANDS = {"imitation": imitation, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
+def reroute(run: str, task: str, block: str, episodes: str, *overrides: str) -> None:
+    """A finished run's policy after ``task``, rebuilt with policy ``overrides`` that act only at test time
+    (e.g. ``policy.route_threshold=0.2``), on every evaluation scenario: ``test``, the first ``episodes`` of
+    the episodes that row evaluated, beside their recorded outcomes; ``validation``, the held-out seeds
+    from offset 400 (a block no run evaluates on by default). Prints one line per scenario."""
+    from mope.envs.scenarios import scenario_from_config
+    from mope.eval import EpisodeRunner
+    from mope.stream_steps import PolicyActor
+
+    run_dir, n = Path(run), int(episodes)
+    if block not in ("test", "validation"):
+        sys.exit(f"reroute: block must be test or validation, got {block!r}")
+    res = json.loads((run_dir / "results.json").read_text())
+    cfg = run_config(run_dir, *overrides)
+    state = load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")
+    policy = restore_policy(cfg, state["policy"], run_dir)
+    policy.eval()
+    method = make_method(cfg)
+    method.load_state_dict(state["method"])
+    env_cfg = {k: v for k, v in cfg.env.items() if k != "backend"}
+    played = json.loads((run_dir / f"episodes_task_{int(task)}.json").read_text()) if block == "test" else {}
+    for scenario in res["eval_scenarios"]:
+        spec = scenario_from_config(cfg, scenario)
+        recorded = episode_outcomes(played[scenario]) if block == "test" else {}
+        seeds = list(recorded)[:n] if block == "test" else [spec.eval_seeds.start + 400 + i for i in range(n)]
+        with EpisodeRunner(res["backend"], env_cfg, 0) as runner:
+            results = runner.run(PolicyActor(policy, method), [(spec, s) for s in seeds], progress=False)
+        wins = sum(r.success for r in results)
+        line = f"{run_dir} task {task} {scenario} [{block}] {' '.join(overrides) or '(as run)'}: success {wins}/{len(seeds)}"
+        if block == "test":
+            line += f"; the row recorded {sum(recorded[s] for s in seeds)}/{len(seeds)} on the same episodes"
+        print(line, flush=True)
+
+
+COMMANDS = {"imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
             "ewc-anatomy": ewc_anatomy,
             "ewc-floor": ewc_floor}
 
