@@ -42,8 +42,9 @@ def untimed(results: dict) -> dict:
         for key in [k for k in s if k.endswith("seconds") or k == "samples_per_s"]:
             s.pop(key)
     for it in out.get("iterations", []):
-        for s in (it.get("train_stats") or {},):
-            s.pop("seconds", None), s.pop("samples_per_s", None)
+        for s in (it, it.get("train_stats") or {}):
+            for key in [k for k in s if k.endswith("seconds") or k == "samples_per_s"]:
+                s.pop(key)
     out.get("stream", {}).pop("results", None)  # the stream's path
     return out
 

@@ -147,7 +147,7 @@ def test_the_cost_table_sums_each_jobs_cpu_seconds_and_leaves_out_runs_without_t
         write(sweep / "metadrive" / "paper" / "er" / f"seed={seed}", data)
     workers = results("er", 4, success_matrix("er", 1))
     workers["task_stats"] = [{"task": s, "train_cpu_seconds": 1.0, "eval_cpu_seconds": 1.0} for s in TASKS]
-    workers["identity"] = {"eval": {"num_workers": 2}}
+    workers["identity"] = {"eval": ["intersection"], "continual": {"eval": {"num_workers": 2}}}  # the loops' layout
     write(sweep / "metadrive" / "paper" / "er" / "seed=4", workers)
     make_report(sweep, tmp_path / "out")
     records = {r["method"]: r for r in csv.DictReader((tmp_path / "out" / "cost.csv").open())}

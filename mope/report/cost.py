@@ -24,10 +24,11 @@ def run_cost(run: Run) -> dict[str, float] | None:
     """The job's core-minutes (training, evaluation, total) and evaluation env steps per CPU second.
 
     Returns ``None`` when a finished task lacks the CPU keys or when evaluation ran in worker
-    processes (``identity.eval.num_workers > 0``).
+    processes (``identity.continual.eval.num_workers > 0``).
     """
     stats = (run.data.get("task_stats") or [])[: run.tasks_done]
-    workers = int(((run.data.get("identity") or {}).get("eval") or {}).get("num_workers", 0) or 0)
+    evaluation = ((run.data.get("identity") or {}).get("continual") or {}).get("eval") or {}
+    workers = int(evaluation.get("num_workers", 0) or 0) if isinstance(evaluation, dict) else 0
     if not stats or workers > 0 or any("train_cpu_seconds" not in s for s in stats):
         return None
     total = {k: sum(float(s.get(k, 0.0)) for s in stats) for k in COST_KEYS}
