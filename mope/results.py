@@ -194,8 +194,6 @@ LATER_KEYS: dict[str, dict[str, Any]] = {
     "continual": {"ema_decay": None},
     "policy": {"gate_structure": "softmax", "route_threshold": None},
 }
-#: The ``continual`` entries of :data:`LATER_KEYS` (the name earlier code imported).
-LATER_CONTINUAL_KEYS = LATER_KEYS["continual"]
 
 
 def _without_later_keys(section: str, values: dict[str, Any]) -> dict[str, Any]:

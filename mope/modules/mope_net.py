@@ -201,17 +201,21 @@ class CascadeGate(nn.Module):
         self.discriminators.append(disc)
         self._init_head(head)
 
-    def decisions(self, observation: torch.Tensor) -> torch.Tensor:
-        """The binary decisions ``d_1 … d_{M−1}`` ``[..., M − 1]`` (empty with one expert)."""
+    def _scores(self, observation: torch.Tensor) -> torch.Tensor:
+        """The discriminators' logits ``s_1 … s_{M−1}`` ``[..., M − 1]`` (empty with one expert)."""
         if not self.discriminators:
             return observation.new_zeros(*observation.shape[:-1], 0)
-        return torch.sigmoid(torch.cat([d(observation) for d in self.discriminators], -1))
+        return torch.cat([d(observation) for d in self.discriminators], -1)
+
+    def decisions(self, observation: torch.Tensor) -> torch.Tensor:
+        """The binary decisions ``d_1 … d_{M−1}`` ``[..., M − 1]`` (empty with one expert)."""
+        return torch.sigmoid(self._scores(observation))
 
     def forward(self, observation: torch.Tensor, expert_actions: torch.Tensor) -> torch.Tensor:
         """Returns gate weights ``[..., num_experts]`` summing to 1."""
         if not self.discriminators:
             return torch.ones(*observation.shape[:-1], 1, dtype=observation.dtype, device=observation.device)
-        s = torch.cat([d(observation) for d in self.discriminators], -1)  # [..., M-1]: s_1 … s_{M-1}
+        s = self._scores(observation)
         zero = torch.zeros_like(s[..., :1])
         # log ω_k = log d_k + Σ_{j>k} log(1 − d_j), with log d_0 = 0: the suffix sums of log(1 − d_j).
         later = nn.functional.logsigmoid(-s).flip(-1).cumsum(-1).flip(-1)  # column i: Σ_{j>i} (experts 0…M-2)
@@ -300,16 +304,16 @@ class MoPENet(PENNet):
         if self.routing == "top1" and not self.training:
             # Acting (eval mode): one expert acts alone; training keeps the soft weights, whose
             # gradients the gate needs.
-            weights = torch.nn.functional.one_hot(self._acting_expert(observation, weights),
-                                                  weights.shape[-1]).to(weights.dtype)
+            weights = torch.nn.functional.one_hot(self._acting_expert(weights), weights.shape[-1]).to(weights.dtype)
         return self.mix_experts(weights, expert_actions, raw), weights, expert_actions, raw
 
-    def _acting_expert(self, observation: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    def _acting_expert(self, weights: torch.Tensor) -> torch.Tensor:
         """Top1's expert per row: the largest weight, or with ``route_threshold`` the newest ``k``
-        whose cascade decision reaches it (0 when none does)."""
+        whose cascade decision reaches it (0 when none does). The chain gives the decisions back
+        from its weights, d_k = ω_k / (ω_0 + … + ω_k), so the discriminators are not run twice."""
         if self.route_threshold is None or weights.shape[-1] == 1:
             return weights.argmax(-1)
-        passed = self.gate.decisions(observation) >= self.route_threshold  # [..., M-1]: experts 1 … M-1
+        passed = weights[..., 1:] >= self.route_threshold * weights.cumsum(-1)[..., 1:]  # experts 1 … M-1
         index = torch.arange(1, weights.shape[-1], device=weights.device)
         return (passed * index).amax(-1)
 
