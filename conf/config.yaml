@@ -112,6 +112,14 @@ continual:
     rounds: 0
     episodes: 20
     steps: 2000
+  # Test-time variants without training again: the result folder of a run of the same training
+  # config (its `out_dir`). Each task's weights are read from that run's checkpoint instead of
+  # being trained, then evaluated with this config, whose test-time keys may differ
+  # (mope.continual.TEST_TIME_KEYS: policy.route_threshold, method.head_selection and the bandit's
+  # settings, continual.eval). E.g. OWL's oracle-head row beside its bandit row:
+  #   label=owl_oracle method=owl method.head_selection=oracle continual.trained_from=<owl run folder>
+  # null: train (the default).
+  trained_from: null
   # Fixed result folder, so running the same command again resumes at the first unfinished task.
   out_dir: runs/continual/${experiment_name}/${env.backend}${protocol.suffix}/${tasks.name}/${label}/seed=${seed}
   progress: true

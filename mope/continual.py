@@ -38,7 +38,8 @@ from mope.eval import EpisodeRunner
 from mope.io import atomic_write_text
 from mope.metrics import cl_metrics, format_matrix, matrix_csv
 from mope.results import (CHECKPOINTS_DIR, OUTCOMES, RESULTS_FILE, Checkpoints, Results, check_same_run,
-                          dataset_keys, learner_identity, matrix_array, matrix_rows, output_dir)
+                          dataset_keys, learner_identity, load_checkpoint, matrix_array, matrix_rows, output_dir,
+                          read_results)
 from mope.seeding import seeded
 from mope.stream_state import (make_method, make_policy, make_replay, policy_state, replay_state, restore_data_state,
                                restore_policy)
@@ -47,10 +48,10 @@ from mope.stream_steps import (PolicyActor, episode_cost, evaluate, learn_task, 
 
 # The loop's steps, plus the recipe parts and metric helpers it uses, still importable from here
 # (mope.report.stats reads cl_metrics through this module).
-__all__ = ["ContinualRun", "PolicyActor", "check_continual_config", "cl_metrics", "continual_identity",
+__all__ = ["TEST_TIME_KEYS", "ContinualRun", "PolicyActor", "check_continual_config", "cl_metrics", "continual_identity",
            "eval_episodes", "evaluate", "evaluate_initial", "evaluate_task", "finish", "format_matrix", "learn_task",
            "make_datasets", "make_method", "make_policy", "make_replay", "prepare", "resume", "run_continual",
-           "train_task", "write_task"]
+           "trained_source", "train_task", "training_identity", "write_task"]
 
 
 # ----------------------------------------------------------------------------------- the config
@@ -125,6 +126,62 @@ def continual_identity(cfg: DictConfig) -> dict[str, Any]:
             "env": to_container(cfg.env), "seed": int(cfg.seed)}
 
 
+#: The config keys that act only at test time, per identity section: a run with
+#: ``continual.trained_from`` takes its weights from a run that differs from it in these alone (and in
+#: the scenarios it evaluates, the identity's ``eval``). ``continual.eval`` is the evaluation itself.
+TEST_TIME_KEYS: dict[str, tuple[str, ...]] = {
+    "policy": ("route_threshold",),
+    "method": ("head_selection", "bandit_lr", "bandit_decay", "bandit_epsilon", "bandit_window"),
+    "continual": ("eval", "trained_from"),
+}
+
+
+def training_identity(identity: dict[str, Any]) -> dict[str, Any]:
+    """``identity`` (:func:`continual_identity`) without the :data:`TEST_TIME_KEYS` and the evaluated
+    scenarios: what decides the trained weights."""
+    out = {k: v for k, v in json.loads(json.dumps(identity)).items() if k != "eval"}
+    for section, keys in TEST_TIME_KEYS.items():
+        if isinstance(out.get(section), dict):
+            out[section] = {k: v for k, v in out[section].items() if k not in keys}
+    return out
+
+
+def _differing_keys(a: dict, b: dict, prefix: str = "") -> list[str]:
+    keys = []
+    for k in sorted(set(a) | set(b)):
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, dict) and isinstance(y, dict):
+            keys += _differing_keys(x, y, f"{prefix}{k}.")
+        elif x != y:
+            keys.append(f"{prefix}{k}")
+    return keys
+
+
+def trained_source(cfg: DictConfig, out: Path, identity: dict[str, Any]) -> tuple[Path, dict] | None:
+    """``continual.trained_from``: the result folder whose checkpoints give this run's weights, and
+    its record; ``None`` when the run trains.
+
+    Raises:
+        ConfigError: naming ``continual.trained_from`` when the folder has no results record, is this
+            run's own folder, or was trained with a config that differs beyond :data:`TEST_TIME_KEYS`
+            (the message lists the keys).
+    """
+    src = cfg.continual.get("trained_from")
+    if not src:
+        return None
+    path = Path(str(src))
+    require(path.resolve() != out.resolve(), "continual.trained_from",
+            f"{path} is this run's own folder (continual.out_dir); give another run's folder, or null to train")
+    record = read_results(path / RESULTS_FILE)
+    require(record is not None, "continual.trained_from",
+            f"{path} has no {RESULTS_FILE}; give the result folder (continual.out_dir) of a run that has trained")
+    differ = _differing_keys(training_identity(record.get("identity") or {}), training_identity(identity))
+    require(not differ, "continual.trained_from",
+            f"{path} was trained with another config (differs in: {', '.join(differ)}); only the test-time keys "
+            f"({', '.join(f'{s}.{k}' for s, ks in TEST_TIME_KEYS.items() for k in ks)}) may differ")
+    return path, record
+
+
 # ------------------------------------------------------------------------------------- the loop
 @dataclass
 class ContinualRun:
@@ -161,6 +218,9 @@ class ContinualRun:
     step0: int = 0
     #: The initial evaluation's cost (:func:`measured`), added to task 0's ``task_stats`` row.
     initial_cost: dict[str, float] = field(default_factory=dict)
+    #: ``continual.trained_from`` (:func:`trained_source`): the folder whose checkpoints give the
+    #: weights of every task, and its record; ``None``: the run trains.
+    source: tuple[Path, dict] | None = None
 
     def results(self, complete: bool) -> Results:
         """The results record of the run as it stands (``complete``: the stream is done)."""
@@ -211,6 +271,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> ContinualRun:
     ckpts.folder.mkdir(exist_ok=True)
     identity = continual_identity(cfg)
     check_same_run(out, identity)
+    source = trained_source(cfg, out, identity)
     start = ckpts.last_finished(len(tasks)) + 1
     state = ckpts.load(start - 1, identity) if start > 0 else None
 
@@ -225,7 +286,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> ContinualRun:
                        env_cfg=env_cfg, datasets=datasets, held_out=held_out, obs_dim=obs_dim, action_dim=action_dim, policy=policy,
                        method=method, replay=replay, logger=logger,
                        mats={k: np.full((len(tasks), len(eval_names)), np.nan) for k in OUTCOMES},
-                       experts={name: expert_record(cfg, name) for name in tasks})
+                       experts={name: expert_record(cfg, name) for name in tasks}, source=source)
     if state is not None:
         resume(run, state)
     run.step0 = sum(s.get("steps", 0) + s.get("extra_steps", 0) for s in run.task_stats)
@@ -284,8 +345,11 @@ def train_task(run: ContinualRun, t: int, runner: EpisodeRunner | None = None) -
 
     Returns:
         The task's row of ``task_stats``: ``{"task": name, steps, losses…}``, with the task's
-        ``train_wall_seconds`` and ``train_cpu_seconds`` (the fit and any DAgger rounds).
+        ``train_wall_seconds`` and ``train_cpu_seconds`` (the fit and any DAgger rounds). With
+        ``continual.trained_from``, :func:`load_trained_task` instead.
     """
+    if run.source is not None:
+        return load_trained_task(run, t)
     aggregate = on_aggregated = None
     if runner is not None and int(run.cfg.continual.dagger.rounds) > 0:
         spec = scenario_from_config(run.cfg, run.tasks[t])
@@ -300,6 +364,33 @@ def train_task(run: ContinualRun, t: int, runner: EpisodeRunner | None = None) -
     number = lambda v: None if v is None else float(v)  # noqa: E731
     stats = {"task": run.tasks[t], **{k: [number(x) for x in v] if isinstance(v, list) else float(v)
                                       for k, v in stats.items()}}
+    run.task_stats.append(stats)
+    return stats
+
+
+def load_trained_task(run: ContinualRun, t: int) -> dict:
+    """Task ``t`` without training: the policy and method state of ``continual.trained_from``'s
+    checkpoint ``task_<t>.pt``, rebuilt with this run's config (so its test-time keys act).
+
+    Returns:
+        The task's ``task_stats`` row: the source run's training entries for task ``t`` (what the
+        weights cost to train; not its evaluation's), with ``trained_from`` naming the folder.
+
+    Raises:
+        ConfigError: naming ``continual.trained_from`` when that run has not finished task ``t``.
+        CheckpointError: when the checkpoint is unreadable or not the source record's.
+    """
+    src, record = run.source
+    path = src / CHECKPOINTS_DIR / f"task_{t}.pt"
+    require(path.is_file(), "continual.trained_from",
+            f"{src} has no checkpoint of task {t} ({run.tasks[t]}); finish that run first (its command resumes it)")
+    state = load_checkpoint(path, record.get("identity"))
+    run.policy = restore_policy(run.cfg, state["policy"], path)
+    run.method.load_state_dict(state["method"])
+    trained = Results.from_json(state["results"], f"checkpoint {path}").task_stats[t]
+    stats = {**{k: v for k, v in trained.items() if not k.startswith(("eval_", "initial_eval_"))},
+             "trained_from": str(src), **(run.initial_cost if t == 0 else {})}
+    run.step0 += stats.get("steps", 0) + stats.get("extra_steps", 0)
     run.task_stats.append(stats)
     return stats
 

@@ -189,9 +189,10 @@ def output_dir(cfg: DictConfig, run_dir: Path) -> Path:
 #: Keys added after run folders were written, per config section, with the value that behaves as
 #: the code did before them: left out of the identity at that value, so those folders still resume
 #: (and a run with another value is a new run). ``policy.gate_structure`` arrived in session 12 (the
-#: softmax gate is what came before), ``policy.route_threshold`` in session 13.
+#: softmax gate is what came before), ``policy.route_threshold`` in session 13, ``continual.trained_from``
+#: in session 14.
 LATER_KEYS: dict[str, dict[str, Any]] = {
-    "continual": {"ema_decay": None},
+    "continual": {"ema_decay": None, "trained_from": None},
     "policy": {"gate_structure": "softmax", "route_threshold": None},
 }
 

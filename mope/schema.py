@@ -93,6 +93,7 @@ class ContinualSchema:
     grad_clip: Optional[float] = None
     ema_decay: Optional[float] = None
     log_every: int = 100
+    trained_from: Optional[str] = None
     out_dir: Optional[str] = None
     progress: bool = True
     validation: ContinualValidationSchema = field(default_factory=ContinualValidationSchema)

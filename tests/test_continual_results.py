@@ -161,3 +161,68 @@ def test_a_rerun_resumes_after_the_last_consecutive_checkpoint(tmp_path, toy_exp
     assert "at task 1 (circular)" in capsys.readouterr().out
     assert resumed["matrices"] == unbroken["matrices"]
     assert [s["loss_bc"] for s in resumed["task_stats"]] == [s["loss_bc"] for s in unbroken["task_stats"]]
+
+
+def _tensors(tree) -> list:
+    """Every tensor of a nested checkpoint entry, in a fixed order."""
+    import torch
+
+    if isinstance(tree, torch.Tensor):
+        return [tree]
+    if isinstance(tree, dict):
+        return [x for k in sorted(tree, key=str) for x in _tensors(tree[k])]
+    if isinstance(tree, (list, tuple)):
+        return [x for v in tree for x in _tensors(v)]
+    return []
+
+
+def test_trained_from_evaluates_another_runs_weights_without_training(tmp_path, toy_expert, monkeypatch):
+    """``continual.trained_from``: every task's weights are the source run's checkpoint, not trained again;
+    with nothing test-time changed the rows repeat the source's; a test-time key may differ (a new
+    identity); a training key may not, and the error names it."""
+    import torch
+
+    import mope.continual as continual
+
+    src = tmp_path / "src"
+    run(two_tasks(src, toy_expert, "method=mope"))
+    source = json.loads((src / "run" / RESULTS_FILE).read_text())
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a run with continual.trained_from trained")
+
+    monkeypatch.setattr(continual, "learn_task", no_training)
+    same = run(two_tasks(tmp_path / "same", toy_expert, "method=mope", f"continual.trained_from={src / 'run'}"))
+    for t in range(2):
+        a, b = (load_checkpoint(root / "run" / CHECKPOINTS_DIR / f"task_{t}.pt")["policy"]
+                for root in (src, tmp_path / "same"))
+        assert len(_tensors(a)) == len(_tensors(b)) > 0
+        assert all(torch.equal(x, y) for x, y in zip(_tensors(a), _tensors(b)))
+    assert same["matrices"] == source["matrices"] and same["gates"] == source["gates"]
+    for mine, theirs in zip(same["task_stats"], source["task_stats"]):
+        assert mine["trained_from"] == str(src / "run")
+        assert mine["train_cpu_seconds"] == theirs["train_cpu_seconds"] and mine["steps"] == theirs["steps"]
+        assert mine["eval_cpu_seconds"] != theirs["eval_cpu_seconds"]  # its own evaluation, measured again
+    assert same["identity"]["continual"]["trained_from"] == str(src / "run")
+    assert "trained_from" not in source["identity"]["continual"]  # left out at null: old folders resume
+
+    routed = run(two_tasks(tmp_path / "routed", toy_expert, "method=mope", "policy.route_threshold=0.5",
+                           f"continual.trained_from={src / 'run'}"))
+    assert routed["identity"]["policy"]["route_threshold"] == 0.5 and routed["complete"]
+
+    with pytest.raises(ConfigError, match=r"continual\.trained_from.*differs in: continual\.steps_per_task"):
+        run(two_tasks(tmp_path / "bad", toy_expert, "method=mope", "continual.steps_per_task=21",
+                      f"continual.trained_from={src / 'run'}"))
+    with pytest.raises(ConfigError, match=r"continual\.trained_from.*has no results\.json"):
+        run(two_tasks(tmp_path / "none", toy_expert, "method=mope", f"continual.trained_from={tmp_path / 'nowhere'}"))
+
+
+def test_owls_oracle_row_evaluates_the_bandit_runs_weights(tmp_path, toy_expert):
+    """The use it was made for: OWL's oracle-head row from the bandit run's checkpoints."""
+    src = tmp_path / "owl"
+    run(two_tasks(src, toy_expert, "method=owl"))
+    oracle = run(two_tasks(tmp_path / "oracle", toy_expert, "method=owl", "method.head_selection=oracle",
+                           "label=owl_oracle", f"continual.trained_from={src / 'run'}"))
+    assert oracle["complete"] and oracle["label"] == "owl_oracle"
+    assert oracle["identity"]["method"]["head_selection"] == "oracle"
+    assert all(row["trained_from"] == str(src / "run") for row in oracle["task_stats"])
