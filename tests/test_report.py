@@ -161,6 +161,16 @@ def test_the_cost_table_sums_each_jobs_cpu_seconds_and_leaves_out_runs_without_t
     speeds = [(3 * 2400 * (k + 1) + 600) / (3 * 120 * (k + 1) + 30) for k in SEEDS]
     assert float(er["eval_steps_per_cpu_s_mean"]) == pytest.approx(np.mean(speeds), abs=1e-4)
     assert (int(records["mope"]["jobs"]), records["mope"]["total_core_min_mean"]) == (0, "")
+    # A job whose weights came from another run (continual.trained_from) cost only its evaluation.
+    data = results("er", 0, success_matrix("er", 0))
+    data["task_stats"] = [{"task": s, "train_cpu_seconds": 600.0, "eval_cpu_seconds": 60.0, "eval_env_steps": 600.0,
+                           "trained_from": "runs/continual/x/er/seed=0"} for s in TASKS]
+    data["label"] = "er_eval_only"
+    write(sweep / "metadrive" / "paper" / "er_eval_only" / "seed=0", data)
+    make_report(sweep, tmp_path / "again")
+    again = {r["method"]: r for r in csv.DictReader((tmp_path / "again" / "cost.csv").open())}
+    assert float(again["er_eval_only"]["train_core_min_mean"]) == 0.0
+    assert float(again["er_eval_only"]["total_core_min_mean"]) == pytest.approx(3 * 60 / 60)
     report_md = (tmp_path / "out" / "report.md").read_text()
     assert "### What a job costs" in report_md
     assert f"5 seeds of the 1 method(s) with cost data: {5 * mean / 60:.1f} core-hours" in report_md

@@ -24,7 +24,9 @@ def run_cost(run: Run) -> dict[str, float] | None:
     """The job's core-minutes (training, evaluation, total) and evaluation env steps per CPU second.
 
     Returns ``None`` when a finished task lacks the CPU keys or when evaluation ran in worker
-    processes (``identity.continual.eval.num_workers > 0``).
+    processes (``identity.continual.eval.num_workers > 0``). Tasks read from another run's
+    checkpoint (``trained_from`` in their row) count no training: their row's training seconds are
+    the source run's.
     """
     stats = (run.data.get("task_stats") or [])[: run.tasks_done]
     evaluation = ((run.data.get("identity") or {}).get("continual") or {}).get("eval") or {}
@@ -32,6 +34,8 @@ def run_cost(run: Run) -> dict[str, float] | None:
     if not stats or workers > 0 or any("train_cpu_seconds" not in s for s in stats):
         return None
     total = {k: sum(float(s.get(k, 0.0)) for s in stats) for k in COST_KEYS}
+    # A task whose weights came from another run (continual.trained_from) cost this job no training.
+    total["train_cpu_seconds"] = sum(float(s["train_cpu_seconds"]) for s in stats if "trained_from" not in s)
     eval_cpu = total["eval_cpu_seconds"] + total["initial_eval_cpu_seconds"]
     steps = total["eval_env_steps"] + total["initial_eval_env_steps"]
     return {"train_core_min": total["train_cpu_seconds"] / 60, "eval_core_min": eval_cpu / 60,
