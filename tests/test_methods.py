@@ -516,7 +516,7 @@ def test_mope_joint_schedule_collapses_onto_the_newest_expert(routing_default):
     expert that learnt task 0 only from the replay, and forgets it: the test above can fail."""
     R, routing, own = _routing_run({"schedule": "joint", "loss": "weighted", "history_ratio": None, "gate_balance": False},
                                    policy_overrides=("policy.gate_hidden=[]", "policy.routing=soft",
-                                                     "policy.gate_structure=softmax"))
+                                                     "policy.gate_structure=softmax", "policy.route_threshold=null"))
     assert own[0] < 0.6, own
     assert R[-1, 0] < R[0, 0] - 0.5, R  # task 0 forgotten (0.92 -> 0.15 at this seed)
     assert routing_default[2][0] >= 0.9  # while the default gate keeps task 0 on its own expert
@@ -693,9 +693,12 @@ def test_later_policy_keys_at_their_earlier_value_leave_the_identity_unchanged()
     from mope.config import compose
     from mope.results import learner_identity
 
-    softmax = learner_identity(compose(["method=mope", "policy.gate_structure=softmax"]))["policy"]
+    softmax = learner_identity(compose(["method=mope", "policy.gate_structure=softmax",
+                                        "policy.route_threshold=null"]))["policy"]
     assert "gate_structure" not in softmax and "route_threshold" not in softmax
-    cascade = learner_identity(compose(["method=mope", "policy.route_threshold=0.2"]))["policy"]
+    argmax = learner_identity(compose(["method=mope", "policy.route_threshold=null"]))["policy"]
+    assert argmax["gate_structure"] == "cascade" and "route_threshold" not in argmax  # session 12-13 cascade runs
+    cascade = learner_identity(compose(["method=mope"]))["policy"]  # the default since session 14
     assert cascade["gate_structure"] == "cascade" and cascade["route_threshold"] == 0.2
 
 

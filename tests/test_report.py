@@ -165,6 +165,7 @@ def test_the_cost_table_sums_each_jobs_cpu_seconds_and_leaves_out_runs_without_t
     data = results("er", 0, success_matrix("er", 0))
     data["task_stats"] = [{"task": s, "train_cpu_seconds": 600.0, "eval_cpu_seconds": 60.0, "eval_env_steps": 600.0,
                            "trained_from": "runs/continual/x/er/seed=0"} for s in TASKS]
+    del data["task_stats"][1]["train_cpu_seconds"]  # a source from before the cost keys: still this job's cost
     data["label"] = "er_eval_only"
     write(sweep / "metadrive" / "paper" / "er_eval_only" / "seed=0", data)
     make_report(sweep, tmp_path / "again")

@@ -22,9 +22,12 @@ gate_structure: cascade
 # How the gate acts at test time: soft (eq. 12's mixture) | top1 (the largest-weight expert alone).
 routing: top1
 # With the cascade and top1: the newest expert whose decision d_k reaches this value acts (null: the
-# largest chain weight). Below 0.5 ambiguous states go to the newer expert; meant for
-# method.column_data=all, whose newer columns also learnt the earlier tasks (docs/results.md, session 13).
-route_threshold: null
+# largest chain weight). Below 0.5 ambiguous states go to the newer expert. Test-time only. Default
+# since session 14: 0.2. MetaDrive, 3 seeds, its own runs (continual.trained_from the argmax runs):
+# final 91.6 +- 3.4 against 85.1 +- 14.5 for null (100 / 98 / 72, 100 / 98 / 80, 100 / 98 / 78);
+# highway-env: the same 450 outcomes as null (docs/results.md, sessions 13-14). Only with
+# gate_structure=cascade and routing=top1: set policy.route_threshold=null for softmax or soft.
+route_threshold: 0.2
 squash: tanh
 # squashed (each expert squashed, then mixed) | raw (authors' code: linear outputs mixed, then squashed)
 mix: squashed

@@ -31,7 +31,7 @@ def run_cost(run: Run) -> dict[str, float] | None:
     stats = (run.data.get("task_stats") or [])[: run.tasks_done]
     evaluation = ((run.data.get("identity") or {}).get("continual") or {}).get("eval") or {}
     workers = int(evaluation.get("num_workers", 0) or 0) if isinstance(evaluation, dict) else 0
-    if not stats or workers > 0 or any("train_cpu_seconds" not in s for s in stats):
+    if not stats or workers > 0 or any("train_cpu_seconds" not in s and "trained_from" not in s for s in stats):
         return None
     total = {k: sum(float(s.get(k, 0.0)) for s in stats) for k in COST_KEYS}
     # A task whose weights came from another run (continual.trained_from) cost this job no training.
