@@ -23,8 +23,8 @@ gate_structure: cascade
 routing: top1
 # With the cascade and top1: the newest expert whose decision d_k reaches this value acts (null: the
 # largest chain weight). Below 0.5 ambiguous states go to the newer expert. Test-time only. Default
-# since session 14: 0.2. MetaDrive, 3 seeds, its own runs (continual.trained_from the argmax runs):
-# final 91.6 +- 3.4 against 85.1 +- 14.5 for null (100 / 98 / 72, 100 / 98 / 80, 100 / 98 / 78);
+# since session 14: 0.2. MetaDrive, 5 seeds, its own runs (continual.trained_from the argmax runs):
+# final 90.9 +- 1.7 against 87.6 +- 6.9 for null and 85.6 +- 5.7 for PEN (paired +5.3 +- 6.2, not resolved);
 # highway-env: the same 450 outcomes as null (docs/results.md, sessions 13-14). Only with
 # gate_structure=cascade and routing=top1: set policy.route_threshold=null for softmax or soft.
 route_threshold: 0.2
