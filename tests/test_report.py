@@ -3,6 +3,7 @@ their sweeps, the launcher configs, and (slow) every experiment end to end with 
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -568,3 +569,12 @@ def test_forgetting_is_also_compared_on_the_same_episodes(tmp_path):
     # intersection: 3 of the 4 first episodes still succeed (-25 points), one outcome changed
     assert "| mope | intersection | 100.0 (n=1) | 60.0 (n=1) | -40.0 (n=1) | -25.0 (n=1) | 1 of 4 |" in text
     assert "| mope | circular | 80.0 (n=1) | 80.0 (n=1) | 0.0 (n=1) | 0.0 (n=1) | 0 of 4 |" in text
+
+
+def test_a_case_generalization_runs_experts_continue_the_streams():
+    """Fig. 6's legend: MoPE's experts after case generalization are the stream's, then one per iteration."""
+    from mope.report.runs import Run
+
+    case = Run(Path("r/results.json"), {"tasks": ["urban_1", "urban_2"], "stream": {"tasks": list(TASKS)}})
+    assert case.expert_tasks == [*TASKS, "urban_1", "urban_2"]
+    assert Run(Path("s/results.json"), {"tasks": list(TASKS)}).expert_tasks == list(TASKS)

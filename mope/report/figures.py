@@ -76,7 +76,7 @@ def plot_success_matrices(runs_by_method: dict[str, list[Run]], scenarios: Seque
 def plot_mope_vs_pen(runs_by_method: dict[str, list[Run]], scenarios: Sequence[str], title: str,
                      methods: Sequence[str] = ("mope", "pen"), confidence: float = 0.95):
     """Fig. 5: success on each scenario after each task, MoPE against PEN, interval bars."""
-    fig = figure(3.0 * len(scenarios), 3.2)
+    fig = figure(max(3.0 * len(scenarios), 6.0), 3.4)  # one scenario (case generalization) still fits its legend
     tasks = runs_by_method[methods[0]][0].tasks
     for j, s in enumerate(scenarios):
         ax = fig.add_subplot(1, len(scenarios), j + 1)
@@ -88,14 +88,14 @@ def plot_mope_vs_pen(runs_by_method: dict[str, list[Run]], scenarios: Sequence[s
                 stats.append(Stat.of(vals, confidence))
             ax.errorbar(range(len(tasks)), [st.mean for st in stats], yerr=_err(stats), marker="o", capsize=3,
                         color=color, label=f"{method} (n={len(runs)})")
-        ax.set_xticks(range(len(tasks)), [f"{t}: {n}" for t, n in enumerate(tasks)], fontsize=7)
+        ax.set_xticks(range(len(tasks)), [f"{t}: {n}" for t, n in enumerate(tasks)], fontsize=7, rotation=20, ha="right")
         ax.set_xlabel("after task", fontsize=8)
         ax.set_ylim(-2, 102)
         ax.set_title(s, fontsize=9)
         ax.grid(alpha=0.3)
         if j == 0:
             ax.set_ylabel("success (%)")
-            fig.legend(fontsize=7, loc="outside right upper")
+            fig.legend(fontsize=7, loc="outside lower center", ncols=len(methods))
     fig.suptitle(f"Fig. 5: MoPE vs PEN, success after each task\n{title}", fontsize=9)
     return fig
 
@@ -104,7 +104,7 @@ def plot_mope_vs_pen(runs_by_method: dict[str, list[Run]], scenarios: Sequence[s
 def plot_gates(runs: Sequence[Run], scenarios: Sequence[str], title: str):
     """Fig. 6: per phase, stacked mean gate weights of the experts on each scenario, and the gate entropy."""
     phases = gate_phases(runs, scenarios)
-    tasks = runs[0].tasks
+    tasks, experts = runs[0].tasks, runs[0].expert_tasks
     K = max((len(w) for p in phases for w in p["weights"].values()), default=1)
     palette = colors(K)
     fig = figure(2.5 + 3.0 * len(phases), 3.6)
@@ -117,7 +117,7 @@ def plot_gates(runs: Sequence[Run], scenarios: Sequence[str], title: str):
         bottom = np.zeros(len(names))
         for k in range(K):
             w = np.array([phase["weights"][s][k] if k < len(phase["weights"][s]) else 0.0 for s in names])
-            label = f"expert {k}" + (f" ({tasks[k]})" if k < len(tasks) else "")
+            label = f"expert {k}" + (f" ({experts[k]})" if k < len(experts) else "")
             ax.bar(x, w, 0.6, bottom=bottom, color=palette[k], label=label if p_idx == len(phases) - 1 else None)
             bottom += w
         ax.set_ylim(0, 1.05)

@@ -42,6 +42,13 @@ class Run:
             experiment = f"{experiment} [{self.protocol} protocol]"
         return experiment, str(d.get("backend", "?")), str(d.get("task_order", "custom"))
 
+    @property
+    def expert_tasks(self) -> list[str]:
+        """The task each of MoPE's experts was added for, expert 0 first: a case-generalization record
+        (one with a ``stream``) continues the stream's experts, one more per iteration."""
+        stream = (self.data.get("stream") or {}).get("tasks") or []
+        return [str(t) for t in stream] + [str(t) for t in self.tasks]
+
     def episodes(self, task: int) -> dict[str, dict[int, bool]] | None:
         """Per scenario, the success of each evaluated episode seed after task ``task``, from the
         run folder's ``episodes_task_<task>.json`` (``None`` when the file is not there)."""
