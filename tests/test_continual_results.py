@@ -226,3 +226,31 @@ def test_owls_oracle_row_evaluates_the_bandit_runs_weights(tmp_path, toy_expert)
     assert oracle["complete"] and oracle["label"] == "owl_oracle"
     assert oracle["identity"]["method"]["head_selection"] == "oracle"
     assert all(row["trained_from"] == str(src / "run") for row in oracle["task_stats"])
+
+
+def test_owl_records_the_head_that_drove_each_episode_and_the_report_tables_it(tmp_path, toy_expert):
+    """Each final episode's record names its head: the oracle row always the scenario's own, the bandit
+    row one of the heads it has; the report's OWL table reads them (own-head share 1 for the oracle)."""
+    import csv
+
+    from mope.report import make_report
+
+    src = tmp_path / "runs" / "owl"
+    run(two_tasks(src, toy_expert, "method=owl", "continual.eval.episodes=4"))
+    run(two_tasks(tmp_path / "runs" / "oracle", toy_expert, "method=owl", "method.head_selection=oracle",
+                  "continual.eval.episodes=4", "label=owl_oracle", f"continual.trained_from={src / 'run'}"))
+    tasks = ["intersection", "circular"]
+    for name in ("owl", "oracle"):
+        final = json.loads((tmp_path / "runs" / name / "run" / "episodes_task_1.json").read_text())
+        for scenario in tasks:
+            heads = [e["head"] for e in final[scenario]]
+            assert len(heads) == 4 and set(heads) <= {0, 1}, (name, scenario, heads)
+            if name == "oracle":
+                assert heads == [tasks.index(scenario)] * 4
+    report = make_report(tmp_path / "runs", tmp_path / "report")
+    rows = list(csv.DictReader((tmp_path / "report" / "owl_heads.csv").open()))
+    oracle = {r["scenario"]: r for r in rows if r["method"] == "owl_oracle"}
+    assert set(oracle) == set(tasks) and all(float(r["own_head_share"]) == 1.0 for r in oracle.values())
+    bandit = [r for r in rows if r["method"] == "owl"]
+    assert len(bandit) == 2 and all(0.0 <= float(r["own_head_share"]) <= 1.0 for r in bandit)
+    assert "OWL: which head drove the final episodes" in (report.out / "report.md").read_text()

@@ -138,6 +138,12 @@ class Method:
         """
         return policy(tensordict)
 
+    def episode_info(self, slot: int = 0) -> dict:
+        """What the method decided for the test episode in ``slot`` that is worth keeping per
+        episode (OWL: the head that drove it); called at its end, before :meth:`observe_episode`.
+        The values land in the episode's record (``episodes_task_<t>.json``)."""
+        return {}
+
     def observe_episode(self, return_: float, slot: int = 0) -> None:
         """Feedback at the end of the test episode in ``slot`` (OWL's bandit learns from it)."""
 
@@ -145,14 +151,20 @@ class Method:
     #: Attributes that hold data sources: not checkpointed, rebuilt when the loop replays the
     #: stream's ``train_data`` calls on resume.
     data_attributes: tuple[str, ...] = ()
+    #: Attributes set from the config's test-time keys (``mope.continual.TEST_TIME_KEYS``, e.g. OWL's
+    #: ``head_selection``): not checkpointed, and kept as this instance has them when a checkpoint
+    #: is loaded, so that ``continual.trained_from`` evaluates another run's state with this config.
+    test_time_attributes: tuple[str, ...] = ()
 
     def state_dict(self) -> dict:
         """The method's learned state (EWC's Fisher and anchors, OWL's bandit…), for a checkpoint."""
-        return {k: v for k, v in vars(self).items() if k not in self.data_attributes}
+        skip = (*self.data_attributes, *self.test_time_attributes)
+        return {k: v for k, v in vars(self).items() if k not in skip}
 
     def load_state_dict(self, state: dict) -> None:
-        """Restores what :meth:`state_dict` returned."""
-        vars(self).update(state)
+        """Restores what :meth:`state_dict` returned (test-time attributes in ``state``, which
+        checkpoints written before they were declared hold, are ignored)."""
+        vars(self).update({k: v for k, v in state.items() if k not in self.test_time_attributes})
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, policy={self.policy_name!r}, imitation={self.imitation!r})"

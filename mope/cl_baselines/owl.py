@@ -115,6 +115,9 @@ class OWL(EWC):
 
     default_policy = "owl"
 
+    #: ``method.head_selection`` and ``method.bandit_*``: this run's, also under ``continual.trained_from``.
+    test_time_attributes = ("head_selection", "bandit_cfg")
+
     def __init__(
         self,
         bandit_lr: float = 1.0,
@@ -179,6 +182,13 @@ class OWL(EWC):
         every = net.all_heads(tensordict.get("observation"))  # [n, heads, action]
         tensordict.set("action", every[torch.arange(len(heads)), torch.tensor(heads)])
         return tensordict
+
+    def episode_info(self, slot: int = 0) -> dict:
+        """``head``: the head that drove the episode in ``slot`` (the oracle's, or the bandit's draw),
+        so that the report can show how fast the bandit settles on a scenario's own head."""
+        if self._oracle_head is not None:
+            return {"head": int(self._oracle_head)}
+        return {"head": int(self._arms[slot])} if slot in self._arms else {}
 
     def observe_episode(self, return_: float, slot: int = 0) -> None:
         require(

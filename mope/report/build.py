@@ -16,7 +16,7 @@ from mope.report.ceiling import ceiling_markdown
 from mope.report.cost import cost_csv_rows, cost_markdown, cost_records
 from mope.report.figures import (DPI, plot_final_success, plot_gates, plot_iterations, plot_mope_vs_pen,
                                  plot_success_matrices)
-from mope.report.gates import gate_records, routing_markdown
+from mope.report.gates import bandit_head_records, bandit_markdown, gate_records, routing_markdown
 from mope.report.runs import Collection, Run, find_runs, group_by_setting, scenarios_of
 from mope.report.stats import Row, iteration_stats, table_rows
 from mope.report.tables import (PAPER_SCENARIOS, csv_text, forgetting_markdown, is_mope_label, paired_markdown,
@@ -67,7 +67,7 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
     md = [f"# mope report: `{folder}`", "",
           f"{len(found.finished)} finished runs, {len(found.unfinished) + len(found.started)} unfinished, "
           f"{len(found.skipped)} skipped.", ""]
-    table_md, csv_records, gate_csv, cost_csv = [], [], [], []
+    table_md, csv_records, gate_csv, cost_csv, bandit_csv = [], [], [], [], []
 
     for setting, by_method in group_by_setting(found.finished).items():
         scenarios = scenarios_of(by_method)
@@ -105,6 +105,14 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
                    "Mean over seeds. `routing acc.`: share of the scenario's evaluation steps whose largest gate "
                    "weight is on an expert trained on that scenario's task or later; `own expert`: on the expert "
                    "added for that very task. Every phase is in `gates.csv`.", "", routing_markdown(records, tasks)]
+        bandit = [rec for m, runs in by_method.items() if m.startswith("owl")
+                  for rec in bandit_head_records(m, runs, tasks)]
+        bandit_csv += [{"experiment": setting[0], "backend": setting[1], "order": setting[2], **rec} for rec in bandit]
+        if bandit:
+            md += ["### OWL: which head drove the final episodes", "",
+                   "Mean over seeds; the bandit starts afresh on each scenario's stream of episodes, so the "
+                   "first episodes show its start-up cost and the last ones where it settled (the oracle row "
+                   "always drives with the scenario's own head).", "", bandit_markdown(bandit)]
         costs = cost_records(setting, by_method, confidence)
         cost_csv += cost_csv_rows(costs)
         if any(r["jobs"] for r in costs):
@@ -152,6 +160,8 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
     files.append(atomic_write_text(out / "table1.csv", csv_text(csv_records)))
     if gate_csv:
         files.append(atomic_write_text(out / "gates.csv", csv_text(gate_csv)))
+    if bandit_csv:
+        files.append(atomic_write_text(out / "owl_heads.csv", csv_text(bandit_csv)))
     if cost_csv:
         files.append(atomic_write_text(out / "cost.csv", csv_text(cost_csv)))
 

@@ -106,3 +106,45 @@ def routing_markdown(records: Sequence[dict], tasks: Sequence[str]) -> str:
                                         fmt(r["routing_accuracy"]), fmt(r["own_expert_share"])]) + " |")
     return "\n".join(lines) + "\n"
 
+
+
+def bandit_head_records(method: str, runs: Sequence[Run], tasks: Sequence[str], window: int = 10) -> list[dict]:
+    """OWL after the last task: per scenario, how often the scenario's own head drove an episode,
+    over all final episodes, over the first ``window`` and over the last ``window`` (mean over the
+    seeds whose ``episodes_task_<T-1>.json`` records a ``head``), and success on own-head episodes
+    against the others. A bandit that settles shows a last-window share near 1."""
+    last = len(tasks) - 1
+    cells: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for run in runs:
+        data = run.episode_records(last) or {}
+        for s, rows in data.items():
+            if s not in tasks or not rows or any("head" not in r for r in rows):
+                continue
+            own = np.array([int(r["head"]) == list(tasks).index(s) for r in rows])
+            ok = np.array([bool(r.get("success")) for r in rows])
+            cells.setdefault(s, []).append((own, ok))
+    mean = lambda v: float(np.mean(v)) if len(v) else math.nan  # noqa: E731
+    records = []
+    for s in [t for t in tasks if t in cells]:
+        seeds = cells[s]
+        records.append({
+            "method": method, "scenario": s, "seeds": len(seeds), "episodes": int(np.mean([len(o) for o, _ in seeds])),
+            "own_head_share": mean([o.mean() for o, _ in seeds]),
+            "own_head_first": mean([o[:window].mean() for o, _ in seeds]),
+            "own_head_last": mean([o[-window:].mean() for o, _ in seeds]),
+            "success_own_head": mean(np.concatenate([k[o] for o, k in seeds])),
+            "success_other_heads": mean(np.concatenate([k[~o] for o, k in seeds])),
+        })
+    return records
+
+
+def bandit_markdown(records: Sequence[dict], window: int = 10) -> str:
+    """The table of :func:`bandit_head_records`."""
+    fmt = lambda x: DASH if isinstance(x, float) and math.isnan(x) else f"{x:.2f}"  # noqa: E731
+    lines = [f"| method | scenario | seeds | episodes | own head, all | own head, first {window} | "
+             f"own head, last {window} | success with own head | success with another |", "|" + "---|" * 9]
+    for r in records:
+        lines.append(f"| {r['method']} | {r['scenario']} | {r['seeds']} | {r['episodes']} | {fmt(r['own_head_share'])} | "
+                     f"{fmt(r['own_head_first'])} | {fmt(r['own_head_last'])} | {fmt(r['success_own_head'])} | "
+                     f"{fmt(r['success_other_heads'])} |")
+    return "\n".join(lines) + "\n"

@@ -49,15 +49,22 @@ class Run:
         stream = (self.data.get("stream") or {}).get("tasks") or []
         return [str(t) for t in stream] + [str(t) for t in self.tasks]
 
-    def episodes(self, task: int) -> dict[str, dict[int, bool]] | None:
-        """Per scenario, the success of each evaluated episode seed after task ``task``, from the
-        run folder's ``episodes_task_<task>.json`` (``None`` when the file is not there)."""
+    def episode_records(self, task: int) -> dict[str, list[dict]] | None:
+        """Per scenario, the records of the episodes evaluated after task ``task`` in play order
+        (held-out seed, outcome flags, return; OWL's ``head``), from the run folder's
+        ``episodes_task_<task>.json`` (``None`` when the file is not there or unreadable)."""
         path = Path(self.path).parent / f"episodes_task_{task}.json"
         try:
             data = json.loads(path.read_text())
         except (OSError, ValueError):
             return None
-        return {s: episode_outcomes(rows) for s, rows in data.items() if isinstance(rows, list)}
+        return {s: rows for s, rows in data.items() if isinstance(rows, list)} if isinstance(data, dict) else None
+
+    def episodes(self, task: int) -> dict[str, dict[int, bool]] | None:
+        """Per scenario, the success of each evaluated episode seed after task ``task`` (from
+        :meth:`episode_records`; ``None`` when the file is not there)."""
+        data = self.episode_records(task)
+        return None if data is None else {s: episode_outcomes(rows) for s, rows in data.items()}
 
     @property
     def method(self) -> str:
