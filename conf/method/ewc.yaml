@@ -7,7 +7,11 @@ defaults:
 
 _target_: mope.cl_baselines.ewc.EWC
 name: ewc
-ewc_lambda: 100.0
+# λ = 1e5 since session 15: the best final average on the validation block (offset 400) of the
+# full-budget sweeps 1e3–1e6, on highway-env (seed 0: 0.317, against 0.033 at 1e3) and MetaDrive
+# (mean of seeds 0–1: 0.542, a tie with 1e3's 0.533; 100 gave 0.433 on seed 0); the order of the
+# Laplace-consistent scale for a batch-mean MSE on 50k rows. docs/results.md, "EWC's λ".
+ewc_lambda: 100000.0
 # States of each finished task the diagonal Fisher averages over.
 fisher_samples: 1024
 # Fixed std of the Gaussian policy likelihood (rescales the Fisher).

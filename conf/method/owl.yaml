@@ -8,7 +8,8 @@ defaults:
 
 _target_: mope.cl_baselines.owl.OWL
 name: owl
-ewc_lambda: 100.0
+# λ of the trunk's EWC: EWC's (conf/method/ewc.yaml) since session 15, carried over, not swept for OWL.
+ewc_lambda: 100000.0
 fisher_samples: 1024
 sigma: 1.0
 mode: separate

@@ -78,7 +78,7 @@ class EWC(Method):
 
     def __init__(
         self,
-        ewc_lambda: float = 100.0,
+        ewc_lambda: float = 1e5,
         fisher_samples: int = 1024,
         sigma: float = 1.0,
         mode: str = "separate",
