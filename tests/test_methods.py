@@ -82,7 +82,7 @@ def test_mope_split_losses_by_hand():
     # newest expert on row 0: (1.0 - 0.5)² + (0.0 + 0.5)²; row 1 is history and does not count
     assert float(losses["loss_bc"].detach()) == pytest.approx(0.5)
     hand_gate = ((0.75 * 0.01 + 0.25 * 0.5) + (0.5 * 1.0 + 0.5 * 0.08)) / 2
-    assert float(losses["loss_gate"]) == pytest.approx(hand_gate)
+    assert float(losses["loss_gate"].detach()) == pytest.approx(hand_gate)
     g_experts, g_weights = torch.autograd.grad(losses["loss_gate"], [experts, weights], allow_unused=True)
     assert g_experts is None and g_weights is not None
 
