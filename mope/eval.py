@@ -361,14 +361,10 @@ def episode_details(results: Iterable[EpisodeResult]) -> list[dict[str, Any]]:
     """One record per episode (held-out seed, outcome flags, return, length), in play order: what
     ``episodes_task_<t>.json`` and an expert's ``eval.json`` keep so that two policies can be compared
     on the very same episodes (:mod:`mope.report`)."""
-    records = []
-    for r in results:
-        record = dict(seed=r.scenario_seed, success=r.success, crash=r.crash, out_of_road=r.out_of_road,
-                      timeout=r.timeout, return_=round(r.return_, 3), length=r.length)
-        if "head" in r.extra:  # OWL: the head that drove the episode
-            record["head"] = int(r.extra["head"])
-        records.append(record)
-    return records
+    return [dict(seed=r.scenario_seed, success=r.success, crash=r.crash, out_of_road=r.out_of_road,
+                 timeout=r.timeout, return_=round(r.return_, 3), length=r.length,
+                 **r.extra.get("episode_info", {}))  # the method's own entries (OWL: ``head``)
+            for r in results]
 
 
 def eval_jobs(specs: Sequence[ScenarioSpec], episodes: int, offset: int = 0) -> list[tuple[ScenarioSpec, int]]:

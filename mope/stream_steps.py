@@ -151,9 +151,9 @@ class PolicyActor:
     def end_episode(self, slot: int, result: EpisodeResult) -> None:
         """Feeds the return to the method and stores the episode's gate statistics and the method's
         :meth:`~mope.cl_baselines.base.Method.episode_info` in ``result.extra``."""
-        info = getattr(self.method, "episode_info", None)
-        if info is not None:
-            result.extra.update(info(slot))
+        info = self.method.episode_info(slot)
+        if info:
+            result.extra["episode_info"] = info
         self.method.observe_episode(result.return_, slot)
         g = self._gate.pop(slot, [])
         if g:

@@ -105,8 +105,7 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
                    "Mean over seeds. `routing acc.`: share of the scenario's evaluation steps whose largest gate "
                    "weight is on an expert trained on that scenario's task or later; `own expert`: on the expert "
                    "added for that very task. Every phase is in `gates.csv`.", "", routing_markdown(records, tasks)]
-        bandit = [rec for m, runs in by_method.items() if m.startswith("owl")
-                  for rec in bandit_head_records(m, runs, tasks)]
+        bandit = [rec for m, runs in by_method.items() for rec in bandit_head_records(m, runs, tasks)]
         bandit_csv += [{"experiment": setting[0], "backend": setting[1], "order": setting[2], **rec} for rec in bandit]
         if bandit:
             md += ["### OWL: which head drove the final episodes", "",

@@ -107,20 +107,18 @@ def routing_markdown(records: Sequence[dict], tasks: Sequence[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-
 def bandit_head_records(method: str, runs: Sequence[Run], tasks: Sequence[str], window: int = 10) -> list[dict]:
     """OWL after the last task: per scenario, how often the scenario's own head drove an episode,
     over all final episodes, over the first ``window`` and over the last ``window`` (mean over the
     seeds whose ``episodes_task_<T-1>.json`` records a ``head``), and success on own-head episodes
     against the others. A bandit that settles shows a last-window share near 1."""
-    last = len(tasks) - 1
+    tasks = list(tasks)
     cells: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     for run in runs:
-        data = run.episode_records(last) or {}
-        for s, rows in data.items():
+        for s, rows in (run.episode_records(len(tasks) - 1) or {}).items():
             if s not in tasks or not rows or any("head" not in r for r in rows):
-                continue
-            own = np.array([int(r["head"]) == list(tasks).index(s) for r in rows])
+                continue  # not a task, or a method whose episodes record no head
+            own = np.array([int(r["head"]) == tasks.index(s) for r in rows])
             ok = np.array([bool(r.get("success")) for r in rows])
             cells.setdefault(s, []).append((own, ok))
     mean = lambda v: float(np.mean(v)) if len(v) else math.nan  # noqa: E731
