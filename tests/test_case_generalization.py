@@ -173,6 +173,49 @@ def test_metadrive_urban_segment_follows_the_route_blocks(md_env):
         assert runs == route[: len(runs)], (runs, cps)  # starts at the first block, never goes back
 
 
+def test_metadrive_segment_handover_hands_a_curve_to_the_next_block_that_many_metres_early(md_env):
+    """``metadrive.segment_handover: {circular: 40}`` on a fixed X-C-O urban route: the segment turns
+    to ``roundabout`` while the ego is still on the curve block, within 40 m of its end, and earlier
+    than without the option; the intersection's handover is untouched."""
+    from mope.envs.scenarios import load_scenario
+
+    def switches(handover):
+        spec = load_scenario("urban", {"traffic_density": 0.0, "metadrive": {
+            "map": "XCO", "curve_radius": [20.0, 25.0], "curve_angle": [90.0, 135.0], "segment_handover": handover}})
+        env = md_env(spec, split="eval")
+        obs, info = env.reset(options={"scenario_seed": spec.eval_seeds.start})
+        nav, first = env.metadrive.agent.navigation, {}
+        for step in range(600):
+            obs, _, term, trunc, info = env.step(env.scripted_action())
+            if info["segment"] not in first:
+                road = nav.current_road
+                left = nav.current_lane.length - nav.current_lane.local_coordinates(env.metadrive.agent.position)[0]
+                first[info["segment"]] = (step, road.end_node, float(left))
+            if term or trunc or "roundabout" in first:
+                break
+        return first
+
+    plain, early = switches({}), switches({"circular": 40.0})
+    assert plain["circular"][0] == early["circular"][0]  # the intersection hands over where it did
+    assert early["roundabout"][0] < plain["roundabout"][0], (plain, early)
+    step, end_node, left = early["roundabout"]
+    assert "C" in end_node and 0.0 < left <= 40.0, early  # still on the curve block, within 40 m
+
+
+@pytest.mark.parametrize("handover,match", [
+    ("[40.0]", "give a mapping"),
+    ("{merge: 40.0}", "unknown block kind 'merge'"),
+    ("{circular: -1.0}", "segment_handover.circular"),
+])
+def test_bad_segment_handover_names_the_key(handover, match):
+    from mope.envs.metadrive_backend import segment_handover
+
+    cfg = compose(["+experiment=case_generalization", f"++scenarios.urban.metadrive.segment_handover={handover}"])
+    with pytest.raises(ConfigError, match="scenarios.urban.metadrive.segment_handover") as err:
+        segment_handover(scenario_from_config(cfg, "urban"))
+    assert match in str(err.value)
+
+
 def test_probe_seeds_come_from_urbans_train_range_never_its_eval_range():
     cfg = compose(["+experiment=case_generalization"])
     spec = scenario_from_config(cfg, "urban")

@@ -12,6 +12,7 @@ MetaDrive allows one engine per process: build one env per worker process (the T
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -26,7 +27,8 @@ from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
 _BLOCK_KINDS = {"X": "intersection", "C": "circular", "O": "roundabout"}
 _CLOCKWISE = np.r_[np.arange(LIDAR.start), LIDAR.start + (-np.arange(LIDAR_BEAMS)) % LIDAR_BEAMS]
 
-_METADRIVE_KEYS = {"map", "destination", "lane_num", "curve_radius", "curve_angle", "num_blocks", "lane_width"}
+_METADRIVE_KEYS = {"map", "destination", "lane_num", "curve_radius", "curve_angle", "num_blocks", "lane_width",
+                   "segment_handover"}
 
 
 def disable_asset_download() -> None:
@@ -82,6 +84,26 @@ def _block_dist_config(spec: ScenarioSpec):
     return ScenarioBlocks
 
 
+def segment_handover(spec: ScenarioSpec) -> dict[str, float]:
+    """``scenarios.<name>.metadrive.segment_handover`` checked: ``{block kind: metres >= 0}``."""
+    from mope.config import ConfigError
+
+    raw = spec.metadrive.get("segment_handover") or {}
+    key = f"scenarios.{spec.name}.metadrive.segment_handover"
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"config key `{key}`: got {raw!r}; give a mapping {{block kind: metres}}, "
+                          f"e.g. {{circular: 40.0}}")
+    out = {}
+    for kind, metres in raw.items():
+        if kind not in _BLOCK_KINDS.values():
+            raise ConfigError(f"config key `{key}`: unknown block kind {kind!r}; "
+                              f"known kinds are {sorted(_BLOCK_KINDS.values())}")
+        if isinstance(metres, bool) or not isinstance(metres, (int, float)) or metres < 0:
+            raise ConfigError(f"config key `{key}.{kind}`: got {metres!r}; it must be a distance in metres >= 0")
+        out[str(kind)] = float(metres)
+    return out
+
+
 def metadrive_config(spec: ScenarioSpec, split: str, env_cfg: dict[str, Any]) -> dict[str, Any]:
     """The MetaDrive config dict for a scenario, split and backend options."""
     from mope.config import ConfigError
@@ -120,11 +142,11 @@ def metadrive_config(spec: ScenarioSpec, split: str, env_cfg: dict[str, Any]) ->
     from metadrive.component.map.base_map import BaseMap
 
     # MetaDrive ignores `map` once `map_config` is given, so the whole map_config is spelled out.
-    if spec.kind == "urban":
+    if spec.kind == "urban" and not md.get("map"):
         generate = (BigGenerateMethod.BLOCK_NUM, int(md.get("num_blocks", 3)))
     else:
         generate = (BigGenerateMethod.BLOCK_SEQUENCE,
-                    str(md.get("map", {"intersection": "X", "circular": "C", "roundabout": "O"}[spec.kind])))
+                    str(md.get("map") or {"intersection": "X", "circular": "C", "roundabout": "O"}[spec.kind]))
     config["map_config"] = {
         BaseMap.GENERATE_TYPE: generate[0],
         BaseMap.GENERATE_CONFIG: generate[1],
@@ -231,6 +253,7 @@ class MetaDriveDrivingEnv(gym.Env):
         self.scenario_seed: int | None = None
         self._driver = None
         self._route_kinds = None
+        self._handover = segment_handover(spec)
 
     @property
     def metadrive(self):
@@ -281,17 +304,23 @@ class MetaDriveDrivingEnv(gym.Env):
         road the ego is on onwards (a road belongs to the block its end node is in, so the straight
         start block and each block's exit hand over to the next block's kind). Past the last such
         block, the last one.
+
+        ``scenarios.<name>.metadrive.segment_handover`` (``{kind: metres}``) hands a block of that
+        kind over to the next block's kind that many metres before it ends. The shipped urban
+        scenario hands curves over 40 m early: the circular expert was trained with its destination
+        at the curve's end and speeds up on the exit straight (to ~58 km/h), too fast for the
+        roundabout expert's entry (experts/README.md, "The experts as the urban labeler").
         """
         from metadrive.component.road_network.road import Road
 
         nav = self._env.agent.navigation
         cps = list(getattr(nav, "checkpoints", None) or [])
         if self._route_kinds is None or self._route_kinds[0] != cps:
-            kinds = []
-            for a, b in zip(cps[:-1], cps[1:]):
-                kinds.append(_BLOCK_KINDS.get(Road(a, b).block_ID()))
-            self._route_kinds = (cps, kinds)
-        _, kinds = self._route_kinds
+            kinds = [_BLOCK_KINDS.get(Road(a, b).block_ID()) for a, b in zip(cps[:-1], cps[1:])]
+            graph = nav.map.road_network.graph if self._handover else {}
+            lengths = [graph[a][b][0].length if self._handover else 0.0 for a, b in zip(cps[:-1], cps[1:])]
+            self._route_kinds = (cps, kinds, lengths)
+        _, kinds, lengths = self._route_kinds
         road = getattr(nav, "current_road", None)
         k = 0
         if road is not None:
@@ -299,6 +328,13 @@ class MetaDriveDrivingEnv(gym.Env):
                 if (road.start_node, road.end_node) == (a, b):
                     k = i
                     break
+        if self._handover and kinds and kinds[k] in self._handover:
+            lane = nav.current_lane
+            remaining = lengths[k] - float(lane.local_coordinates(self._env.agent.position)[0])
+            kind, early = kinds[k], self._handover[kinds[k]]
+            while remaining < early and k + 1 < len(kinds) and kinds[k] == kind:
+                k += 1
+                remaining += lengths[k]
         ahead = [x for x in kinds[k:] if x is not None]
         if ahead:
             return ahead[0]
