@@ -251,6 +251,10 @@ def test_owl_records_the_head_that_drove_each_episode_and_the_report_tables_it(t
     rows = list(csv.DictReader((tmp_path / "report" / "owl_heads.csv").open()))
     oracle = {r["scenario"]: r for r in rows if r["method"] == "owl_oracle"}
     assert set(oracle) == set(tasks) and all(float(r["own_head_share"]) == 1.0 for r in oracle.values())
+    assert all(float(r["own_head_last_quarter"]) == 1.0 for r in oracle.values())
+    final = json.loads((tmp_path / "runs" / "oracle" / "run" / "episodes_task_1.json").read_text())
+    for scenario in tasks:  # 4 episodes: the last quarter is the last one
+        assert float(oracle[scenario]["success_last_quarter"]) == float(final[scenario][-1]["success"])
     bandit = [r for r in rows if r["method"] == "owl"]
     assert len(bandit) == 2 and all(0.0 <= float(r["own_head_share"]) <= 1.0 for r in bandit)
     assert "OWL: which head drove the final episodes" in (report.out / "report.md").read_text()

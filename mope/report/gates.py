@@ -109,9 +109,10 @@ def routing_markdown(records: Sequence[dict], tasks: Sequence[str]) -> str:
 
 def bandit_head_records(method: str, runs: Sequence[Run], tasks: Sequence[str], window: int = 10) -> list[dict]:
     """OWL after the last task: per scenario, how often the scenario's own head drove an episode,
-    over all final episodes, over the first ``window`` and over the last ``window`` (mean over the
-    seeds whose ``episodes_task_<T-1>.json`` records a ``head``), and success on own-head episodes
-    against the others. A bandit that settles shows a last-window share near 1."""
+    over all final episodes, over the first ``window``, over the last ``window`` and over the last
+    quarter of the episodes (mean over the seeds whose ``episodes_task_<T-1>.json`` records a
+    ``head``), success on own-head episodes against the others, and success over the last quarter
+    (where a bandit has settled, if it does). A bandit that settles shows a last-window share near 1."""
     tasks = list(tasks)
     cells: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     for run in runs:
@@ -130,6 +131,8 @@ def bandit_head_records(method: str, runs: Sequence[Run], tasks: Sequence[str], 
             "own_head_share": mean([o.mean() for o, _ in seeds]),
             "own_head_first": mean([o[:window].mean() for o, _ in seeds]),
             "own_head_last": mean([o[-window:].mean() for o, _ in seeds]),
+            "own_head_last_quarter": mean([o[-max(1, len(o) // 4):].mean() for o, _ in seeds]),
+            "success_last_quarter": mean([k[-max(1, len(k) // 4):].mean() for _, k in seeds]),
             "success_own_head": mean(np.concatenate([k[o] for o, k in seeds])),
             "success_other_heads": mean(np.concatenate([k[~o] for o, k in seeds])),
         })
@@ -140,9 +143,10 @@ def bandit_markdown(records: Sequence[dict], window: int = 10) -> str:
     """The table of :func:`bandit_head_records`."""
     fmt = lambda x: DASH if isinstance(x, float) and math.isnan(x) else f"{x:.2f}"  # noqa: E731
     lines = [f"| method | scenario | seeds | episodes | own head, all | own head, first {window} | "
-             f"own head, last {window} | success with own head | success with another |", "|" + "---|" * 9]
+             f"own head, last {window} | own head, last quarter | success with own head | success with another | "
+             f"success, last quarter |", "|" + "---|" * 11]
     for r in records:
         lines.append(f"| {r['method']} | {r['scenario']} | {r['seeds']} | {r['episodes']} | {fmt(r['own_head_share'])} | "
-                     f"{fmt(r['own_head_first'])} | {fmt(r['own_head_last'])} | {fmt(r['success_own_head'])} | "
-                     f"{fmt(r['success_other_heads'])} |")
+                     f"{fmt(r['own_head_first'])} | {fmt(r['own_head_last'])} | {fmt(r['own_head_last_quarter'])} | "
+                     f"{fmt(r['success_own_head'])} | {fmt(r['success_other_heads'])} | {fmt(r['success_last_quarter'])} |")
     return "\n".join(lines) + "\n"
