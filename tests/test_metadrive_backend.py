@@ -76,6 +76,41 @@ def test_left_turn_destination(md_env):
     assert nav.final_lane.index[1] == "1X2_1_"  # MetaDrive's left exit of the X block
 
 
+@pytest.mark.parametrize("follow", [False, True])
+def test_only_the_ego_drives_to_the_left_exit_unless_traffic_follows_it(md_env, follow):
+    """The intersection's destination is the ego's alone: the oncoming stream keeps MetaDrive's own
+    routes (straight across the left turn, out through the start block). Before session 16 it was
+    the global vehicle_config, so every traffic vehicle that could drove into the ego's exit; the
+    key ``traffic_follows_ego_destination: true`` keeps that behaviour for old results."""
+    spec = load_scenario("intersection", {"traffic_density": 0.3,
+                                          "metadrive": {"traffic_follows_ego_destination": follow}})
+    env = md_env(spec, split="eval")
+    env.reset(options={"scenario_seed": spec.eval_seeds.start})
+    traffic = env.metadrive.engine.traffic_manager
+    for _ in range(150):  # trigger-mode traffic appears as the ego reaches the block
+        _, _, term, trunc, _ = env.step(env.scripted_action())
+        if term or trunc or len(traffic.spawned_objects) >= 3:
+            break
+    assert env.metadrive.agent.navigation.final_lane.index[1] == "1X2_1_"
+    ends = {v.navigation.checkpoints[-1] for v in traffic.spawned_objects.values()}
+    oncoming = [v.navigation.checkpoints for v in traffic.spawned_objects.values()
+                if v.navigation.checkpoints[0] == "-1X1_1_"]
+    assert oncoming, "no vehicle came from the opposite arm"
+    if follow:
+        assert all(route[-1] == "1X2_1_" for route in oncoming), oncoming
+    else:
+        assert "1X2_1_" not in ends, ends
+        assert all(route[-1] == "->>" for route in oncoming), oncoming  # straight through, out the start
+
+
+def test_bad_traffic_follows_ego_destination_names_the_key(md_env):
+    from mope.config import ConfigError
+
+    spec = load_scenario("intersection", {"metadrive": {"traffic_follows_ego_destination": "yes"}})
+    with pytest.raises(ConfigError, match="scenarios.intersection.metadrive.traffic_follows_ego_destination"):
+        md_env(spec)
+
+
 def test_driving_into_a_vehicle_reports_crash(md_env):
     from metadrive.component.vehicle.vehicle_type import DefaultVehicle
 

@@ -12,6 +12,11 @@ metadrive:
   map: X
   # MetaDrive's X block exits: 1X0_1_ right, 1X1_1_ straight, 1X2_1_ left.
   destination: 1X2_1_
+  # false (since session 16): the destination is the ego's alone; traffic keeps MetaDrive's own routes, so the
+  # oncoming stream goes straight across the left turn. true: every traffic vehicle that can also drives to
+  # 1X2_1_ (the oncoming stream turns into the ego's exit; no straight-through conflict), as every MetaDrive
+  # intersection result before session 16 was measured (add scenarios.intersection.metadrive.traffic_follows_ego_destination=true).
+  traffic_follows_ego_destination: false
   lane_num: 2
 highway:
   # mope's own 4-arm junction (highway-env lanes, plain Road: no RegulatedRoad), one lane per direction.

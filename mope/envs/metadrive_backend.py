@@ -28,7 +28,7 @@ _BLOCK_KINDS = {"X": "intersection", "C": "circular", "O": "roundabout"}
 _CLOCKWISE = np.r_[np.arange(LIDAR.start), LIDAR.start + (-np.arange(LIDAR_BEAMS)) % LIDAR_BEAMS]
 
 _METADRIVE_KEYS = {"map", "destination", "lane_num", "curve_radius", "curve_angle", "num_blocks", "lane_width",
-                   "segment_handover"}
+                   "segment_handover", "traffic_follows_ego_destination"}
 
 
 def disable_asset_download() -> None:
@@ -154,7 +154,28 @@ def metadrive_config(spec: ScenarioSpec, split: str, env_cfg: dict[str, Any]) ->
         BaseMap.LANE_WIDTH: float(md.get("lane_width", 3.5)),
     }
     if md.get("destination"):
-        config["vehicle_config"] = dict(destination=str(md["destination"]))
+        follow = md.get("traffic_follows_ego_destination", False)
+        if not isinstance(follow, bool):
+            raise ConfigError(f"config key `scenarios.{spec.name}.metadrive.traffic_follows_ego_destination`: "
+                              f"got {follow!r}; it must be true or false")
+        if follow:
+            # Before session 16: MetaDrive gives every vehicle, traffic included, the global
+            # vehicle_config, so every traffic vehicle that can reach the ego's exit drives there (on
+            # the intersection, the oncoming stream all turns into the ego's exit and none goes
+            # straight across its left turn). Kept to reproduce the results measured that way.
+            config["vehicle_config"] = dict(destination=str(md["destination"]))
+        else:
+            # The ego's destination only (MetaDrive merges agent_configs[default_agent] into the ego's
+            # vehicle_config and replaces the whole agent_configs, so its defaults are spelled out).
+            # Traffic keeps MetaDrive's own routes: a vehicle spawned driving towards the start leaves
+            # through the first block, so on the intersection the oncoming stream goes straight
+            # across the ego's left turn (the unprotected left turn of paper §IV-A).
+            from metadrive.component.pgblock.first_block import FirstPGBlock
+            from metadrive.constants import DEFAULT_AGENT
+
+            config["agent_configs"] = {DEFAULT_AGENT: dict(
+                use_special_color=True, spawn_lane_index=(FirstPGBlock.NODE_1, FirstPGBlock.NODE_2, 0),
+                destination=str(md["destination"]))}
     return config
 
 
