@@ -174,7 +174,9 @@ def cl_metrics(R: np.ndarray, tasks: Sequence[str], names: Sequence[str], R_init
         for an undefined value (``cl/final_success`` until the last task is done); ``{}`` when no task is
         done or a task is not among the evaluation scenarios.
     """
-    done = int(np.sum(~np.isnan(R).all(1)))
+    evaluated = np.flatnonzero(~np.isnan(R).all(1))
+    # rows up to the last evaluated one (a test-time row evaluates only the last task: earlier rows nan)
+    done = int(evaluated[-1]) + 1 if len(evaluated) else 0
     if done == 0 or any(t not in names for t in tasks):
         return {}
     cols = [list(names).index(t) for t in tasks]

@@ -578,3 +578,25 @@ def test_a_case_generalization_runs_experts_continue_the_streams():
     case = Run(Path("r/results.json"), {"tasks": ["urban_1", "urban_2"], "stream": {"tasks": list(TASKS)}})
     assert case.expert_tasks == [*TASKS, "urban_1", "urban_2"]
     assert Run(Path("s/results.json"), {"tasks": list(TASKS)}).expert_tasks == list(TASKS)
+
+
+def test_a_complete_run_that_evaluated_only_the_last_task_counts_as_finished(tmp_path):
+    """A test-time row (``continual.trained_from`` with ``continual.eval.episodes=0``) has no rows
+    before the last; complete, it is a Table 1 row. Without its last row, or unmarked, it is not."""
+    from mope.report.runs import find_runs
+
+    R = success_matrix("er", 0)
+    root = tmp_path / "continual" / "scenario_adaptation" / "metadrive" / "paper"
+    last_only = results("owl_long", 0, R)
+    last_only["matrices"]["success"][:-1] = [[None] * len(TASKS)] * (len(TASKS) - 1)
+    write(root / "owl_long" / "seed=0", last_only)
+    write(root / "owl_long" / "seed=1", {**last_only, "seed": 1, "complete": False})
+    no_last = results("owl_long", 2, R)
+    no_last["matrices"]["success"][-1] = [None] * len(TASKS)
+    write(root / "owl_long" / "seed=2", no_last)
+    found = find_runs(tmp_path / "continual")
+    assert [r.seed for r in found.finished] == [0]
+    assert sorted(r.seed for r in found.unfinished) == [1, 2]
+    rep = make_report(tmp_path / "continual", tmp_path / "out")
+    row = {r.method: r for r in rep.tables[("scenario_adaptation", "metadrive", "paper")]}["owl_long"]
+    assert row.success["roundabout"].mean == pytest.approx(100 * R[-1, 2])

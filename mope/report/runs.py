@@ -113,6 +113,9 @@ class Run:
         """Why the run does not count yet (``None``: it is finished)."""
         if not self.tasks:
             return "no tasks listed"
+        R = self.success()
+        if self.data.get("complete") is True and len(R) and not np.isnan(R[-1]).any():
+            return None  # a test-time row (`continual.eval.episodes=0`) evaluates the last task only
         if self.tasks_done < len(self.tasks):
             return f"{self.tasks_done}/{len(self.tasks)} tasks done"
         if self.data.get("complete") is not True:
