@@ -327,10 +327,11 @@ class MetaDriveDrivingEnv(gym.Env):
         block, the last one.
 
         ``scenarios.<name>.metadrive.segment_handover`` (``{kind: metres}``) hands a block of that
-        kind over to the next block's kind that many metres before it ends. The shipped urban
-        scenario hands curves over 40 m early: the circular expert was trained with its destination
-        at the curve's end and speeds up on the exit straight (to ~58 km/h), too fast for the
-        roundabout expert's entry (experts/README.md, "The experts as the urban labeler").
+        kind over to the next block's kind that many metres before it ends (road lengths along each
+        road's first lane). E.g. ``{circular: 40.0}`` on urban: the circular expert was trained with
+        its destination at the curve's end and speeds up on the exit straight (to ~58 km/h), too fast
+        for the roundabout expert's entry (experts/README.md, "The experts as the urban labeler").
+        Off by default.
         """
         from metadrive.component.road_network.road import Road
 
