@@ -166,16 +166,18 @@ def metadrive_config(spec: ScenarioSpec, split: str, env_cfg: dict[str, Any]) ->
             config["vehicle_config"] = dict(destination=str(md["destination"]))
         else:
             # The ego's destination only (MetaDrive merges agent_configs[default_agent] into the ego's
-            # vehicle_config and replaces the whole agent_configs, so its defaults are spelled out).
+            # vehicle_config and replaces the whole agent_configs, so it starts from MetaDrive's default).
             # Traffic keeps MetaDrive's own routes: a vehicle spawned driving towards the start leaves
             # through the first block, so on the intersection the oncoming stream goes straight
             # across the ego's left turn (the unprotected left turn of paper §IV-A).
-            from metadrive.component.pgblock.first_block import FirstPGBlock
-            from metadrive.constants import DEFAULT_AGENT
+            import copy
 
-            config["agent_configs"] = {DEFAULT_AGENT: dict(
-                use_special_color=True, spawn_lane_index=(FirstPGBlock.NODE_1, FirstPGBlock.NODE_2, 0),
-                destination=str(md["destination"]))}
+            from metadrive.constants import DEFAULT_AGENT
+            from metadrive.envs.metadrive_env import METADRIVE_DEFAULT_CONFIG
+
+            agents = copy.deepcopy(dict(METADRIVE_DEFAULT_CONFIG["agent_configs"]))
+            agents[DEFAULT_AGENT] = {**agents[DEFAULT_AGENT], "destination": str(md["destination"])}
+            config["agent_configs"] = agents
     return config
 
 
@@ -338,9 +340,10 @@ class MetaDriveDrivingEnv(gym.Env):
         nav = self._env.agent.navigation
         cps = list(getattr(nav, "checkpoints", None) or [])
         if self._route_kinds is None or self._route_kinds[0] != cps:
-            kinds = [_BLOCK_KINDS.get(Road(a, b).block_ID()) for a, b in zip(cps[:-1], cps[1:])]
-            graph = nav.map.road_network.graph if self._handover else {}
-            lengths = [graph[a][b][0].length if self._handover else 0.0 for a, b in zip(cps[:-1], cps[1:])]
+            roads = list(zip(cps[:-1], cps[1:]))
+            kinds = [_BLOCK_KINDS.get(Road(a, b).block_ID()) for a, b in roads]
+            graph = nav.map.road_network.graph
+            lengths = [graph[a][b][0].length for a, b in roads] if self._handover else None
             self._route_kinds = (cps, kinds, lengths)
         _, kinds, lengths = self._route_kinds
         road = getattr(nav, "current_road", None)
