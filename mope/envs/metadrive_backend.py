@@ -20,6 +20,7 @@ import numpy as np
 
 from mope.envs.layout import ACTION_DIM, LIDAR, LIDAR_BEAMS, OBS_DIM, SEGMENT_KEY, make_info, terminal_reward
 from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
+from mope.envs.yielding import GapAcceptance, route_points
 
 #: MetaDrive 0.4.3 numbers its LiDAR beams counter-clockwise seen from above (beam k at heading
 #: + k·1.5°); the paper's layout is clockwise. Beam k of ours is MetaDrive's beam (240 − k) mod 240.
@@ -366,18 +367,33 @@ class MetaDriveDrivingEnv(gym.Env):
         behind = [x for x in kinds[:k] if x is not None]
         return behind[-1] if behind else self.spec_.kind
 
-    def scripted_action(self) -> np.ndarray:
+    def scripted_action(self, gap_acceptance: GapAcceptance | None = None) -> np.ndarray:
         """The action MetaDrive's IDM + PID lane-following driver would take now (privileged state).
 
-        Follows the route to the scenario's destination and keeps IDM distance to the car ahead; it
-        does not yield at intersections, so it crashes in some episodes with traffic. Used by the
-        demo, by tests, and as a demonstrator.
+        Follows the route to the scenario's destination and keeps IDM distance to the car ahead; by
+        itself it does not yield at intersections, so it crashes in some episodes with traffic.
+        With ``gap_acceptance`` it brakes while a vehicle's route would cross the ego's within that
+        rule's time gap (:mod:`mope.envs.yielding`). Used by the demo, by tests, and as a
+        demonstrator.
         """
         if self._driver is None:
             from metadrive.policy.idm_policy import IDMPolicy
 
             self._driver = IDMPolicy(self._env.agent, random_seed=self.scenario_seed)
-        return np.clip(np.asarray(self._driver.act(), dtype=np.float32), -1.0, 1.0)
+        action = np.clip(np.asarray(self._driver.act(), dtype=np.float32), -1.0, 1.0)
+        if gap_acceptance is not None and self.must_yield(gap_acceptance):
+            action[1] = gap_acceptance.brake
+        return action
+
+    def must_yield(self, rule: GapAcceptance) -> bool:
+        """Whether ``rule`` tells the ego to yield now, from every traffic vehicle's route and speed."""
+        ego = self._env.agent
+        network = self._env.current_map.road_network
+        ego_pos = np.asarray(ego.position, dtype=float)[:2]
+        others = [(route_points(v, network, rule.look_ahead), float(v.speed))
+                  for v in self._env.engine.traffic_manager.vehicles
+                  if v is not ego and np.linalg.norm(np.asarray(v.position, dtype=float)[:2] - ego_pos) <= rule.radius]
+        return rule.conflict(route_points(ego, network, rule.look_ahead), float(ego.speed), ego_pos, others)
 
     def render(self):
         """A top-down RGB frame (MetaDrive's 2-D renderer; needs no assets)."""

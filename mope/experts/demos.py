@@ -17,11 +17,13 @@ from mope.config import ConfigError, to_container
 
 
 def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_path: str | None = None,
-                            successful_only: bool = False) -> tuple[TensorDict, dict]:
+                            successful_only: bool = False, gap_acceptance: bool = False) -> tuple[TensorDict, dict]:
     """Drives ``episodes`` train-split episodes with the scripted driver, or with the deterministic
     (mean) action of the SAC actor in ``policy_path`` (``expert.demonstrations.source=init_policy``:
     a warm-started run's behaviour-cloning term then anchors the actor to where it started;
     ``source=policy``: another trained actor, ``expert.demonstrations.policy``, demonstrates).
+    With ``gap_acceptance`` (``source=gap_acceptance``, MetaDrive only) the scripted driver also
+    yields to traffic whose route crosses its own (:mod:`mope.envs.yielding`).
 
     With ``successful_only`` only the episodes that reached their destination are kept (filtered
     demonstrations: a demonstrator that fails in a third of its episodes otherwise fills the
@@ -54,6 +56,17 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
         env.close()
         raise ConfigError(f"config key `expert.demonstrations.episodes`: the {backend} backend has no scripted "
                           "driver; set it to 0")
+    elif gap_acceptance:
+        if backend != "metadrive":
+            env.close()
+            raise ConfigError(f"config key `expert.demonstrations.source`: gap_acceptance is MetaDrive's IDM driver "
+                              f"with a yielding rule; the {backend} backend has no such driver. Use source=scripted")
+        from mope.envs.yielding import GapAcceptance
+
+        rule = GapAcceptance()
+
+        def drive(_env, _obs):
+            return _env.unwrapped.scripted_action(gap_acceptance=rule)
     else:
         def drive(_env, _obs):
             return _env.unwrapped.scripted_action()

@@ -66,7 +66,7 @@ def check_expert_config(ex: Any) -> None:
     require(isinstance(bc, (int, float)) and not isinstance(bc, bool) and bc >= 0, "expert.demonstrations.bc_weight",
             f"got {bc!r}; it must be a number >= 0")
     source = ex.demonstrations.get("source", "scripted")
-    check_choice(source, ("scripted", "init_policy", "policy"), "expert.demonstrations.source")
+    check_choice(source, ("scripted", "gap_acceptance", "init_policy", "policy"), "expert.demonstrations.source")
     require(source != "init_policy" or ex.get("init_policy"),
             "expert.demonstrations.source", "init_policy demonstrations need expert.init_policy (a policy.pt)")
     demo_policy = ex.demonstrations.get("policy")
@@ -344,11 +344,12 @@ class ExpertTraining:
         if episodes <= 0 or not (self.rng_state is None or self.bc_weight > 0 or self.demo_ratio > 0):
             return
         source = ex.demonstrations.get("source", "scripted")
-        by_actor = source != "scripted"
+        by_actor = source not in ("scripted", "gap_acceptance")
         demos, stats = scripted_demonstrations(
             self.cfg, episodes, self.seed + 10_000_019,
             policy_path={"init_policy": ex.get("init_policy"), "policy": ex.demonstrations.get("policy")}.get(source),
-            successful_only=bool(ex.demonstrations.get("successful_only", False)))
+            successful_only=bool(ex.demonstrations.get("successful_only", False)),
+            gap_acceptance=source == "gap_acceptance")
         kept = stats["kept_episodes"]
         if self.demo_ratio > 0:
             self.demos = demos.select(*BATCH_KEYS)

@@ -1,0 +1,130 @@
+"""Gap acceptance for MetaDrive's scripted driver: yield to traffic whose path crosses the ego's.
+
+MetaDrive's IDM + PID driver only keeps distance to the car ahead in its own lane; at an
+unprotected left turn it drives into the oncoming stream. :class:`GapAcceptance` adds the rule a
+human driver follows there: predict, for the next ``horizon`` seconds, where the ego would be if it
+went on (speeding up to ``go_speed``) and where every other vehicle will be (its current speed
+along its own route), and brake while any of them would come within ``safe_distance`` of the ego,
+unless the ego already stands in that vehicle's path (then stopping is the danger: it goes on).
+
+It reads privileged simulator state (every vehicle's route and speed), like the IDM driver it
+extends. It is a demonstrator for SAC experts (``expert.demonstrations.gap_acceptance``), not a
+policy that is evaluated or shipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class GapAcceptance:
+    """Conflict prediction on the routes ahead (lengths in m, times in s, speeds in m/s)."""
+
+    # Two route points closer than this are one conflict point (lanes are 3.5 m apart, so
+    # neighbouring and opposite lanes do not conflict).
+    path_width: float = 3.0
+    # Yield when the ego and another vehicle would reach a conflict point within this many seconds
+    # of each other (car lengths, reaction, prediction error).
+    time_gap: float = 2.0
+    go_speed: float = 9.0
+    go_accel: float = 2.5
+    look_ahead: float = 60.0
+    # Only conflict points the ego reaches within this many seconds count.
+    horizon: float = 8.0
+    # Vehicles farther than this from the ego are ignored.
+    radius: float = 90.0
+    # Braking command while yielding (MetaDrive's acceleration action: -1 full brake, 1 full throttle).
+    brake: float = -1.0
+
+    def __post_init__(self):
+        for name in ("path_width", "time_gap", "go_speed", "go_accel", "look_ahead", "horizon", "radius"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"GapAcceptance.{name} must be > 0, got {getattr(self, name)}")
+
+    def ego_arrival(self, speed: float, n: int) -> np.ndarray:
+        """Time (s) at which the ego reaches each of ``n`` route points 1 m apart if it goes on:
+        accelerating at ``go_accel`` to ``go_speed`` (or holding a higher speed)."""
+        s = np.arange(n, dtype=float)
+        v0 = max(float(speed), 0.0)
+        vt = max(self.go_speed, v0)
+        a = self.go_accel
+        s_acc = (vt ** 2 - v0 ** 2) / (2 * a)
+        t_acc = (vt - v0) / a
+        t_in = (np.sqrt(v0 ** 2 + 2 * a * np.minimum(s, s_acc)) - v0) / a
+        return np.where(s <= s_acc, t_in, t_acc + (s - s_acc) / vt)
+
+    def conflict(self, ego_path: np.ndarray, ego_speed: float, ego_pos: np.ndarray,
+                 others: list[tuple[np.ndarray, float]]) -> bool:
+        """Whether the ego should yield now.
+
+        Args:
+            ego_path: ``(n, 2)`` points of the ego's route ahead, 1 m apart, from its position.
+            ego_speed: the ego's speed.
+            ego_pos: the ego's position.
+            others: for each other vehicle, its route ahead as ``(m, 2)`` points 1 m apart (from its
+                position) and its speed.
+        """
+        t_ego = self.ego_arrival(ego_speed, len(ego_path))
+        near = t_ego <= self.horizon
+        if not near.any():
+            return False
+        ego_path, t_ego = ego_path[near], t_ego[near]
+        for path, speed in others:
+            if len(path) == 0:
+                continue
+            d = np.linalg.norm(ego_path[:, None, :] - path[None, :, :], axis=-1)
+            i, j = np.nonzero(d < self.path_width)
+            if len(i) == 0:
+                continue
+            # The ego already stands in that vehicle's path: braking would leave it there.
+            if np.min(np.linalg.norm(path - ego_pos[None], axis=1)) < self.path_width:
+                continue
+            v = max(float(speed), 0.0)
+            # A vehicle (nearly) at rest occupies its first few metres until it moves.
+            t_other = np.where(j <= 4, 0.0, j / max(v, 1e-3))
+            if np.any(np.abs(t_ego[i] - t_other) < self.time_gap) or (v < 0.5 and np.any(j <= 4)):
+                return True
+        return False
+
+
+def _along(path: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Points at arc length ``s`` (m) along a polyline of 1-m spaced points (clamped at its end)."""
+    idx = np.clip(np.round(s).astype(int), 0, len(path) - 1)
+    return path[idx]
+
+
+def route_points(vehicle, road_network, length: float) -> np.ndarray:
+    """``(n, 2)`` points 1 m apart along ``vehicle``'s route ahead of it (its lane, then the lanes of
+    the next roads on its navigation's checkpoints, same lane index where the road has it)."""
+    lane = vehicle.lane
+    s0 = float(lane.local_coordinates(vehicle.position)[0])
+    pts, s_left = [], length
+    lanes = [(lane, s0)]
+    nav = getattr(vehicle, "navigation", None)
+    checkpoints = list(getattr(nav, "checkpoints", None) or [])
+    index = getattr(vehicle, "lane_index", None)
+    if index is not None and checkpoints:
+        start = None
+        for i in range(len(checkpoints) - 1):
+            if (checkpoints[i], checkpoints[i + 1]) == (index[0], index[1]):
+                start = i + 1
+                break
+        if start is not None:
+            for i in range(start, len(checkpoints) - 1):
+                lanes_here = road_network.graph.get(checkpoints[i], {}).get(checkpoints[i + 1])
+                if not lanes_here:
+                    break
+                lanes.append((lanes_here[min(index[2], len(lanes_here) - 1)], 0.0))
+    for ln, s_start in lanes:
+        n = int(max(ln.length - s_start, 0.0))
+        for k in range(min(n, int(s_left))):
+            pts.append(ln.position(s_start + k, 0.0))
+        s_left -= n
+        if s_left <= 0:
+            break
+    if not pts:
+        pts.append(np.asarray(vehicle.position, dtype=float))
+    return np.asarray(pts, dtype=float)[:, :2]
