@@ -1,0 +1,92 @@
+"""Gap acceptance (mope/envs/yielding.py): the geometry of a conflict, and the yielding scripted
+driver on MetaDrive's unprotected left turn."""
+
+import numpy as np
+import pytest
+
+from mope.envs.yielding import GapAcceptance
+
+
+def line(start, direction, length=60):
+    """Points 1 m apart from ``start`` along unit ``direction``."""
+    return np.asarray(start, float)[None] + np.arange(length)[:, None] * np.asarray(direction, float)[None]
+
+
+# The ego drives east along y = 0 from the origin at 8 m/s; the conflict point is 20 m ahead.
+EGO = line([0.0, 0.0], [1.0, 0.0])
+RULE = GapAcceptance()
+
+
+def crossing(distance_to_point, speed):
+    """A vehicle driving south on x = 20 m, ``distance_to_point`` m before it crosses y = 0."""
+    return line([20.0, float(distance_to_point)], [0.0, -1.0]), speed
+
+
+def test_arrival_times_follow_the_go_profile():
+    t = RULE.ego_arrival(0.0, 60)
+    assert t[0] == 0 and np.all(np.diff(t) > 0)
+    # From rest at go_accel: s = a t^2 / 2 until go_speed, then constant speed.
+    s_acc = RULE.go_speed ** 2 / (2 * RULE.go_accel)
+    k = int(s_acc) - 1
+    assert t[k] == pytest.approx(np.sqrt(2 * k / RULE.go_accel))
+    assert t[40] - t[30] == pytest.approx(10 / RULE.go_speed)
+    # Faster than go_speed: it holds its own speed.
+    assert RULE.ego_arrival(12.0, 10)[5] == pytest.approx(5 / 12.0)
+
+
+def test_a_vehicle_reaching_the_crossing_at_the_same_time_is_a_conflict():
+    t_ego = RULE.ego_arrival(9.0, 60)[20]  # ~2.2 s
+    assert RULE.conflict(EGO, 9.0, EGO[0], [crossing(9.0 * t_ego, 9.0)])
+
+
+def test_a_vehicle_far_from_the_crossing_is_no_conflict():
+    t_ego = RULE.ego_arrival(9.0, 60)[20]
+    late = 9.0 * (t_ego + 2 * RULE.time_gap)  # arrives two gaps after the ego has passed
+    assert not RULE.conflict(EGO, 9.0, EGO[0], [crossing(late, 9.0)])
+
+
+def test_the_oncoming_lane_beside_the_ego_is_no_conflict():
+    oncoming = line([59.0, 3.5], [-1.0, 0.0])  # the next lane, 3.5 m to the side, towards the ego
+    assert not RULE.conflict(EGO, 9.0, EGO[0], [(oncoming, 9.0)])
+
+
+def test_standing_in_the_vehicles_path_it_goes_on():
+    # The ego is on the crossing (x = 20): braking would leave it in the other vehicle's way.
+    here = EGO[20:]
+    assert not RULE.conflict(here, 3.0, here[0], [crossing(8.0, 9.0)])
+
+
+def test_a_vehicle_at_rest_on_the_ego_route_blocks_it():
+    assert RULE.conflict(EGO, 5.0, EGO[0], [crossing(1.0, 0.0)])
+
+
+def test_bad_parameters_name_the_field():
+    with pytest.raises(ValueError, match="time_gap"):
+        GapAcceptance(time_gap=0.0)
+
+
+def _episode(env, seed, rule):
+    env.reset(seed=seed)
+    while True:
+        _, _, term, trunc, info = env.step(env.scripted_action(gap_acceptance=rule))
+        if term or trunc:
+            return info
+
+
+def test_gap_acceptance_turns_a_left_turn_crash_into_an_arrival(md_env):
+    """Held-out episode 100103 of the fixed intersection: IDM alone drives into traffic crossing its
+    left turn; IDM with gap acceptance waits and arrives."""
+    env = md_env("intersection", split="eval")
+    plain = _episode(env, 100103, None)
+    assert plain["crash"] and not plain["success"]
+    yielding = _episode(env, 100103, GapAcceptance())
+    assert yielding["success"]
+
+
+def test_gap_acceptance_on_highway_env_names_the_key():
+    from mope.config import ConfigError, compose
+    from mope.experts.demos import scripted_demonstrations
+
+    cfg = compose(["env=highway", "scenario=intersection", "stage=expert"])
+    with pytest.raises(ConfigError, match="expert.demonstrations.source"):
+        scripted_demonstrations(cfg, 1, 0, gap_acceptance=True)
