@@ -65,28 +65,34 @@ def test_bad_parameters_name_the_field():
         GapAcceptance(time_gap=0.0)
 
 
-def _episode(env, seed, rule):
-    env.reset(seed=seed)
-    while True:
-        _, _, term, trunc, info = env.step(env.scripted_action(gap_acceptance=rule))
-        if term or trunc:
-            return info
+def _score(overrides, driver, seed_offset):
+    from mope.config import compose
+    from mope.experts.demos import score_scripted_driver
+
+    return score_scripted_driver(compose(overrides), driver, episodes=1, offset=seed_offset)
 
 
-def test_gap_acceptance_turns_a_left_turn_crash_into_an_arrival(md_env):
-    """Held-out episode 100103 of the fixed intersection: IDM alone drives into traffic crossing its
-    left turn; IDM with gap acceptance waits and arrives."""
-    env = md_env("intersection", split="eval")
-    plain = _episode(env, 100103, None)
-    assert plain["crash"] and not plain["success"]
-    yielding = _episode(env, 100103, GapAcceptance())
-    assert yielding["success"]
+def test_gap_acceptance_turns_a_left_turn_crash_into_an_arrival_on_metadrive():
+    """Held-out episode 100100 of the fixed intersection: IDM alone drives into the traffic crossing
+    its left turn; IDM with gap acceptance waits for a gap and arrives."""
+    md = ["env=metadrive", "scenario=intersection"]
+    plain = _score(md, "scripted", 100)
+    assert plain["crash"] == 1.0 and plain["failed_seeds"] == [100100]
+    assert _score(md, "gap_acceptance", 100)["success"] == 1.0
 
 
-def test_gap_acceptance_on_highway_env_names_the_key():
-    from mope.config import ConfigError, compose
-    from mope.experts.demos import scripted_demonstrations
+def test_gap_acceptance_turns_a_left_turn_crash_into_an_arrival_on_highway_env():
+    """highway-env's pure-pursuit driver crashes on held-out intersection episode 100101; with gap
+    acceptance it arrives."""
+    hw = ["env=highway", "scenario=intersection"]
+    assert _score(hw, "scripted", 101)["crash"] == 1.0
+    assert _score(hw, "gap_acceptance", 101)["success"] == 1.0
 
-    cfg = compose(["env=highway", "scenario=intersection", "stage=expert"])
-    with pytest.raises(ConfigError, match="expert.demonstrations.source"):
-        scripted_demonstrations(cfg, 1, 0, gap_acceptance=True)
+
+def test_a_backend_without_a_scripted_driver_names_the_key():
+    from mope.config import ConfigError
+
+    with pytest.raises(ConfigError, match="env"):
+        _score(["env=toy", "scenario=intersection"], "gap_acceptance", 0)
+    with pytest.raises(ConfigError, match="--driver"):
+        _score(["env=highway", "scenario=intersection"], "idm", 0)

@@ -46,8 +46,8 @@ demonstrations:
   # (loss_bc = w * ||mean action - demo action||^2; 0: off, the demonstrations are only replay data).
   bc_weight: 0.0
   # Who drives the demonstrations: scripted (the backend's scripted driver) | gap_acceptance
-  # (MetaDrive only: the IDM driver that also brakes while a vehicle's route would cross its own
-  # within 2 s of it, mope/envs/yielding.py; it yields at the unprotected left turn) | init_policy (the
+  # (the scripted driver that also brakes while a vehicle's route would cross its own within 2 s
+  # of it, mope/envs/yielding.py: it yields at the unprotected left turn) | init_policy (the
   # warm start's own deterministic actor: with bc_weight it anchors the actor where it started) |
   # policy (the deterministic actor of demonstrations.policy, e.g. an earlier expert, while the
   # trained actor starts from scratch or from init_policy).

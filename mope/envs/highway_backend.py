@@ -94,6 +94,7 @@ import numpy as np
 from mope.config import ConfigError
 from mope.envs.layout import ACTION_DIM, LIDAR_BEAMS, LIDAR_RANGE_M, OBS_DIM, SEGMENT_KEY, make_info, terminal_reward
 from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
+from mope.envs.yielding import GapAcceptance
 
 _ENV_KEYS = {"simulation_frequency", "policy_frequency"}
 #: MetaDrive's lateral normaliser: (MAX_LANE_NUM + 1) * MAX_LANE_WIDTH.
@@ -324,10 +325,13 @@ class HighwayDrivingEnv(gym.Env):
         pts.append(end)
         return np.array(pts)
 
-    def scripted_action(self, target_speed: float = 7.0, lookahead: float = 6.0) -> np.ndarray:
+    def scripted_action(self, target_speed: float = 7.0, lookahead: float = 6.0,
+                        gap_acceptance: GapAcceptance | None = None) -> np.ndarray:
         """Pure pursuit along the route with privileged state, in mope's action convention.
 
-        Blind to traffic (it crashes in some episodes with traffic); used by the demo and tests.
+        By itself blind to traffic (it crashes in some episodes with traffic); with
+        ``gap_acceptance`` it brakes while another vehicle's route would cross its own within that
+        rule's time gap (:mod:`mope.envs.yielding`). Used by the demo, tests and as a demonstrator.
         """
         if self._route_path is None:
             self._route_path = self.route_polyline()
@@ -338,7 +342,21 @@ class HighwayDrivingEnv(gym.Env):
         # alpha > 0: the target is clockwise (to the right in highway-env's y-down frame): steer right
         steer = -float(np.clip(2.0 * alpha, -1.0, 1.0))
         throttle = float(np.clip(0.5 * (target_speed - ego.speed), -1.0, 1.0))
+        if gap_acceptance is not None and self.must_yield(gap_acceptance, path[i:]):
+            throttle = gap_acceptance.brake
         return np.array([steer, throttle], dtype=np.float32)
+
+    def must_yield(self, rule: GapAcceptance, ego_path: np.ndarray) -> bool:
+        """Whether ``rule`` tells the ego (route ahead ``ego_path``, 1 m apart) to yield now, from every
+        other vehicle's lane, planned route and speed."""
+        ego = self.ego
+        net = self._core.road.network
+        others = []
+        for v in self._core.road.vehicles:
+            if v is ego or np.linalg.norm(v.position - ego.position) > rule.radius:
+                continue
+            others.append((_vehicle_route_points(v, net, rule.look_ahead), float(v.speed)))
+        return rule.conflict(ego_path[: int(rule.look_ahead)], float(ego.speed), np.asarray(ego.position, float), others)
 
     def _make_core(self):
         o = self.options if self.spec_.kind != "urban" else self.options[self.options["layouts"][0]]
@@ -572,3 +590,30 @@ class HighwayDrivingEnv(gym.Env):
             boxes = np.zeros((0, 2, 2))
         segs = np.concatenate([near_segments(self.edges, pos, LIDAR_RANGE_M), boxes])
         return cast_rays(pos, float(ego.heading) + _BEAM_ANGLES, segs, LIDAR_RANGE_M)
+
+
+def _vehicle_route_points(vehicle, network, length: float) -> np.ndarray:
+    """``(n, 2)`` points 1 m apart along a highway-env vehicle's lane ahead of it, then the lanes of
+    its planned ``route`` (the lanes its IDM will take), up to ``length`` metres."""
+    lane = network.get_lane(vehicle.lane_index)
+    s0 = float(lane.local_coordinates(vehicle.position)[0])
+    lanes = [(lane, s0)]
+    route = list(getattr(vehicle, "route", None) or [])
+    if vehicle.lane_index in route:
+        route = route[route.index(vehicle.lane_index) + 1:]
+    for a, b, i in route:
+        here = network.graph.get(a, {}).get(b)
+        if not here:
+            break
+        # a planned route leaves the lane of a road open (None): the IDM keeps its lane number
+        i = vehicle.lane_index[2] if i is None else i
+        lanes.append((here[min(i, len(here) - 1)], 0.0))
+    pts, left = [], int(length)
+    for ln, s_start in lanes:
+        n = max(int(ln.length - s_start), 0)
+        pts += [ln.position(s_start + k, 0.0) for k in range(min(n, left))]
+        left -= n
+        if left <= 0:
+            break
+    return np.asarray(pts, dtype=float).reshape(-1, 2) if pts else np.asarray(vehicle.position, float)[None]
+

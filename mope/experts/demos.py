@@ -22,8 +22,8 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
     (mean) action of the SAC actor in ``policy_path`` (``expert.demonstrations.source=init_policy``:
     a warm-started run's behaviour-cloning term then anchors the actor to where it started;
     ``source=policy``: another trained actor, ``expert.demonstrations.policy``, demonstrates).
-    With ``gap_acceptance`` (``source=gap_acceptance``, MetaDrive only) the scripted driver also
-    yields to traffic whose route crosses its own (:mod:`mope.envs.yielding`).
+    With ``gap_acceptance`` (``source=gap_acceptance``) the scripted driver also yields to traffic
+    whose route crosses its own (:mod:`mope.envs.yielding`).
 
     With ``successful_only`` only the episodes that reached their destination are kept (filtered
     demonstrations: a demonstrator that fails in a third of its episodes otherwise fills the
@@ -57,10 +57,6 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
         raise ConfigError(f"config key `expert.demonstrations.episodes`: the {backend} backend has no scripted "
                           "driver; set it to 0")
     elif gap_acceptance:
-        if backend != "metadrive":
-            env.close()
-            raise ConfigError(f"config key `expert.demonstrations.source`: gap_acceptance is MetaDrive's IDM driver "
-                              f"with a yielding rule; the {backend} backend has no such driver. Use source=scripted")
         from mope.envs.yielding import GapAcceptance
 
         rule = GapAcceptance()
@@ -109,3 +105,91 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
         batch_size=[n],
     )
     return td, {"episodes": episodes, "frames": n, "success": successes / max(episodes, 1), "kept_episodes": kept}
+
+
+def score_scripted_driver(cfg: DictConfig, driver: str, episodes: int, offset: int = 0,
+                          rule: "GapAcceptance | None" = None) -> dict:
+    """The scripted driver's outcomes on held-out episodes: scenario seeds
+    ``eval_seeds.start + offset`` onwards, the seeds ``stage=expert_eval`` quotes experts on.
+
+    ``driver``: ``scripted`` (the backend's scripted driver: MetaDrive's IDM + PID, highway-env's
+    pure pursuit) or ``gap_acceptance`` (that driver with ``rule``, by default
+    :class:`mope.envs.yielding.GapAcceptance`'s defaults).
+
+    Returns ``{"episodes", "success", "crash", "out_of_road", "timeout", "failed_seeds"}`` (rates,
+    and the scenario seeds of the episodes that did not arrive).
+    """
+    from mope.envs.factory import make_gym_env
+    from mope.envs.layout import OUTCOME_KEYS
+    from mope.envs.scenarios import scenario_from_config
+    from mope.envs.yielding import GapAcceptance
+
+    check_driver = ("scripted", "gap_acceptance")
+    if driver not in check_driver:
+        raise ConfigError(f"--driver: got {driver!r}; choose one of {check_driver}")
+    spec = scenario_from_config(cfg)
+    env_cfg = to_container(cfg.env)
+    backend = env_cfg.pop("backend")
+    rule = (rule or GapAcceptance()) if driver == "gap_acceptance" else None
+    env = make_gym_env(spec, backend=backend, split="eval", env_cfg=env_cfg)
+    if not hasattr(env.unwrapped, "scripted_action"):
+        env.close()
+        raise ConfigError(f"config key `env`: the {backend} backend has no scripted driver")
+    counts = dict.fromkeys(OUTCOME_KEYS, 0)
+    failed = []
+    try:
+        for k in range(episodes):
+            seed = spec.eval_seeds.start + offset + k
+            env.reset(seed=seed, options={"scenario_seed": seed})
+            while True:
+                act = env.unwrapped.scripted_action(gap_acceptance=rule) if rule else env.unwrapped.scripted_action()
+                _, _, terminated, truncated, info = env.step(act)
+                if terminated or truncated:
+                    break
+            for key in OUTCOME_KEYS:
+                counts[key] += int(bool(info[key]))
+            if not info["success"]:
+                failed.append(seed)
+    finally:
+        env.close()
+    return {"episodes": episodes, **{k: v / episodes for k, v in counts.items()}, "failed_seeds": failed}
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m mope.experts.demos --driver gap_acceptance --episodes 100 env=metadrive scenario=intersection``:
+    the scripted driver's success on held-out episodes (config overrides as for train.py)."""
+    import argparse
+
+    from mope.config import compose
+
+    parser = argparse.ArgumentParser(prog="python -m mope.experts.demos", description=main.__doc__)
+    parser.add_argument("--driver", default="scripted", help="scripted | gap_acceptance")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--offset", type=int, default=0, help="skip the first OFFSET held-out seeds")
+    parser.add_argument("--rule", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a GapAcceptance field, e.g. --rule brake=-0.5 (repeatable)")
+    parser.add_argument("overrides", nargs="*", help="config overrides, e.g. env=metadrive scenario=intersection")
+    args = parser.parse_args(argv)
+    if args.episodes <= 0 or args.offset < 0:
+        parser.error("--episodes must be > 0 and --offset >= 0")
+    from dataclasses import fields
+
+    from mope.envs.yielding import GapAcceptance
+
+    names = {f.name for f in fields(GapAcceptance)}
+    rule = {}
+    for item in args.rule:
+        name, _, value = item.partition("=")
+        if name not in names or not value:
+            parser.error(f"--rule {item!r}: give FIELD=VALUE with FIELD one of {sorted(names)}")
+        rule[name] = float(value)
+    cfg = compose(list(args.overrides))
+    out = score_scripted_driver(cfg, args.driver, args.episodes, args.offset, GapAcceptance(**rule))
+    print(f"{args.driver}{' ' + str(rule) if rule else ''} on {cfg.scenario} / {cfg.env.backend}, {out['episodes']} held-out episodes from seed "
+          f"{cfg.scenarios[cfg.scenario].eval_seeds.start + args.offset}: success {out['success']:.3f}, crash "
+          f"{out['crash']:.3f}, out of road {out['out_of_road']:.3f}, timeout {out['timeout']:.3f}; "
+          f"failed seeds {out['failed_seeds']}")
+
+
+if __name__ == "__main__":
+    main()
