@@ -189,7 +189,7 @@ def test_symmetric_demonstration_sampling_and_exact_resume(tmp_path, monkeypatch
     """``demonstrations.ratio``: that share of every batch comes from the demonstrations (kept in their
     own buffer, never in the online one), with LayerNorm critics; a resume after a kill continues
     with the same losses (the demonstrations are rebuilt and their sampler's state restored)."""
-    def fake_demos(cfg, episodes, seed, policy_path=None, successful_only=False):
+    def fake_demos(cfg, episodes, seed, policy_path=None, successful_only=False, gap_acceptance=False):
         n = 300
         td = TensorDict(observation=torch.full((n, 4), 9.0), action=torch.zeros(n, 1),
                         next=TensorDict(observation=torch.full((n, 4), 9.0), reward=torch.ones(n, 1),
@@ -316,7 +316,7 @@ def test_bc_to_the_warm_start_actor_annealed(tmp_path, monkeypatch):
     demo_calls = []
     original_demos = trainer.scripted_demonstrations
 
-    def spy_demos(cfg, episodes, seed, policy_path=None, successful_only=False):
+    def spy_demos(cfg, episodes, seed, policy_path=None, successful_only=False, gap_acceptance=False):
         demo_calls.append(policy_path)
         return original_demos(cfg, episodes, seed, policy_path=policy_path, successful_only=successful_only)
 
@@ -366,7 +366,7 @@ def test_another_actor_demonstrates_while_the_actor_starts_fresh(tmp_path, monke
     calls = []
     original_demos = trainer.scripted_demonstrations
 
-    def spy_demos(cfg, episodes, seed, policy_path=None, successful_only=False):
+    def spy_demos(cfg, episodes, seed, policy_path=None, successful_only=False, gap_acceptance=False):
         calls.append((policy_path, successful_only))
         return original_demos(cfg, episodes, seed, policy_path=policy_path, successful_only=successful_only)
 
@@ -395,6 +395,31 @@ def test_another_actor_demonstrates_while_the_actor_starts_fresh(tmp_path, monke
     with pytest.raises(ConfigError, match=r"expert\.demonstrations\.policy.*source=policy"):
         run(toy_cfg(tmp_path / "e", *common, "expert.demonstrations.episodes=5",
                     f"expert.demonstrations.policy={demonstrator}"))
+
+
+def test_gap_acceptance_demonstrations_reach_the_scripted_driver(tmp_path, monkeypatch):
+    """``demonstrations.source=gap_acceptance``: the scripted driver drives with the yielding rule
+    (no actor), and the source is part of the expert's identity."""
+    calls = []
+
+    def fake_demos(cfg, episodes, seed, policy_path=None, successful_only=False, gap_acceptance=False):
+        calls.append((policy_path, gap_acceptance))
+        n = 64
+        td = TensorDict(observation=torch.zeros(n, 4), action=torch.zeros(n, 1),
+                        next=TensorDict(observation=torch.zeros(n, 4), reward=torch.ones(n, 1),
+                                        terminated=torch.zeros(n, 1, dtype=torch.bool),
+                                        done=torch.zeros(n, 1, dtype=torch.bool), batch_size=[n]), batch_size=[n])
+        return td, {"episodes": episodes, "frames": n, "success": 1.0, "kept_episodes": episodes}
+
+    monkeypatch.setattr(trainer, "scripted_demonstrations", fake_demos)
+    common = ["expert.hidden=[32,32]", "expert.batch_size=64", "expert.eval.episodes=0"]
+    cfg = toy_cfg(tmp_path / "a", *common, "expert.frames=600", "expert.demonstrations.episodes=3",
+                  "expert.demonstrations.source=gap_acceptance", "expert.demonstrations.ratio=0.5")
+    run(cfg)
+    assert calls == [(None, True)]
+    assert trainer.expert_identity(cfg)["sac"]["demonstrations"]["source"] == "gap_acceptance"
+    with pytest.raises(ConfigError, match=r"expert\.demonstrations\.source"):
+        run(toy_cfg(tmp_path / "b", *common, "expert.demonstrations.episodes=3", "expert.demonstrations.source=yield"))
 
 
 def test_buffer_file_round_trips_items_writer_and_the_buffers_own_generator(tmp_path):
