@@ -54,6 +54,10 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
                 return net(torch.as_tensor(np.asarray(obs, dtype=np.float32))[None])[1][0].numpy()
     elif not hasattr(env.unwrapped, "scripted_action"):
         env.close()
+        if gap_acceptance:
+            raise ConfigError(f"config key `expert.demonstrations.source`: gap_acceptance adds a yielding rule to the "
+                              f"backend's scripted driver, and the {backend} backend has none; use init_policy or "
+                              "policy, or set expert.demonstrations.episodes=0")
         raise ConfigError(f"config key `expert.demonstrations.episodes`: the {backend} backend has no scripted "
                           "driver; set it to 0")
     elif gap_acceptance:
