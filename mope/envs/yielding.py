@@ -1,15 +1,17 @@
-"""Gap acceptance for MetaDrive's scripted driver: yield to traffic whose path crosses the ego's.
+"""Gap acceptance for the scripted drivers: yield to traffic whose route crosses the ego's.
 
-MetaDrive's IDM + PID driver only keeps distance to the car ahead in its own lane; at an
-unprotected left turn it drives into the oncoming stream. :class:`GapAcceptance` adds the rule a
-human driver follows there: predict, for the next ``horizon`` seconds, where the ego would be if it
-went on (speeding up to ``go_speed``) and where every other vehicle will be (its current speed
-along its own route), and brake while any of them would come within ``safe_distance`` of the ego,
-unless the ego already stands in that vehicle's path (then stopping is the danger: it goes on).
+MetaDrive's IDM + PID driver only keeps distance to the car ahead in its own lane, and highway-env's
+pure-pursuit driver is blind to traffic; at an unprotected left turn both drive into the oncoming
+stream. :class:`GapAcceptance` adds the rule a human driver follows there. Where the ego's route
+ahead and another vehicle's route ahead come within ``path_width`` of each other is a conflict
+point. The ego predicts when it would reach each one if it went on (accelerating at ``go_accel``
+to ``go_speed``), and when the other vehicle will (at its current speed). It brakes while the two
+arrivals lie within ``time_gap`` of each other, unless it already stands in that vehicle's path
+(then stopping is the danger, and it goes on).
 
-It reads privileged simulator state (every vehicle's route and speed), like the IDM driver it
-extends. It is a demonstrator for SAC experts (``expert.demonstrations.gap_acceptance``), not a
-policy that is evaluated or shipped.
+It reads privileged simulator state (every vehicle's route and speed), like the drivers it extends.
+It is a demonstrator for SAC experts (``expert.demonstrations.source=gap_acceptance``), measured
+by ``python -m mope.experts.demos``; it is not a policy that is evaluated as a method or shipped.
 """
 
 from __future__ import annotations
