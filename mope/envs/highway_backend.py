@@ -94,7 +94,7 @@ import numpy as np
 from mope.config import ConfigError
 from mope.envs.layout import ACTION_DIM, LIDAR_BEAMS, LIDAR_RANGE_M, OBS_DIM, SEGMENT_KEY, make_info, terminal_reward
 from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
-from mope.envs.yielding import GapAcceptance
+from mope.envs.yielding import GapAcceptance, lane_points
 
 _ENV_KEYS = {"simulation_frequency", "policy_frequency"}
 #: MetaDrive's lateral normaliser: (MAX_LANE_NUM + 1) * MAX_LANE_WIDTH.
@@ -608,12 +608,4 @@ def _vehicle_route_points(vehicle, network, length: float) -> np.ndarray:
         # a planned route leaves the lane of a road open (None): the IDM keeps its lane number
         i = vehicle.lane_index[2] if i is None else i
         lanes.append((here[min(i, len(here) - 1)], 0.0))
-    pts, left = [], int(length)
-    for ln, s_start in lanes:
-        n = max(int(ln.length - s_start), 0)
-        pts += [ln.position(s_start + k, 0.0) for k in range(min(n, left))]
-        left -= n
-        if left <= 0:
-            break
-    return np.asarray(pts, dtype=float).reshape(-1, 2) if pts else np.asarray(vehicle.position, float)[None]
-
+    return lane_points(lanes, length, np.asarray(vehicle.position, dtype=float))

@@ -20,7 +20,7 @@ import numpy as np
 
 from mope.envs.layout import ACTION_DIM, LIDAR, LIDAR_BEAMS, OBS_DIM, SEGMENT_KEY, make_info, terminal_reward
 from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
-from mope.envs.yielding import GapAcceptance, route_points
+from mope.envs.yielding import GapAcceptance, lane_points
 
 #: MetaDrive 0.4.3 numbers its LiDAR beams counter-clockwise seen from above (beam k at heading
 #: + k·1.5°); the paper's layout is clockwise. Beam k of ours is MetaDrive's beam (240 − k) mod 240.
@@ -390,10 +390,10 @@ class MetaDriveDrivingEnv(gym.Env):
         ego = self._env.agent
         network = self._env.current_map.road_network
         ego_pos = np.asarray(ego.position, dtype=float)[:2]
-        others = [(route_points(v, network, rule.look_ahead), float(v.speed))
+        others = [(_vehicle_route_points(v, network, rule.look_ahead), float(v.speed))
                   for v in self._env.engine.traffic_manager.vehicles
                   if v is not ego and np.linalg.norm(np.asarray(v.position, dtype=float)[:2] - ego_pos) <= rule.radius]
-        return rule.conflict(route_points(ego, network, rule.look_ahead), float(ego.speed), ego_pos, others)
+        return rule.conflict(_vehicle_route_points(ego, network, rule.look_ahead), float(ego.speed), ego_pos, others)
 
     def render(self):
         """A top-down RGB frame (MetaDrive's 2-D renderer; needs no assets)."""
@@ -403,3 +403,21 @@ class MetaDriveDrivingEnv(gym.Env):
         if getattr(self, "_env", None) is not None:
             self._env.close()
             self._env = None
+
+
+def _vehicle_route_points(vehicle, road_network, length: float) -> np.ndarray:
+    """``(n, 2)`` points 1 m apart along a MetaDrive vehicle's route ahead of it: its lane, then the
+    lanes of the next roads on its navigation's checkpoints (same lane index where the road has it)."""
+    lane = vehicle.lane
+    lanes = [(lane, float(lane.local_coordinates(vehicle.position)[0]))]
+    checkpoints = list(getattr(getattr(vehicle, "navigation", None), "checkpoints", None) or [])
+    index = getattr(vehicle, "lane_index", None)
+    roads = list(zip(checkpoints[:-1], checkpoints[1:]))
+    if index is not None and (index[0], index[1]) in roads:
+        for a, b in roads[roads.index((index[0], index[1])) + 1:]:
+            here = road_network.graph.get(a, {}).get(b)
+            if not here:
+                break
+            lanes.append((here[min(index[2], len(here) - 1)], 0.0))
+    return lane_points(lanes, length, np.asarray(vehicle.position, dtype=float))
+

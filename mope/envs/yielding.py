@@ -92,41 +92,17 @@ class GapAcceptance:
         return False
 
 
-def _along(path: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Points at arc length ``s`` (m) along a polyline of 1-m spaced points (clamped at its end)."""
-    idx = np.clip(np.round(s).astype(int), 0, len(path) - 1)
-    return path[idx]
-
-
-def route_points(vehicle, road_network, length: float) -> np.ndarray:
-    """``(n, 2)`` points 1 m apart along ``vehicle``'s route ahead of it (its lane, then the lanes of
-    the next roads on its navigation's checkpoints, same lane index where the road has it)."""
-    lane = vehicle.lane
-    s0 = float(lane.local_coordinates(vehicle.position)[0])
-    pts, s_left = [], length
-    lanes = [(lane, s0)]
-    nav = getattr(vehicle, "navigation", None)
-    checkpoints = list(getattr(nav, "checkpoints", None) or [])
-    index = getattr(vehicle, "lane_index", None)
-    if index is not None and checkpoints:
-        start = None
-        for i in range(len(checkpoints) - 1):
-            if (checkpoints[i], checkpoints[i + 1]) == (index[0], index[1]):
-                start = i + 1
-                break
-        if start is not None:
-            for i in range(start, len(checkpoints) - 1):
-                lanes_here = road_network.graph.get(checkpoints[i], {}).get(checkpoints[i + 1])
-                if not lanes_here:
-                    break
-                lanes.append((lanes_here[min(index[2], len(lanes_here) - 1)], 0.0))
-    for ln, s_start in lanes:
-        n = int(max(ln.length - s_start, 0.0))
-        for k in range(min(n, int(s_left))):
-            pts.append(ln.position(s_start + k, 0.0))
-        s_left -= n
-        if s_left <= 0:
+def lane_points(lanes, length: float, fallback) -> np.ndarray:
+    """``(n, 2)`` points 1 m apart along a route given as ``[(lane, s_start), ...]`` (lanes with
+    ``length`` and ``position(s, lateral)``, as both simulators' lanes have), up to ``length`` metres;
+    ``[fallback]`` (a position) when the route ahead is empty."""
+    pts, left = [], int(length)
+    for lane, s_start in lanes:
+        n = max(int(lane.length - s_start), 0)
+        pts += [lane.position(s_start + k, 0.0) for k in range(min(n, left))]
+        left -= n
+        if left <= 0:
             break
     if not pts:
-        pts.append(np.asarray(vehicle.position, dtype=float))
+        pts = [fallback]
     return np.asarray(pts, dtype=float)[:, :2]

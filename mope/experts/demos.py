@@ -60,16 +60,13 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
                               "policy, or set expert.demonstrations.episodes=0")
         raise ConfigError(f"config key `expert.demonstrations.episodes`: the {backend} backend has no scripted "
                           "driver; set it to 0")
-    elif gap_acceptance:
+    else:
         from mope.envs.yielding import GapAcceptance
 
-        rule = GapAcceptance()
+        rule = GapAcceptance() if gap_acceptance else None
 
         def drive(_env, _obs):
             return _env.unwrapped.scripted_action(gap_acceptance=rule)
-    else:
-        def drive(_env, _obs):
-            return _env.unwrapped.scripted_action()
     obs_l, act_l, next_l, rew_l, term_l, done_l = [], [], [], [], [], []
     successes = kept = 0
     try:
@@ -128,9 +125,9 @@ def score_scripted_driver(cfg: DictConfig, driver: str, episodes: int, offset: i
     from mope.envs.scenarios import scenario_from_config
     from mope.envs.yielding import GapAcceptance
 
-    check_driver = ("scripted", "gap_acceptance")
-    if driver not in check_driver:
-        raise ConfigError(f"--driver: got {driver!r}; choose one of {check_driver}")
+    drivers = ("scripted", "gap_acceptance")
+    if driver not in drivers:
+        raise ConfigError(f"--driver: got {driver!r}; choose one of {drivers}")
     spec = scenario_from_config(cfg)
     env_cfg = to_container(cfg.env)
     backend = env_cfg.pop("backend")
@@ -146,8 +143,7 @@ def score_scripted_driver(cfg: DictConfig, driver: str, episodes: int, offset: i
             seed = spec.eval_seeds.start + offset + k
             env.reset(seed=seed, options={"scenario_seed": seed})
             while True:
-                act = env.unwrapped.scripted_action(gap_acceptance=rule) if rule else env.unwrapped.scripted_action()
-                _, _, terminated, truncated, info = env.step(act)
+                _, _, terminated, truncated, info = env.step(env.unwrapped.scripted_action(gap_acceptance=rule))
                 if terminated or truncated:
                     break
             for key in OUTCOME_KEYS:
