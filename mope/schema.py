@@ -22,7 +22,7 @@ schema under its section, to have Hydra check it while composing::
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, List, Optional
+from typing import Any, Dict, List, Optional
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
@@ -124,6 +124,8 @@ class DemonstrationsSchema:
     ratio: float = 0.0
     policy: Optional[str] = None
     successful_only: bool = False
+    # GapAcceptance's fields to change (checked by mope.envs.yielding.GapAcceptance.from_config).
+    gap_acceptance: Dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass

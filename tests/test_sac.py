@@ -10,6 +10,7 @@ from torchrl.envs.utils import check_env_specs
 
 from mope.config import ConfigError, compose
 from mope.envs.toy import ToyEnvFactory, ToyParams, expected_optimal_return
+from mope.envs.yielding import GapAcceptance
 from mope.experts import trainer
 from mope.experts.checkpoint import load_policy
 from mope.experts.sac import FusedSACUpdate, SACUpdater, make_actor, make_loss, make_qvalue
@@ -402,7 +403,7 @@ def test_gap_acceptance_demonstrations_reach_the_scripted_driver(tmp_path, monke
     (no actor), and the source is part of the expert's identity."""
     calls = []
 
-    def fake_demos(cfg, episodes, seed, policy_path=None, successful_only=False, gap_acceptance=False):
+    def fake_demos(cfg, episodes, seed, policy_path=None, successful_only=False, gap_acceptance=None):
         calls.append((policy_path, gap_acceptance))
         n = 64
         td = TensorDict(observation=torch.zeros(n, 4), action=torch.zeros(n, 1),
@@ -416,10 +417,29 @@ def test_gap_acceptance_demonstrations_reach_the_scripted_driver(tmp_path, monke
     cfg = toy_cfg(tmp_path / "a", *common, "expert.frames=600", "expert.demonstrations.episodes=3",
                   "expert.demonstrations.source=gap_acceptance", "expert.demonstrations.ratio=0.5")
     run(cfg)
-    assert calls == [(None, True)]
-    assert trainer.expert_identity(cfg)["sac"]["demonstrations"]["source"] == "gap_acceptance"
+    assert calls == [(None, GapAcceptance())]
+    ident = trainer.expert_identity(cfg)["sac"]["demonstrations"]
+    assert ident["source"] == "gap_acceptance" and "gap_acceptance" not in ident  # defaults: identity as before the key
     with pytest.raises(ConfigError, match=r"expert\.demonstrations\.source"):
         run(toy_cfg(tmp_path / "b", *common, "expert.demonstrations.episodes=3", "expert.demonstrations.source=yield"))
+
+    # The rule's fields are config keys: they reach the driver and make another expert.
+    tuned = toy_cfg(tmp_path / "c", *common, "expert.frames=600", "expert.demonstrations.episodes=3",
+                    "expert.demonstrations.source=gap_acceptance", "expert.demonstrations.ratio=0.5",
+                    "+expert.demonstrations.gap_acceptance.time_gap=1.5")
+    run(tuned)
+    assert calls[-1] == (None, GapAcceptance(time_gap=1.5))
+    assert trainer.expert_identity(tuned)["sac"]["demonstrations"]["gap_acceptance"] == {"time_gap": 1.5}
+    assert trainer.config_hash(trainer.expert_identity(tuned)) != trainer.config_hash(trainer.expert_identity(cfg))
+    gap = ["expert.demonstrations.episodes=3", "expert.demonstrations.source=gap_acceptance"]
+    for bad, match in (("+expert.demonstrations.gap_acceptance.gap=1", r"gap_acceptance\.gap`.*no field 'gap'"),
+                       ("+expert.demonstrations.gap_acceptance.time_gap=-1", r"gap_acceptance`.*time_gap must be > 0"),
+                       ("+expert.demonstrations.gap_acceptance.brake=soft", r"gap_acceptance\.brake`.*give a number")):
+        with pytest.raises(ConfigError, match=match):
+            run(toy_cfg(tmp_path / "d", *common, *gap, bad))
+    with pytest.raises(ConfigError, match=r"gap_acceptance`: is only read with .*source=gap_acceptance"):
+        run(toy_cfg(tmp_path / "e", *common, "expert.demonstrations.episodes=3",
+                    "+expert.demonstrations.gap_acceptance.time_gap=1.5"))
 
 
 def test_buffer_file_round_trips_items_writer_and_the_buffers_own_generator(tmp_path):

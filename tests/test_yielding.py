@@ -96,3 +96,27 @@ def test_a_backend_without_a_scripted_driver_names_the_key():
         _score(["env=toy", "scenario=intersection"], "gap_acceptance", 0)
     with pytest.raises(ConfigError, match="--driver"):
         _score(["env=highway", "scenario=intersection"], "idm", 0)
+
+
+def test_the_rule_from_config_names_the_key():
+    """``expert.demonstrations.gap_acceptance``: the fields given replace the defaults; an unknown
+    field, a non-number or a bad value is a ConfigError naming the key."""
+    from mope.config import ConfigError
+
+    assert GapAcceptance.from_config({}) == GapAcceptance()
+    assert GapAcceptance.from_config({"time_gap": 1.5, "brake": -0.5}) == GapAcceptance(time_gap=1.5, brake=-0.5)
+    for bad, match in (({"gap": 1.0}, r"gap_acceptance\.gap`.*no field"), ({"brake": "hard"}, r"brake`.*number"),
+                       ({"radius": 0}, r"gap_acceptance`.*radius must be > 0")):
+        with pytest.raises(ConfigError, match=match):
+            GapAcceptance.from_config(bad)
+
+
+def test_the_demonstrator_cli_takes_the_rule_from_the_config(capsys):
+    """``python -m mope.experts.demos``: a bad rule key exits with status 2 and a one-line message."""
+    from mope.experts.demos import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--driver", "gap_acceptance", "--episodes", "1", "env=highway", "scenario=intersection",
+              "+expert.demonstrations.gap_acceptance.gap=1"])
+    assert exc.value.code == 2
+    assert "mope: config key `expert.demonstrations.gap_acceptance.gap`" in capsys.readouterr().err

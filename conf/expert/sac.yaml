@@ -54,6 +54,10 @@ demonstrations:
   source: scripted
   # The demonstrator's policy.pt for source=policy (null otherwise).
   policy: null
+  # source=gap_acceptance: fields of the yielding rule (mope.envs.yielding.GapAcceptance) that
+  # differ from its defaults, e.g. {time_gap: 1.5, brake: -0.5}; part of the expert's identity.
+  # Empty: the defaults (path_width 3 m, time_gap 2 s, go_speed 9 m/s, go_accel 2.5 m/s^2, ...).
+  gap_acceptance: {}
   # Keep only the demonstration episodes that reached their destination (episodes counts those
   # driven; the run prints how many were kept).
   successful_only: false

@@ -16,9 +16,12 @@ by ``python -m mope.experts.demos``; it is not a policy that is evaluated as a m
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Mapping
 
 import numpy as np
+
+from mope.config import ConfigError
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,24 @@ class GapAcceptance:
         for name in ("path_width", "time_gap", "go_speed", "go_accel", "look_ahead", "horizon", "radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"GapAcceptance.{name} must be > 0, got {getattr(self, name)}")
+
+    @classmethod
+    def from_config(cls, overrides: Mapping | None, key: str = "expert.demonstrations.gap_acceptance") -> "GapAcceptance":
+        """The rule with ``overrides`` (field name -> number) in place of its defaults; a bad field
+        or value is a :class:`ConfigError` that names ``key``."""
+        names = sorted(f.name for f in fields(cls))
+        values = {}
+        for name, value in dict(overrides or {}).items():
+            if name not in names:
+                raise ConfigError(f"config key `{key}.{name}`: GapAcceptance has no field {name!r}; "
+                                  f"the fields are {names}")
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"config key `{key}.{name}`: got {value!r}; give a number")
+            values[name] = float(value)
+        try:
+            return cls(**values)
+        except ValueError as err:
+            raise ConfigError(f"config key `{key}`: {err}") from None
 
     def ego_arrival(self, speed: float, n: int) -> np.ndarray:
         """Time (s) at which the ego reaches each of ``n`` route points 1 m apart if it goes on:

@@ -14,16 +14,19 @@ from omegaconf import DictConfig
 from tensordict import TensorDict
 
 from mope.config import ConfigError, to_container
+from mope.envs.yielding import GapAcceptance
 
 
 def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_path: str | None = None,
-                            successful_only: bool = False, gap_acceptance: bool = False) -> tuple[TensorDict, dict]:
+                            successful_only: bool = False,
+                            gap_acceptance: GapAcceptance | None = None) -> tuple[TensorDict, dict]:
     """Drives ``episodes`` train-split episodes with the scripted driver, or with the deterministic
     (mean) action of the SAC actor in ``policy_path`` (``expert.demonstrations.source=init_policy``:
     a warm-started run's behaviour-cloning term then anchors the actor to where it started;
     ``source=policy``: another trained actor, ``expert.demonstrations.policy``, demonstrates).
-    With ``gap_acceptance`` (``source=gap_acceptance``) the scripted driver also yields to traffic
-    whose route crosses its own (:mod:`mope.envs.yielding`).
+    With ``gap_acceptance`` (a :class:`mope.envs.yielding.GapAcceptance`, ``source=gap_acceptance``
+    with the rule of ``expert.demonstrations.gap_acceptance``) the scripted driver also yields to
+    traffic whose route crosses its own.
 
     With ``successful_only`` only the episodes that reached their destination are kept (filtered
     demonstrations: a demonstrator that fails in a third of its episodes otherwise fills the
@@ -54,19 +57,15 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
                 return net(torch.as_tensor(np.asarray(obs, dtype=np.float32))[None])[1][0].numpy()
     elif not hasattr(env.unwrapped, "scripted_action"):
         env.close()
-        if gap_acceptance:
+        if gap_acceptance is not None:
             raise ConfigError(f"config key `expert.demonstrations.source`: gap_acceptance adds a yielding rule to the "
                               f"backend's scripted driver, and the {backend} backend has none; use init_policy or "
                               "policy, or set expert.demonstrations.episodes=0")
         raise ConfigError(f"config key `expert.demonstrations.episodes`: the {backend} backend has no scripted "
                           "driver; set it to 0")
     else:
-        from mope.envs.yielding import GapAcceptance
-
-        rule = GapAcceptance() if gap_acceptance else None
-
         def drive(_env, _obs):
-            return _env.unwrapped.scripted_action(gap_acceptance=rule)
+            return _env.unwrapped.scripted_action(gap_acceptance=gap_acceptance)
     obs_l, act_l, next_l, rew_l, term_l, done_l = [], [], [], [], [], []
     successes = kept = 0
     try:
@@ -109,7 +108,7 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
 
 
 def score_scripted_driver(cfg: DictConfig, driver: str, episodes: int, offset: int = 0,
-                          rule: "GapAcceptance | None" = None) -> dict:
+                          rule: GapAcceptance | None = None) -> dict:
     """The scripted driver's outcomes on held-out episodes: scenario seeds
     ``eval_seeds.start + offset`` onwards, the seeds ``stage=expert_eval`` quotes experts on.
 
@@ -123,7 +122,6 @@ def score_scripted_driver(cfg: DictConfig, driver: str, episodes: int, offset: i
     from mope.envs.factory import make_gym_env
     from mope.envs.layout import OUTCOME_KEYS
     from mope.envs.scenarios import scenario_from_config
-    from mope.envs.yielding import GapAcceptance
 
     drivers = ("scripted", "gap_acceptance")
     if driver not in drivers:
@@ -174,8 +172,6 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--episodes must be > 0 and --offset >= 0")
     from dataclasses import fields
 
-    from mope.envs.yielding import GapAcceptance
-
     names = {f.name for f in fields(GapAcceptance)}
     rule = {}
     for item in args.rule:
@@ -183,8 +179,16 @@ def main(argv: list[str] | None = None) -> None:
         if name not in names or not value:
             parser.error(f"--rule {item!r}: give FIELD=VALUE with FIELD one of {sorted(names)}")
         rule[name] = float(value)
-    cfg = compose(list(args.overrides))
-    out = score_scripted_driver(cfg, args.driver, args.episodes, args.offset, GapAcceptance(**rule))
+    from mope.errors import MopeError
+
+    try:
+        cfg = compose(list(args.overrides))
+        # The rule of the config (+expert.demonstrations.gap_acceptance.FIELD=VALUE, as an expert run
+        # takes it), then --rule on top.
+        rule = {**to_container(cfg.expert.demonstrations.get("gap_acceptance") or {}), **rule}
+        out = score_scripted_driver(cfg, args.driver, args.episodes, args.offset, GapAcceptance.from_config(rule))
+    except MopeError as err:  # a wrong input: say which, no traceback (as train.py does)
+        parser.exit(2, f"mope: {' '.join(str(err).split())}\n")
     print(f"{args.driver}{' ' + str(rule) if rule else ''} on {cfg.scenario} / {cfg.env.backend}, {out['episodes']} held-out episodes from seed "
           f"{cfg.scenarios[cfg.scenario].eval_seeds.start + args.offset}: success {out['success']:.3f}, crash "
           f"{out['crash']:.3f}, out of road {out['out_of_road']:.3f}, timeout {out['timeout']:.3f}; "

@@ -33,6 +33,7 @@ from tensordict import TensorDictBase
 
 from mope.config import ConfigError, check_choice, require, to_container
 from mope.envs.factory import episode_cap, make_env_factory, make_isolated_env, task_identity
+from mope.envs.yielding import GapAcceptance
 from mope.io import atomic_write_text
 from mope.experts.checkpoint import (atomic_torch_save, changed_keys, config_hash, file_sha256, publish_dir,
                                     recover_published, save_policy)
@@ -75,6 +76,11 @@ def check_expert_config(ex: Any) -> None:
             f"(e.g. experts/<backend>/<scenario>/policy.pt); got {demo_policy!r}")
     require(source == "policy" or demo_policy is None, "expert.demonstrations.policy",
             f"is only read with expert.demonstrations.source=policy (source is {source}); set it to null")
+    rule = ex.demonstrations.get("gap_acceptance") or {}
+    require(source == "gap_acceptance" or not rule, "expert.demonstrations.gap_acceptance",
+            f"is only read with expert.demonstrations.source=gap_acceptance (source is {source}); set it to {{}}")
+    if source == "gap_acceptance":
+        GapAcceptance.from_config(to_container(rule))
     only = ex.demonstrations.get("successful_only", False)
     require(isinstance(only, bool), "expert.demonstrations.successful_only", f"got {only!r}; it must be true or false")
     decay = ex.demonstrations.get("bc_decay_updates", 0)
@@ -129,8 +135,8 @@ def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
     if not demos.get("bc_weight"):
         demos.pop("bc_weight", None)  # off: the identity of runs from before the key existed
     for key, off in (("source", "scripted"), ("bc_decay_updates", 0), ("ratio", 0.0), ("policy", None),
-                     ("successful_only", False)):  # defaults: older runs' identity
-        if demos.get(key, off) == off:
+                     ("successful_only", False), ("gap_acceptance", {})):  # defaults: older runs' identity
+        if (demos.get(key) or off) == off:
             demos.pop(key, None)
     if demos.get("policy"):
         demos["policy"] = _file_identity(demos["policy"])
@@ -308,6 +314,8 @@ class ExpertTraining:
         #: RLPD's symmetric sampling: this share of every batch comes from the demonstrations, which
         #: stay in their own buffer for the whole run (0: they are ordinary replay data and age out).
         self.demo_ratio = float(ex.demonstrations.get("ratio", 0.0))
+        self.yield_rule = (GapAcceptance.from_config(to_container(ex.demonstrations.get("gap_acceptance") or {}))
+                           if ex.demonstrations.get("source", "scripted") == "gap_acceptance" else None)
         self.demos: TensorDictBase | None = None
         self.demo_gen: torch.Generator | None = None
 
@@ -349,7 +357,7 @@ class ExpertTraining:
             self.cfg, episodes, self.seed + 10_000_019,
             policy_path={"init_policy": ex.get("init_policy"), "policy": ex.demonstrations.get("policy")}.get(source),
             successful_only=bool(ex.demonstrations.get("successful_only", False)),
-            gap_acceptance=source == "gap_acceptance")
+            gap_acceptance=self.yield_rule)
         kept = stats["kept_episodes"]
         if self.demo_ratio > 0:
             self.demos = demos.select(*BATCH_KEYS)
