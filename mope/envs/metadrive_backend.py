@@ -420,4 +420,3 @@ def _vehicle_route_points(vehicle, road_network, length: float) -> np.ndarray:
                 break
             lanes.append((here[min(index[2], len(here) - 1)], 0.0))
     return lane_points(lanes, length, np.asarray(vehicle.position, dtype=float))
-
