@@ -121,6 +121,7 @@ class DemonstrationsSchema:
     bc_weight: float = 0.0
     source: str = "scripted"
     bc_decay_updates: int = 0
+    bc_scale: str = "fixed"
     ratio: float = 0.0
     policy: Optional[str] = None
     successful_only: bool = False

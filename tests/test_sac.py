@@ -246,9 +246,48 @@ def test_symmetric_demonstration_sampling_and_exact_resume(tmp_path, monkeypatch
                                             "expert.demonstrations.ratio=1.0").expert)
 
 
+def test_bc_scale_q_weighs_the_bc_term_by_the_mean_abs_q():
+    """``bc_scale=q`` (TD3+BC's normalisation): loss_bc is the fixed term times the batch's mean
+    |Q(s, pi(s))|, the very Q of the actor loss; the critics are trained a little first so that
+    |Q| is far from 1 and the test can tell the two scales apart."""
+    from mope.experts.sac import make_optimizer
+
+    cfg = compose(["expert.hidden=[32,32]", "expert.lr.critic=0.01"]).expert
+    spec = Bounded(-1.0, 1.0, shape=(2,))
+    torch.manual_seed(0)
+    actor = make_actor(5, spec, [32, 32])
+    loss, target = make_loss(actor, make_qvalue(5, 2, [32, 32]), spec, cfg)
+    upd = SACUpdater(loss, actor, target, make_optimizer(loss, cfg), "fused")
+    upd.set_demonstrations(torch.rand(200, 5), torch.rand(200, 2) * 2 - 1, weight=0.4, batch_size=64, seed=3, scale="q")
+    b = 64
+    batch = TensorDict(observation=torch.rand(b, 5), action=torch.rand(b, 2) * 2 - 1,
+                       next=TensorDict(observation=torch.rand(b, 5), reward=torch.full((b, 1), 5.0),
+                                       terminated=torch.zeros(b, 1, dtype=torch.bool), batch_size=[b]), batch_size=[b])
+    upd.critic_only = True
+    for _ in range(100):
+        upd.update(batch)
+    upd.critic_only = False
+    state = upd.bc_state()
+    torch.manual_seed(7)
+    q = upd.compute(batch)["q_scale"].detach()
+    fixed = upd._bc_loss().detach()
+    upd.load_bc_state(state)
+    torch.manual_seed(7)
+    out = upd.update(batch)
+    assert float(q) > 3.0  # rewards of 5 per step: |Q| has grown well past 1
+    torch.testing.assert_close(out["loss_bc"], fixed * q)
+    with pytest.raises(ValueError, match="fused"):
+        SACUpdater(loss, actor, target, make_optimizer(loss, cfg), "sacloss").set_demonstrations(
+            torch.rand(4, 5), torch.rand(4, 2), 1.0, 4, 0, scale="q")
+
+
 def test_bc_weight_needs_demonstrations(tmp_path):
     with pytest.raises(ConfigError, match="`expert.demonstrations.bc_weight`"):
         run(toy_cfg(tmp_path, "expert.demonstrations.bc_weight=1.0"))
+    with pytest.raises(ConfigError, match="`expert.demonstrations.bc_scale`"):
+        run(toy_cfg(tmp_path, "expert.demonstrations.bc_scale=abs"))
+    with pytest.raises(ConfigError, match="`expert.demonstrations.bc_scale`"):
+        run(toy_cfg(tmp_path, "expert.demonstrations.bc_scale=q", "expert.update=sacloss"))
 
 
 def test_warm_start_and_critic_pretraining(tmp_path, monkeypatch):

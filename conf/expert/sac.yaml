@@ -64,6 +64,10 @@ demonstrations:
   # Anneal bc_weight linearly to 0 over this many actor updates (after any critic pre-training;
   # 0: a fixed weight).
   bc_decay_updates: 0
+  # fixed: loss_bc as above | q: times the batch's mean |Q(s, pi(s))| (detached), TD3+BC's
+  # normalisation (Fujimoto & Gu 2021), so that bc_weight weighs imitation against the Q term at
+  # any return scale (TD3+BC's alpha = 2.5 is bc_weight = 0.4). Needs update=fused.
+  bc_scale: fixed
   # Share of every batch drawn from the demonstrations, kept in their own buffer for the whole run
   # (RLPD's symmetric sampling: 0.5). 0: the demonstrations are ordinary replay data and age out.
   ratio: 0.0

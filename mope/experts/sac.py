@@ -228,7 +228,7 @@ class FusedSACUpdate:
         loss_actor = (alpha * log_prob - q_new).mean()
         loss_alpha = (-loss.log_alpha * (log_prob.detach() + loss.target_entropy)).mean()
         return {"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "loss_alpha": loss_alpha,
-                "alpha": alpha, "entropy": -log_prob.detach().mean()}
+                "alpha": alpha, "entropy": -log_prob.detach().mean(), "q_scale": q_new.detach().abs().mean()}
 
 
 class SACUpdater:
@@ -254,13 +254,23 @@ class SACUpdater:
         self.critic_only = False
 
     def set_demonstrations(self, observation: torch.Tensor, action: torch.Tensor, weight: float,
-                           batch_size: int, seed: int) -> None:
+                           batch_size: int, seed: int, scale: str = "fixed") -> None:
         """Adds ``weight * ||mean action(s) - a_demo||^2`` on a batch of demonstration pairs to
         every actor loss (``loss_bc``; Nair et al. 2018's behaviour-cloning term), so that what the
         demonstrations show (e.g. braking before a sharp curve) is not lost before the critic
-        has learned its value. Its sampler is a ``torch.Generator`` seeded here (:meth:`bc_state`)."""
+        has learned its value. Its sampler is a ``torch.Generator`` seeded here (:meth:`bc_state`).
+
+        ``scale="q"`` multiplies the term by the batch's mean ``|Q(s, pi(s))|`` (detached): TD3+BC's
+        normalisation (Fujimoto & Gu 2021), so that ``weight`` weighs imitation against the Q term
+        at any return scale (TD3+BC's alpha = 2.5 is ``weight = 0.4``). Needs the fused update path,
+        which returns that scale (``q_scale``)."""
+        if scale not in ("fixed", "q"):
+            raise ValueError(f"scale must be fixed or q, got {scale!r}")
+        if scale == "q" and self.fused is None:
+            raise ValueError("scale='q' needs the fused update path (expert.update=fused)")
         gen = torch.Generator().manual_seed(int(seed))
-        self.bc = {"obs": observation, "act": action, "weight": float(weight), "batch": int(batch_size), "gen": gen}
+        self.bc = {"obs": observation, "act": action, "weight": float(weight), "batch": int(batch_size), "gen": gen,
+                   "scale": scale}
 
     def bc_state(self) -> torch.Tensor | None:
         return None if self.bc is None else self.bc["gen"].get_state()
@@ -292,6 +302,8 @@ class SACUpdater:
         out = self.compute(batch)
         if self.bc is not None and self.bc["weight"] > 0 and not self.critic_only:
             out["loss_bc"] = self._bc_loss()
+            if self.bc["scale"] == "q":
+                out["loss_bc"] = out["loss_bc"] * out["q_scale"]
         keys = ("loss_qvalue",) if self.critic_only else tuple(k for k in out if k.startswith("loss_"))
         total = sum(out[k] for k in keys)
         self.optimizer.zero_grad(set_to_none=True)

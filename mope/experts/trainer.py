@@ -83,6 +83,9 @@ def check_expert_config(ex: Any) -> None:
         GapAcceptance.from_config(to_container(rule))
     only = ex.demonstrations.get("successful_only", False)
     require(isinstance(only, bool), "expert.demonstrations.successful_only", f"got {only!r}; it must be true or false")
+    check_choice(ex.demonstrations.get("bc_scale", "fixed"), ("fixed", "q"), "expert.demonstrations.bc_scale")
+    require(ex.demonstrations.get("bc_scale", "fixed") == "fixed" or ex["update"] == "fused",
+            "expert.demonstrations.bc_scale", "bc_scale=q needs expert.update=fused (the path that returns |Q|)")
     decay = ex.demonstrations.get("bc_decay_updates", 0)
     require(isinstance(decay, int) and not isinstance(decay, bool) and decay >= 0,
             "expert.demonstrations.bc_decay_updates", f"got {decay!r}; it must be an integer >= 0 (0: fixed weight)")
@@ -135,7 +138,7 @@ def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
     if not demos.get("bc_weight"):
         demos.pop("bc_weight", None)  # off: the identity of runs from before the key existed
     for key, off in (("source", "scripted"), ("bc_decay_updates", 0), ("ratio", 0.0), ("policy", None),
-                     ("successful_only", False), ("gap_acceptance", {})):  # defaults: older runs' identity
+                     ("successful_only", False), ("gap_acceptance", {}), ("bc_scale", "fixed")):  # defaults: older runs' identity
         if (demos.get(key) or off) == off:
             demos.pop(key, None)
     if demos.get("policy"):
@@ -373,7 +376,8 @@ class ExpertTraining:
                   f"({kept} of {episodes} episodes kept, success {stats['success']:.2f})")
         if self.bc_weight > 0:
             self.updater.set_demonstrations(demos.get("observation"), demos.get("action"), self.bc_weight,
-                                            int(ex.batch_size), self.seed + 7)
+                                            int(ex.batch_size), self.seed + 7,
+                                            scale=str(ex.demonstrations.get("bc_scale", "fixed")))
             if self.rng_state is not None:
                 self.updater.load_bc_state(self.saved.get("bc_rng"))
 
