@@ -60,6 +60,22 @@ def test_a_vehicle_at_rest_on_the_ego_route_blocks_it():
     assert RULE.conflict(EGO, 5.0, EGO[0], [crossing(1.0, 0.0)])
 
 
+def test_with_a_stop_margin_it_drives_up_to_the_conflict_before_it_brakes():
+    """``stop_margin``: a vehicle at rest across the route 20 m ahead stops the ego only once the
+    crossing lies within its stopping distance plus the margin; 0 keeps the brake-anywhere rule."""
+    rule = GapAcceptance(stop_margin=5.0, stop_decel=3.0)
+    blocker = [crossing(1.0, 0.0)]
+    assert RULE.conflict(EGO, 0.0, EGO[0], blocker)  # margin 0: it waits 20 m before the crossing
+    assert not rule.conflict(EGO, 0.0, EGO[0], blocker)  # at rest: 0 + 5 m < 20 m, it moves up
+    assert not rule.conflict(EGO, 8.0, EGO[0], blocker)  # 8^2 / 6 + 5 = 15.7 m < 20 m
+    assert rule.conflict(EGO, 9.0, EGO[0], blocker)  # 81 / 6 + 5 = 18.5 m: from here on it brakes
+    assert rule.conflict(EGO[14:], 0.0, EGO[14], blocker)  # 6 m before the crossing, at rest
+    t_ego = rule.ego_arrival(9.0, 60)[20]
+    assert rule.conflict(EGO, 9.0, EGO[0], [crossing(9.0 * t_ego, 9.0)])  # a moving conflict too
+    with pytest.raises(ValueError, match="stop_margin"):
+        GapAcceptance(stop_margin=-1.0)
+
+
 def test_bad_parameters_name_the_field():
     with pytest.raises(ValueError, match="time_gap"):
         GapAcceptance(time_gap=0.0)

@@ -43,11 +43,20 @@ class GapAcceptance:
     radius: float = 90.0
     # Braking command while yielding (MetaDrive's acceleration action: -1 full brake, 1 full throttle).
     brake: float = -1.0
+    # Brake only once the nearest conflict point lies within the stopping distance at
+    # ``stop_decel`` (v^2 / 2 stop_decel) plus this many metres, so that the ego drives up to the
+    # crossing and stops before it instead of wherever it sees the conflict (a vehicle at rest
+    # 55 m ahead held it there until the time-out on MetaDrive's roundabout). 0: off, it brakes at
+    # any distance (the rule as session 17 measured it).
+    stop_margin: float = 0.0
+    stop_decel: float = 3.0
 
     def __post_init__(self):
-        for name in ("path_width", "time_gap", "go_speed", "go_accel", "look_ahead", "horizon", "radius"):
+        for name in ("path_width", "time_gap", "go_speed", "go_accel", "look_ahead", "horizon", "radius", "stop_decel"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"GapAcceptance.{name} must be > 0, got {getattr(self, name)}")
+        if not self.stop_margin >= 0:
+            raise ValueError(f"GapAcceptance.stop_margin must be >= 0 (0: off), got {self.stop_margin}")
 
     @classmethod
     def from_config(cls, overrides: Mapping | None, key: str = "expert.demonstrations.gap_acceptance") -> "GapAcceptance":
@@ -95,6 +104,9 @@ class GapAcceptance:
         if not near.any():
             return False
         ego_path, t_ego = ego_path[near], t_ego[near]
+        # Route points are 1 m apart, so a point's index is its distance ahead (m).
+        reach = (max(float(ego_speed), 0.0) ** 2 / (2 * self.stop_decel) + self.stop_margin
+                 if self.stop_margin > 0 else np.inf)
         for path, speed in others:
             if len(path) == 0:
                 continue
@@ -108,7 +120,8 @@ class GapAcceptance:
             v = max(float(speed), 0.0)
             # A vehicle (nearly) at rest occupies its first few metres until it moves.
             t_other = np.where(j <= 4, 0.0, j / max(v, 1e-3))
-            if np.any(np.abs(t_ego[i] - t_other) < self.time_gap) or (v < 0.5 and np.any(j <= 4)):
+            hit = (np.abs(t_ego[i] - t_other) < self.time_gap) | ((v < 0.5) & (j <= 4))
+            if np.any(hit & (i <= reach)):
                 return True
         return False
 
