@@ -361,11 +361,19 @@ def test_bc_to_the_warm_start_actor_annealed(tmp_path, monkeypatch):
         return original_demos(cfg, episodes, seed, policy_path=policy_path, successful_only=successful_only)
 
     monkeypatch.setattr(trainer, "scripted_demonstrations", spy_demos)
+    logged: list[dict] = []
+    original_log = trainer.ExpertTraining.log
+    monkeypatch.setattr(trainer.ExpertTraining, "log",
+                        lambda self, values, step: (logged.append(dict(values)), original_log(self, values, step)))
     run(toy_cfg(tmp_path / "b", *common, "expert.frames=1000", f"expert.init_policy={source}",
                 "expert.critic_pretrain_updates=50", "expert.demonstrations.episodes=5",
                 "expert.demonstrations.source=init_policy", "expert.demonstrations.bc_weight=2.0",
                 "expert.demonstrations.bc_decay_updates=200"))
     assert demo_calls == [str(source)]
+    # The drift from the warm start: none while only the critics learn, some once the actor does.
+    drifts = [v["train/drift_abs"] for v in logged if "train/drift_abs" in v]
+    assert len(drifts) >= 2 and drifts[0] == 0.0 and drifts[-1] > 0.0
+    assert "train/drift_0" in logged[-1] and abs(logged[-1]["train/drift_0"]) <= drifts[-1]
     assert weights[:50] == [2.0] * 50  # the critic phase does not count
     assert weights[150] == pytest.approx(2.0 * (1 - 100 / 200))
     assert all(w == 0.0 for w in weights[250:]) and len(weights) > 300

@@ -321,6 +321,12 @@ class ExpertTraining:
                            if ex.demonstrations.get("source", "scripted") == "gap_acceptance" else None)
         self.demos: TensorDictBase | None = None
         self.demo_gen: torch.Generator | None = None
+        #: With a warm start and demonstrations: a fixed sample of demonstration states and the warm
+        #: start's deterministic actions on them, so every log line says how far the actor has moved
+        #: from where it started (``train/drift_abs``, ``train/drift_<i>``: mean |change| and mean
+        #: signed change of action dimension i).
+        self.drift_obs: torch.Tensor | None = None
+        self.drift_ref: torch.Tensor | None = None
 
     # --- start ----------------------------------------------------------------------------
     def resume(self) -> None:
@@ -374,12 +380,37 @@ class ExpertTraining:
             self.rb.extend(demos)
             print(f"replay buffer seeded with {stats['frames']} {'actor' if by_actor else 'scripted'} frames "
                   f"({kept} of {episodes} episodes kept, success {stats['success']:.2f})")
+        if ex.get("init_policy"):
+            self.set_drift_reference(demos.get("observation"), str(ex.init_policy))
         if self.bc_weight > 0:
             self.updater.set_demonstrations(demos.get("observation"), demos.get("action"), self.bc_weight,
                                             int(ex.batch_size), self.seed + 7,
                                             scale=str(ex.demonstrations.get("bc_scale", "fixed")))
             if self.rng_state is not None:
                 self.updater.load_bc_state(self.saved.get("bc_rng"))
+
+    def set_drift_reference(self, observation: torch.Tensor, init_policy: str, n: int = 2048) -> None:
+        """Keeps ``n`` demonstration states (a seeded draw) and ``init_policy``'s deterministic
+        actions on them (the file, so a resumed run measures from the same start)."""
+        from mope.experts.checkpoint import load_policy
+        from mope.experts.sac import ActorHead
+
+        gen = torch.Generator().manual_seed(self.seed + 13)
+        idx = torch.randperm(observation.shape[0], generator=gen)[:n]
+        self.drift_obs = observation[idx].float()
+        start, _ = load_policy(init_policy)
+        with torch.no_grad():
+            self.drift_ref = ActorHead(start).deterministic_action(self.drift_obs)
+
+    def drift(self) -> dict[str, float]:
+        """How far the actor's deterministic actions have moved from the warm start's (empty
+        without a reference)."""
+        if self.drift_ref is None:
+            return {}
+        with torch.no_grad():
+            d = self.updater.head.deterministic_action(self.drift_obs) - self.drift_ref
+        return {"train/drift_abs": float(d.abs().mean()), **{f"train/drift_{i}": float(d[:, i].mean())
+                                                            for i in range(d.shape[-1])}}
 
     # --- outputs --------------------------------------------------------------------------
     def log(self, values: dict[str, float], step: int) -> None:
@@ -484,6 +515,7 @@ class ExpertTraining:
             stats["train/success"] = sum(s for _, s in self.window) / len(self.window)
         stats["train/fps"] = (self.counters["frames"] - start_frames) / (time.perf_counter() - t0)
         stats["train/episodes"] = self.counters["episodes"]
+        stats.update(self.drift())
         self.log(stats, self.counters["frames"])
         bar.set_postfix({k.split("/")[1]: round(v, 3) for k, v in stats.items()
                          if k in ("train/return", "train/success", "train/alpha", "train/fps")})
