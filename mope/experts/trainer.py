@@ -391,7 +391,9 @@ class ExpertTraining:
 
     def set_drift_reference(self, observation: torch.Tensor, init_policy: str, n: int = 2048) -> None:
         """Keeps ``n`` demonstration states (a seeded draw) and ``init_policy``'s deterministic
-        actions on them (the file, so a resumed run measures from the same start)."""
+        actions on them (read from the file, so a resumed run measures from the same start; a
+        resume rebuilds the demonstrations, and with them this reference, only where the run keeps
+        them: ``bc_weight`` or ``ratio`` > 0)."""
         from mope.experts.checkpoint import load_policy
         from mope.experts.sac import ActorHead
 
