@@ -151,6 +151,7 @@ class ExpertSchema:
     eval: ExpertEvalEverySchema = field(default_factory=ExpertEvalEverySchema)
     init_policy: Optional[str] = None
     critic_pretrain_updates: int = 0
+    critic_pretrain_tau: Optional[float] = None
     demonstrations: DemonstrationsSchema = field(default_factory=DemonstrationsSchema)
     checkpoint_every_frames: int = 10000
     log_every_frames: int = 1000

@@ -300,9 +300,11 @@ def test_warm_start_and_critic_pretraining(tmp_path, monkeypatch):
     start_actor = torch.load(source, weights_only=True)["actor"]
 
     seen: list[tuple[bool, bool, bool]] = []  # (actor unchanged, alpha unchanged, critics changed) per update
+    taus: list[float] = []  # the target critics' Polyak rate of every update
     original_update = SACUpdater.update
 
     def recording_update(self, batch):
+        taus.append(round(1.0 - self.target_updater.eps, 6))
         before = {k: v.clone() for k, v in self.actor.state_dict().items()}
         alpha, q = self.loss.log_alpha.detach().clone(), self.loss.qvalue_network_params.clone()
         out = original_update(self, batch)
@@ -324,7 +326,8 @@ def test_warm_start_and_critic_pretraining(tmp_path, monkeypatch):
 
     monkeypatch.setattr(trainer, "make_collector", spy_collector)
     run(toy_cfg(tmp_path / "b", *common, "expert.frames=1000", f"expert.init_policy={source}",
-                "expert.critic_pretrain_updates=100"))
+                "expert.critic_pretrain_updates=100", "expert.critic_pretrain_tau=0.1"))
+    assert taus[:100] == [0.1] * 100 and set(taus[100:]) == {0.005}  # expert.tau after pre-training
     assert first_weights.pop("random_frames") == 0  # warm-up frames come from the warm-started actor
     assert all(torch.equal(first_weights[k], v) for k, v in start_actor.items())
     assert len(seen) > 150
@@ -333,6 +336,8 @@ def test_warm_start_and_critic_pretraining(tmp_path, monkeypatch):
 
     with pytest.raises(ConfigError, match=r"expert\.init_policy"):
         run(toy_cfg(tmp_path / "c", *common, "expert.init_policy=no/such/policy.pt"))
+    with pytest.raises(ConfigError, match=r"`expert\.critic_pretrain_tau`"):
+        run(toy_cfg(tmp_path / "c", *common, "expert.critic_pretrain_tau=0"))
     with pytest.raises(ConfigError, match=r"expert\.init_policy.*hidden"):
         run(toy_cfg(tmp_path / "d", "expert.hidden=[16]", "expert.eval.episodes=0", f"expert.init_policy={source}"))
 

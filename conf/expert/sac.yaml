@@ -39,6 +39,9 @@ init_policy: null
 # Gradient updates at the start of training that step only the critics (the actor and alpha stay
 # fixed: policy evaluation of the starting actor before it follows Q; 0: off).
 critic_pretrain_updates: 0
+# Target-critic rate (Polyak tau) during those updates, e.g. 0.05 so that the values of long episodes
+# converge before the actor follows them (null: expert.tau throughout).
+critic_pretrain_tau: null
 # Episodes of the backend's scripted driver put in the replay buffer before training (0: none).
 demonstrations:
   episodes: 0

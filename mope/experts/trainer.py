@@ -120,6 +120,9 @@ def check_expert_config(ex: Any) -> None:
     cp = ex.get("critic_pretrain_updates", 0)
     require(isinstance(cp, int) and not isinstance(cp, bool) and cp >= 0, "expert.critic_pretrain_updates",
             f"got {cp!r}; it must be an integer >= 0")
+    pt = ex.get("critic_pretrain_tau")
+    require(pt is None or (isinstance(pt, (int, float)) and not isinstance(pt, bool) and 0 < pt <= 1),
+            "expert.critic_pretrain_tau", f"got {pt!r}; it must be in (0, 1], or null (expert.tau)")
     te = ex.target_entropy
     require(te == "auto" or (isinstance(te, (int, float)) and not isinstance(te, bool)), "expert.target_entropy",
             f"got {te!r}; use auto (-|A|) or a number")
@@ -143,7 +146,7 @@ def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
             demos.pop(key, None)
     if demos.get("policy"):
         demos["policy"] = _file_identity(demos["policy"])
-    for key in ("init_policy", "critic_pretrain_updates", "critic_layer_norm"):  # off: the same identity as before the keys existed
+    for key in ("init_policy", "critic_pretrain_updates", "critic_layer_norm", "critic_pretrain_tau"):  # off: the same identity as before the keys existed
         if not sac.get(key):
             sac.pop(key, None)
     if sac.get("init_policy"):
@@ -312,6 +315,11 @@ class ExpertTraining:
         self.cap = episode_cap(cfg)
         self.eval_env = None
         self.critic_pretrain = int(ex.get("critic_pretrain_updates", 0))
+        #: Target-critic rate while only the critics learn (null: expert.tau). With tau = 0.005 the
+        #: value of a 200-step episode propagates back slowly: the polish runs' |Q| was still rising
+        #: after 40k pre-training updates.
+        pt = ex.get("critic_pretrain_tau")
+        self.taus = (float(ex.tau) if pt is None else float(pt), float(ex.tau))
         self.bc_weight = float(ex.demonstrations.get("bc_weight", 0.0))
         self.bc_decay = int(ex.demonstrations.get("bc_decay_updates", 0))
         #: RLPD's symmetric sampling: this share of every batch comes from the demonstrations, which
@@ -449,9 +457,11 @@ class ExpertTraining:
 
     # --- learning -------------------------------------------------------------------------
     def run_updates(self, n: int) -> None:
-        """``n`` SAC updates (critic only during ``critic_pretrain_updates``; the BC weight decays)."""
+        """``n`` SAC updates (critic only during ``critic_pretrain_updates``, with target rate
+        ``critic_pretrain_tau``; the BC weight decays)."""
         for _ in range(n):
             self.updater.critic_only = self.counters["updates"] < self.critic_pretrain
+            self.updater.target_updater.eps = 1.0 - self.taus[0 if self.updater.critic_only else 1]
             if self.updater.bc is not None and self.bc_decay > 0:
                 done = max(0, self.counters["updates"] - self.critic_pretrain)
                 self.updater.bc["weight"] = self.bc_weight * max(0.0, 1.0 - done / self.bc_decay)
