@@ -21,6 +21,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py oracle-route <MoPE run folder> <task> <scenario> <expert index|gate|sticky> [override ...]
     # a test-time policy option on a finished run: its row's episodes (or the validation block), beside the record
     python scripts/diagnose.py reroute <MoPE run folder> <task> <test|validation> <episodes> policy.route_threshold=0.2
+    # who hit whom on highway-env: every crash of an expert (or the scripted driver) on held-out episodes (simulator)
+    python scripts/diagnose.py crashes experts/highway/roundabout/policy.pt roundabout 50
     # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
     python scripts/diagnose.py ewc-floor runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000/seed=0 1e4:0.01
 
@@ -457,7 +459,59 @@ def reroute(run: str, task: str, block: str, episodes: str, *overrides: str) -> 
         print(line, flush=True)
 
 
-COMMANDS = {"imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
+def crashes(driver: str, scenario: str, episodes: str, *overrides: str) -> None:
+    """Who hit whom: ``driver`` (a policy.pt, or ``gap_acceptance`` / ``scripted`` for the scripted
+    driver) plays ``episodes`` held-out highway-env episodes of ``scenario``; for every crash, the
+    other vehicle's offset in the ego's frame (rear: behind the ego's centre), both speeds, and
+    whether that vehicle was on the ego's lane segment one second (policy steps) before. Prints a
+    line per crash and the counts."""
+    import numpy as np
+
+    from mope.envs.factory import make_gym_env
+    from mope.envs.scenarios import scenario_from_config
+    from mope.envs.yielding import GapAcceptance
+    from mope.experts.labelers import Labeler
+
+    cfg = compose(["env=highway", f"scenario={scenario}", *overrides])
+    spec = scenario_from_config(cfg)
+    env_cfg = {k: v for k, v in cfg.env.items() if k != "backend"}
+    expert = None if driver in ("gap_acceptance", "scripted") else Labeler(driver)
+    rule = GapAcceptance() if driver == "gap_acceptance" else None
+    env = make_gym_env(spec, backend="highway", split="eval", env_cfg=env_cfg)
+    kinds: dict[str, int] = {}
+    wins = 0
+    for i in range(int(episodes)):
+        seed = spec.eval_seeds.start + i
+        obs, info = env.reset(seed=seed, options={"scenario_seed": seed})
+        u = env.unwrapped
+        lanes: list[dict] = []  # per step: vehicle id -> lane index
+        for _ in range(spec.horizon):
+            o = np.asarray(obs, dtype=np.float32)[None]
+            a = expert.act(o, [0])[0] if expert is not None else u.scripted_action(gap_acceptance=rule)
+            lanes.append({id(v): v.lane_index for v in u.core.road.vehicles})
+            obs, _, terminated, truncated, info = env.step(a)
+            if terminated or truncated:
+                break
+        wins += bool(info.get("success"))
+        if not info.get("crash"):
+            continue
+        ego = u.ego
+        others = [v for v in u.core.road.vehicles if v is not ego and v.crashed] or \
+            sorted((v for v in u.core.road.vehicles if v is not ego), key=lambda v: np.linalg.norm(v.position - ego.position))[:1]
+        for v in others:
+            d = v.position - ego.position
+            lon = float(d @ np.array([np.cos(ego.heading), np.sin(ego.heading)]))
+            before = lanes[max(len(lanes) - 1 - int(round(1.0 / u.dt)), 0)]
+            same = before.get(id(v)) == before.get(id(ego))
+            kind = ("rear" if lon < 0 else "front") + (", same segment 1 s before" if same else ", other segment 1 s before")
+            kinds[kind] = kinds.get(kind, 0) + 1
+            print(f"seed {seed}: {kind}: offset {lon:+.1f} m, ego {ego.speed:.1f} m/s on {ego.lane_index}, "
+                  f"other {v.speed:.1f} m/s on {v.lane_index}", flush=True)
+    env.close()
+    print(f"{driver} on highway-env {scenario}, {episodes} held-out episodes: success {wins}; crashes by kind {kinds}", flush=True)
+
+
+COMMANDS = {"crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
             "ewc-anatomy": ewc_anatomy,
             "ewc-floor": ewc_floor}
 
