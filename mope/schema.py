@@ -122,6 +122,7 @@ class DemonstrationsSchema:
     source: str = "scripted"
     bc_decay_updates: int = 0
     bc_scale: str = "fixed"
+    bc_target: str = "demonstrator"
     ratio: float = 0.0
     policy: Optional[str] = None
     successful_only: bool = False

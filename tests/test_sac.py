@@ -386,6 +386,47 @@ def test_bc_to_the_warm_start_actor_annealed(tmp_path, monkeypatch):
         run(toy_cfg(tmp_path / "c", *common, "expert.demonstrations.episodes=5", "expert.demonstrations.source=init_policy"))
 
 
+def test_bc_target_init_policy_labels_the_demonstrations_with_the_warm_start(tmp_path, monkeypatch):
+    """``demonstrations.bc_target=init_policy``: another actor drives the demonstrations (they stay
+    replay data), and the BC term's labels on those states are the warm start's deterministic
+    actions, not the demonstrator's; the default labels them with the demonstrator's actions."""
+    from mope.experts.checkpoint import load_policy
+    from mope.experts.sac import ActorHead
+
+    common = ["expert.hidden=[32,32]", "expert.batch_size=64", "expert.eval.episodes=0",
+              "expert.checkpoint_every_frames=1000"]
+    run(toy_cfg(tmp_path / "a", *common, "expert.frames=1000"))
+    run(toy_cfg(tmp_path / "d", *common, "expert.frames=1000", "seed=1"))
+    warm, demonstrator = tmp_path / "a" / "expert" / "policy.pt", tmp_path / "d" / "expert" / "policy.pt"
+    pairs: list[tuple[torch.Tensor, torch.Tensor]] = []
+    original = SACUpdater.set_demonstrations
+
+    def spy(self, observation, action, *args, **kwargs):
+        pairs.append((observation.clone(), action.clone()))
+        return original(self, observation, action, *args, **kwargs)
+
+    monkeypatch.setattr(SACUpdater, "set_demonstrations", spy)
+
+    def actions(path, obs):
+        with torch.no_grad():
+            return ActorHead(load_policy(str(path))[0]).deterministic_action(obs.float())
+
+    for out, target, label in (("b", "init_policy", warm), ("c", "demonstrator", demonstrator)):
+        run(toy_cfg(tmp_path / out, *common, "expert.frames=600", f"expert.init_policy={warm}",
+                    "expert.demonstrations.episodes=5", "expert.demonstrations.source=policy",
+                    f"expert.demonstrations.policy={demonstrator}", "expert.demonstrations.bc_weight=1.0",
+                    f"expert.demonstrations.bc_target={target}"))
+        obs, act = pairs[-1]
+        assert torch.allclose(act, actions(label, obs), atol=1e-5), target
+    # the two actors differ on these states, so the check above tells the labels apart
+    assert (actions(warm, obs) - actions(demonstrator, obs)).abs().mean() > 1e-2
+    with pytest.raises(ConfigError, match=r"`expert\.demonstrations\.bc_target`"):
+        run(toy_cfg(tmp_path / "e", *common, "expert.demonstrations.episodes=5", "expert.demonstrations.bc_weight=1.0",
+                    "expert.demonstrations.bc_target=init_policy"))
+    with pytest.raises(ConfigError, match=r"`expert\.demonstrations\.bc_target`"):
+        run(toy_cfg(tmp_path / "f", *common, "expert.demonstrations.bc_target=self"))
+
+
 def test_successful_only_keeps_exactly_the_arriving_episodes(tmp_path):
     """``demonstrations.successful_only``: the filtered data are the successful episodes of the same
     drive, whole and in order (a one-step horizon makes about half of the toy's starts unreachable)."""

@@ -71,6 +71,12 @@ demonstrations:
   # normalisation (Fujimoto & Gu 2021), so that bc_weight weighs imitation against the Q term at
   # any return scale (TD3+BC's alpha = 2.5 is bc_weight = 0.4). Needs update=fused.
   bc_scale: fixed
+  # What the BC term pulls the actor to on the demonstration states: demonstrator (the
+  # demonstrations' own actions) | init_policy (the warm start's deterministic actions there: an
+  # anchor to where the actor started, while the demonstrations stay replay data). Session 20: a
+  # warm-started intersection expert's steering differs from the gap-acceptance driver's by +0.19 on
+  # average on the driver's states, so anchoring it to the demonstrator moved it off its own driving.
+  bc_target: demonstrator
   # Share of every batch drawn from the demonstrations, kept in their own buffer for the whole run
   # (RLPD's symmetric sampling: 0.5). 0: the demonstrations are ordinary replay data and age out.
   ratio: 0.0

@@ -86,6 +86,11 @@ def check_expert_config(ex: Any) -> None:
     check_choice(ex.demonstrations.get("bc_scale", "fixed"), ("fixed", "q"), "expert.demonstrations.bc_scale")
     require(ex.demonstrations.get("bc_scale", "fixed") == "fixed" or ex["update"] == "fused",
             "expert.demonstrations.bc_scale", "bc_scale=q needs expert.update=fused (the path that returns |Q|)")
+    target = ex.demonstrations.get("bc_target", "demonstrator")
+    check_choice(target, ("demonstrator", "init_policy"), "expert.demonstrations.bc_target")
+    require(target == "demonstrator" or (bc and ex.get("init_policy")), "expert.demonstrations.bc_target",
+            "bc_target=init_policy anchors the actor to the warm start's own actions on the demonstration states; "
+            "it needs expert.init_policy (a policy.pt) and expert.demonstrations.bc_weight > 0")
     decay = ex.demonstrations.get("bc_decay_updates", 0)
     require(isinstance(decay, int) and not isinstance(decay, bool) and decay >= 0,
             "expert.demonstrations.bc_decay_updates", f"got {decay!r}; it must be an integer >= 0 (0: fixed weight)")
@@ -141,7 +146,8 @@ def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
     if not demos.get("bc_weight"):
         demos.pop("bc_weight", None)  # off: the identity of runs from before the key existed
     for key, off in (("source", "scripted"), ("bc_decay_updates", 0), ("ratio", 0.0), ("policy", None),
-                     ("successful_only", False), ("gap_acceptance", {}), ("bc_scale", "fixed")):  # defaults: older runs' identity
+                     ("successful_only", False), ("gap_acceptance", {}), ("bc_scale", "fixed"),
+                     ("bc_target", "demonstrator")):  # defaults: older runs' identity
         if (demos.get(key) or off) == off:
             demos.pop(key, None)
     if demos.get("policy"):
@@ -391,26 +397,35 @@ class ExpertTraining:
         if ex.get("init_policy"):
             self.set_drift_reference(demos.get("observation"), str(ex.init_policy))
         if self.bc_weight > 0:
-            self.updater.set_demonstrations(demos.get("observation"), demos.get("action"), self.bc_weight,
+            labels = demos.get("action")
+            if ex.demonstrations.get("bc_target", "demonstrator") == "init_policy":
+                labels = self.warm_start_actions(demos.get("observation"), str(ex.init_policy))
+            self.updater.set_demonstrations(demos.get("observation"), labels, self.bc_weight,
                                             int(ex.batch_size), self.seed + 7,
                                             scale=str(ex.demonstrations.get("bc_scale", "fixed")))
             if self.rng_state is not None:
                 self.updater.load_bc_state(self.saved.get("bc_rng"))
+
+    @staticmethod
+    def warm_start_actions(observation: torch.Tensor, init_policy: str) -> torch.Tensor:
+        """``init_policy``'s deterministic actions on ``observation`` (read from the file, so that a
+        resumed run gets the same ones)."""
+        from mope.experts.checkpoint import load_policy
+        from mope.experts.sac import ActorHead
+
+        start, _ = load_policy(init_policy)
+        with torch.no_grad():
+            return ActorHead(start).deterministic_action(observation.float())
 
     def set_drift_reference(self, observation: torch.Tensor, init_policy: str, n: int = 2048) -> None:
         """Keeps ``n`` demonstration states (a seeded draw) and ``init_policy``'s deterministic
         actions on them (read from the file, so a resumed run measures from the same start; a
         resume rebuilds the demonstrations, and with them this reference, only where the run keeps
         them: ``bc_weight`` or ``ratio`` > 0)."""
-        from mope.experts.checkpoint import load_policy
-        from mope.experts.sac import ActorHead
-
         gen = torch.Generator().manual_seed(self.seed + 13)
         idx = torch.randperm(observation.shape[0], generator=gen)[:n]
         self.drift_obs = observation[idx].float()
-        start, _ = load_policy(init_policy)
-        with torch.no_grad():
-            self.drift_ref = ActorHead(start).deterministic_action(self.drift_obs)
+        self.drift_ref = self.warm_start_actions(self.drift_obs, init_policy)
 
     def drift(self) -> dict[str, float]:
         """How far the actor's deterministic actions have moved from the warm start's (empty
