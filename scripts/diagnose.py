@@ -23,8 +23,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py reroute <MoPE run folder> <task> <test|validation> <episodes> policy.route_threshold=0.2
     # who hit whom on highway-env: every crash of an expert (or the scripted driver) on held-out episodes (simulator)
     python scripts/diagnose.py crashes experts/highway/roundabout/policy.pt roundabout 50
-    # how far a warm start (and its snapshots) is from the gap-acceptance demonstrator its BC term pulls it to (simulator)
-    python scripts/diagnose.py anchor intersection 40 experts/metadrive/intersection/policy.pt <snapshot.pt ...>
+    # how far actors are from a driver on its own states (the gap-acceptance demonstrator, or a policy.pt) (simulator)
+    python scripts/diagnose.py anchor intersection gap_acceptance 40 experts/metadrive/intersection/policy.pt <snapshot.pt ...>
     # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
     python scripts/diagnose.py ewc-floor runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000/seed=0 1e4:0.01
 
@@ -513,22 +513,25 @@ def crashes(driver: str, scenario: str, episodes: str, *overrides: str) -> None:
     print(f"{driver} on highway-env {scenario}, {episodes} held-out episodes: success {wins}; crashes by kind {kinds}", flush=True)
 
 
-def anchor(scenario: str, episodes: str, *policies: str) -> None:
-    """How far actors are from the gap-acceptance demonstrator their BC term pulls them to: the
-    demonstrator drives ``episodes`` successful train episodes of MetaDrive ``scenario`` (the
-    expert trainer's demonstration seeds for seed 0); per policy.pt, the mean signed difference
-    (actor − demonstrator) of each action dimension on those states, the mean |difference| and the
-    raw BC error (mean squared difference summed over dimensions, as ``loss_bc`` before its weight)."""
+def anchor(scenario: str, driver: str, episodes: str, *policies: str) -> None:
+    """How far actors are from a driver on the driver's own states: ``driver`` (``gap_acceptance``,
+    the demonstrator a BC term pulls to, or a policy.pt, e.g. the warm start, whose deterministic
+    actor drives) drives ``episodes`` train episodes of MetaDrive ``scenario`` (the expert trainer's
+    demonstration seeds for seed 0; the successful ones are kept); per policy.pt, the mean signed
+    difference (actor − driver) of each action dimension on those states, the mean |difference| and
+    the raw BC error (mean squared difference summed over dimensions, as ``loss_bc`` before its weight)."""
     from mope.experts.checkpoint import load_policy
     from mope.experts.demos import scripted_demonstrations
     from mope.experts.sac import ExpertPolicy
     from mope.envs.yielding import GapAcceptance
 
     cfg = compose(["env=metadrive", f"scenario={scenario}"])
+    scripted = driver == "gap_acceptance"
     demos, stats = scripted_demonstrations(cfg, int(episodes), 0 + 10_000_019, successful_only=True,
-                                           gap_acceptance=GapAcceptance())
+                                           policy_path=None if scripted else driver,
+                                           gap_acceptance=GapAcceptance() if scripted else None)
     obs, act = demos.get("observation"), demos.get("action")
-    print(f"gap_acceptance demonstrations: {stats['frames']} states of {stats['kept_episodes']} successful episodes "
+    print(f"{driver} demonstrations: {stats['frames']} states of {stats['kept_episodes']} successful episodes "
           f"(of {episodes}, success {stats['success']:.2f})", flush=True)
     for path in policies:
         net = ExpertPolicy(load_policy(path)[0], noise_std=0.0).eval()
