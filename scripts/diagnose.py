@@ -21,6 +21,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py oracle-route <MoPE run folder> <task> <scenario> <expert index|gate|sticky> [override ...]
     # a test-time policy option on a finished run: its row's episodes (or the validation block), beside the record
     python scripts/diagnose.py reroute <MoPE run folder> <task> <test|validation> <episodes> policy.route_threshold=0.2
+    # how fragile is a driver? a MetaDrive policy.pt on held-out episodes with constant action offsets (steer:accel; simulator)
+    python scripts/diagnose.py bias experts/metadrive/intersection/policy.pt intersection 10 0:0 -0.03:0.04 0:0.1
     # who hit whom on highway-env: every crash of an expert (or the scripted driver) on held-out episodes (simulator)
     python scripts/diagnose.py crashes experts/highway/roundabout/policy.pt roundabout 50
     # how far actors are from a driver on its own states (the gap-acceptance demonstrator, or a policy.pt) (simulator)
@@ -543,7 +545,40 @@ def anchor(scenario: str, driver: str, episodes: str, *policies: str) -> None:
               flush=True)
 
 
-COMMANDS = {"anchor": anchor, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
+def bias(policy: str, scenario: str, episodes: str, *offsets: str) -> None:
+    """How fragile a driver is: ``policy`` (a policy.pt's deterministic actor) plays the first
+    ``episodes`` held-out MetaDrive episodes of ``scenario`` with a constant offset added to its
+    actions (each ``steer:accel``, e.g. ``0:0`` ``-0.03:0.04``; clipped to [-1, 1]). Prints the
+    success and out-of-road counts per offset."""
+    import numpy as np
+
+    from mope.envs.factory import make_gym_env
+    from mope.envs.scenarios import scenario_from_config
+    from mope.experts.labelers import Labeler
+
+    cfg = compose(["env=metadrive", f"scenario={scenario}"])
+    spec = scenario_from_config(cfg)
+    env_cfg = {k: v for k, v in cfg.env.items() if k != "backend"}
+    actor = Labeler(policy)
+    env = make_gym_env(spec, backend="metadrive", split="eval", env_cfg=env_cfg)
+    for spec_offset in offsets:
+        offset = np.array([float(x) for x in spec_offset.split(":")], dtype=np.float32)
+        wins = off_road = 0
+        for i in range(int(episodes)):
+            seed = spec.eval_seeds.start + i
+            obs, info = env.reset(seed=seed, options={"scenario_seed": seed})
+            for _ in range(spec.horizon):
+                a = np.clip(actor.act(np.asarray(obs, dtype=np.float32)[None], [0])[0] + offset, -1.0, 1.0)
+                obs, _, terminated, truncated, info = env.step(a)
+                if terminated or truncated:
+                    break
+            wins += bool(info.get("success"))
+            off_road += bool(info.get("out_of_road"))
+        print(f"{policy} on {scenario}, offset {spec_offset}: success {wins}/{episodes}, out of road {off_road}", flush=True)
+    env.close()
+
+
+COMMANDS = {"anchor": anchor, "bias": bias, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
             "ewc-anatomy": ewc_anatomy,
             "ewc-floor": ewc_floor}
 
