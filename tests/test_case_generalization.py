@@ -72,10 +72,16 @@ def test_labels_are_the_labelers_mean_action_and_rows_are_the_visited_states(urb
     assert torch.equal(w["observation"][w["source"] == POLICY_STATE], torch.as_tensor(fail.observations))
     assert torch.equal(w["observation"][w["source"] == LABELER_STATE], torch.as_tensor(drive.observations))
     assert torch.equal(w["seed"], torch.full((10,), 3))
-    # Exactly the labeler's deterministic action and its pre-tanh Gaussian on those states.
-    with torch.no_grad():
-        _, mean, loc, scale = ExpertPolicy(load_policy(urban_labeler)[0], 0.0)(w["observation"])
-    assert torch.equal(w["action"], mean) and torch.equal(w["action_loc"], loc) and torch.equal(w["action_scale"], scale)
+    # Exactly the labeler's deterministic action and its pre-tanh Gaussian on those states. Each
+    # episode is labelled as one batch, and the expected values are computed on the same batches:
+    # a matmul's last bits may depend on the batch size on some CPUs.
+    net = ExpertPolicy(load_policy(urban_labeler)[0], 0.0)
+    for source, episode in ((POLICY_STATE, fail), (LABELER_STATE, drive)):
+        rows = w["source"] == source
+        with torch.no_grad():
+            _, mean, loc, scale = net(torch.as_tensor(episode.observations))
+        assert torch.equal(w["action"][rows], mean) and torch.equal(w["action_loc"][rows], loc)
+        assert torch.equal(w["action_scale"][rows], scale)
     assert torch.all(w["action"].abs() <= 1)
     # A window keeps the last states of a failure episode only.
     w3 = aggregate([fail], [drive], labeler, window=3)
