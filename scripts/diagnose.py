@@ -525,11 +525,12 @@ def anchor(scenario: str, driver: str, episodes: str, *policies: str) -> None:
     from mope.experts.checkpoint import load_policy
     from mope.experts.demos import scripted_demonstrations
     from mope.experts.sac import ExpertPolicy
+    from mope.experts.trainer import DEMO_SEED_OFFSET
     from mope.envs.yielding import GapAcceptance
 
     cfg = compose(["env=metadrive", f"scenario={scenario}"])
     scripted = driver == "gap_acceptance"
-    demos, stats = scripted_demonstrations(cfg, int(episodes), 0 + 10_000_019, successful_only=True,
+    demos, stats = scripted_demonstrations(cfg, int(episodes), DEMO_SEED_OFFSET, successful_only=True,
                                            policy_path=None if scripted else driver,
                                            gap_acceptance=GapAcceptance() if scripted else None)
     obs, act = demos.get("observation"), demos.get("action")
@@ -540,7 +541,7 @@ def anchor(scenario: str, driver: str, episodes: str, *policies: str) -> None:
         with torch.no_grad():
             mean = net(obs)[1]
         d = mean - act
-        print(f"{path}: actor - demonstrator per dimension {[round(float(x), 3) for x in d.mean(0)]}, "
+        print(f"{path}: actor - driver per dimension {[round(float(x), 3) for x in d.mean(0)]}, "
               f"mean |.| {[round(float(x), 3) for x in d.abs().mean(0)]}, raw BC error {float(d.pow(2).sum(-1).mean()):.4f}",
               flush=True)
 

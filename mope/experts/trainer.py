@@ -48,6 +48,10 @@ STATE_FILE = "state.pt"
 
 
 # ----------------------------------------------------------------------------------------- config
+#: The demonstration episodes of a run with seed k are driven from scenario seed k + this offset (far
+#: from the train and held-out seeds' own use), so a resume and `scripts/diagnose.py anchor` rebuild them.
+DEMO_SEED_OFFSET = 10_000_019
+
 def check_expert_config(ex: Any) -> None:
     """Validates the ``expert`` node; raises :class:`ConfigError` naming the offending key."""
 
@@ -377,7 +381,7 @@ class ExpertTraining:
         source = ex.demonstrations.get("source", "scripted")
         by_actor = source not in ("scripted", "gap_acceptance")
         demos, stats = scripted_demonstrations(
-            self.cfg, episodes, self.seed + 10_000_019,
+            self.cfg, episodes, self.seed + DEMO_SEED_OFFSET,
             policy_path={"init_policy": ex.get("init_policy"), "policy": ex.demonstrations.get("policy")}.get(source),
             successful_only=bool(ex.demonstrations.get("successful_only", False)),
             gap_acceptance=self.yield_rule)
