@@ -153,6 +153,8 @@ class ExpertSchema:
     init_policy: Optional[str] = None
     critic_pretrain_updates: int = 0
     critic_pretrain_tau: Optional[float] = None
+    # {std, bias_std}: numbers or one per action dimension (checked by the trainer).
+    actuator_noise: Dict[str, Any] = field(default_factory=lambda: {"std": 0.0, "bias_std": 0.0})
     demonstrations: DemonstrationsSchema = field(default_factory=DemonstrationsSchema)
     checkpoint_every_frames: int = 10000
     log_every_frames: int = 1000

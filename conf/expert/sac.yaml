@@ -42,6 +42,13 @@ critic_pretrain_updates: 0
 # Target-critic rate (Polyak tau) during those updates, e.g. 0.05 so that the values of long episodes
 # converge before the actor follows them (null: expert.tau throughout).
 critic_pretrain_tau: null
+# Actuator noise in the collector's envs only (mope/envs/actuator.py): the env executes
+# clip(action + bias + std * N(0, 1)), with bias ~ N(0, bias_std^2) redrawn every episode, while the
+# replay buffer keeps the commanded action, so the actor learns commands that still succeed when
+# perturbed (driving with margin). Numbers, or one per action dimension ([steering, acceleration]).
+# Evaluation and dataset collection drive clean actuators. 0 / 0: off. Session 20: a +0.03 steering
+# offset took the MetaDrive intersection expert from 9 / 10 to 5 / 10 held-out episodes.
+actuator_noise: {std: 0.0, bias_std: 0.0}
 # Episodes of the backend's scripted driver put in the replay buffer before training (0: none).
 demonstrations:
   episodes: 0

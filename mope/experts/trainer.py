@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 
 from mope.config import ConfigError, check_choice, require, to_container
@@ -51,6 +51,8 @@ STATE_FILE = "state.pt"
 #: The demonstration episodes of a run with seed k are driven from scenario seed k + this offset (far
 #: from the train and held-out seeds' own use), so a resume and `scripts/diagnose.py anchor` rebuild them.
 DEMO_SEED_OFFSET = 10_000_019
+#: The actuator-noise generator of a collector env with seed k is seeded with k + this offset.
+ACTUATOR_SEED_OFFSET = 20_000_003
 
 def check_expert_config(ex: Any) -> None:
     """Validates the ``expert`` node; raises :class:`ConfigError` naming the offending key."""
@@ -105,6 +107,14 @@ def check_expert_config(ex: Any) -> None:
             "expert.demonstrations.ratio", f"got {ratio!r}; it must be a number in [0, 1) (RLPD's symmetric sampling: 0.5)")
     require(not ratio or ex.demonstrations.episodes > 0, "expert.demonstrations.ratio",
             "a demonstration share of the batch needs demonstrations: set expert.demonstrations.episodes > 0")
+    noise = ex.get("actuator_noise") or {}
+    unknown = sorted(set(noise) - {"std", "bias_std"})
+    require(not unknown, "expert.actuator_noise", f"unknown field(s) {unknown}; it takes std and bias_std")
+    for field_ in ("std", "bias_std"):
+        v = noise.get(field_, 0.0)
+        values = list(v) if isinstance(v, (list, tuple)) or OmegaConf.is_list(v) else [v]
+        require(len(values) > 0 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x >= 0 for x in values),
+                f"expert.actuator_noise.{field_}", f"got {v!r}; give a number >= 0 or one per action dimension (0: off)")
     ln = ex.get("critic_layer_norm", False)
     require(isinstance(ln, bool), "expert.critic_layer_norm", f"got {ln!r}; it must be true or false")
     require(ex.frames >= ex.warmup_frames, "expert.frames",
@@ -156,12 +166,24 @@ def expert_identity(cfg: DictConfig, scenario: str | None = None) -> dict:
             demos.pop(key, None)
     if demos.get("policy"):
         demos["policy"] = _file_identity(demos["policy"])
+    if not actuator_noise_on(sac.get("actuator_noise")):
+        sac.pop("actuator_noise", None)  # off: the identity of runs from before the key existed
     for key in ("init_policy", "critic_pretrain_updates", "critic_layer_norm", "critic_pretrain_tau"):  # off: the same identity as before the keys existed
         if not sac.get(key):
             sac.pop(key, None)
     if sac.get("init_policy"):
         sac["init_policy"] = _file_identity(sac["init_policy"])
     return {"scenario": scenario or cfg.scenario, "task": task_identity(cfg, scenario), "sac": sac, "seed": int(cfg.seed)}
+
+
+def actuator_noise_on(noise: Any) -> bool:
+    """Whether ``expert.actuator_noise`` perturbs anything (some std or bias_std above 0)."""
+    if not noise:
+        return False
+    values = []
+    for v in (noise.get("std", 0.0), noise.get("bias_std", 0.0)):
+        values += list(v) if isinstance(v, (list, tuple)) or OmegaConf.is_list(v) else [v]
+    return any(float(x) > 0 for x in values)
 
 
 def _file_identity(path: str) -> dict:
@@ -228,10 +250,24 @@ def make_collector(cfg: DictConfig, policy, total_frames: int, random_frames: in
     ex = cfg.expert
     kw = dict(frames_per_batch=int(ex.frames_per_batch), total_frames=int(total_frames),
               init_random_frames=int(random_frames), auto_register_policy_transforms=False)
-    if int(ex.num_workers) == 1:
-        return Collector(make_expert_env_factory(cfg, "train", seed), policy, **kw)
-    factories = [make_expert_env_factory(cfg, "train", seed + 7919 * i) for i in range(int(ex.num_workers))]
+    factories = [train_env_factory(cfg, seed + 7919 * i) for i in range(int(ex.num_workers))]
+    if len(factories) == 1:
+        return Collector(factories[0], policy, **kw)
     return MultiSyncCollector(factories, policy, **kw)
+
+
+def train_env_factory(cfg: DictConfig, seed: int):
+    """The collector's env factory: the train env, through :class:`~mope.envs.actuator.ActuatorNoise`
+    when ``expert.actuator_noise`` is on (its generator seeded from ``seed``)."""
+    factory = make_expert_env_factory(cfg, "train", seed)
+    noise = cfg.expert.get("actuator_noise")
+    if not actuator_noise_on(noise):
+        return factory
+    from mope.envs.actuator import ActuatorNoiseFactory
+
+    noise = to_container(noise)
+    return ActuatorNoiseFactory(factory, std=noise.get("std", 0.0), bias_std=noise.get("bias_std", 0.0),
+                                seed=seed + ACTUATOR_SEED_OFFSET)
 
 
 def env_specs(cfg: DictConfig) -> tuple[int, Any]:
