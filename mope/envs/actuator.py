@@ -61,7 +61,7 @@ class ActuatorNoise(Transform):
     def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
         noise = self._draw(self.std).to(action.device, action.dtype)
         executed = action + self.bias.to(action.device, action.dtype) + noise
-        return torch.maximum(torch.minimum(executed, self.high.to(action.device)), self.low.to(action.device))
+        return torch.clamp(executed, self.low.to(action.device), self.high.to(action.device))
 
 
 @dataclass

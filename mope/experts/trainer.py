@@ -112,7 +112,7 @@ def check_expert_config(ex: Any) -> None:
     require(not unknown, "expert.actuator_noise", f"unknown field(s) {unknown}; it takes std and bias_std")
     for field_ in ("std", "bias_std"):
         v = noise.get(field_, 0.0)
-        values = list(v) if isinstance(v, (list, tuple)) or OmegaConf.is_list(v) else [v]
+        values = _noise_values(v)
         require(len(values) > 0 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x >= 0 for x in values),
                 f"expert.actuator_noise.{field_}", f"got {v!r}; give a number >= 0 or one per action dimension (0: off)")
     ln = ex.get("critic_layer_norm", False)
@@ -180,10 +180,12 @@ def actuator_noise_on(noise: Any) -> bool:
     """Whether ``expert.actuator_noise`` perturbs anything (some std or bias_std above 0)."""
     if not noise:
         return False
-    values = []
-    for v in (noise.get("std", 0.0), noise.get("bias_std", 0.0)):
-        values += list(v) if isinstance(v, (list, tuple)) or OmegaConf.is_list(v) else [v]
-    return any(float(x) > 0 for x in values)
+    return any(float(x) > 0 for k in ("std", "bias_std") for x in _noise_values(noise.get(k, 0.0)))
+
+
+def _noise_values(v: Any) -> list:
+    """An ``expert.actuator_noise`` field as a list: one number, or one per action dimension."""
+    return list(v) if isinstance(v, (list, tuple)) or OmegaConf.is_list(v) else [v]
 
 
 def _file_identity(path: str) -> dict:
