@@ -190,9 +190,10 @@ def output_dir(cfg: DictConfig, run_dir: Path) -> Path:
 #: the code did before them: left out of the identity at that value, so those folders still resume
 #: (and a run with another value is a new run). ``policy.gate_structure`` arrived in session 12 (the
 #: softmax gate is what came before), ``policy.route_threshold`` in session 13, ``continual.trained_from``
-#: in session 14.
+#: in session 14, ``method.scale_steps`` (joint) in session 23.
 LATER_KEYS: dict[str, dict[str, Any]] = {
     "continual": {"ema_decay": None, "trained_from": None},
+    "method": {"scale_steps": False},
     "policy": {"gate_structure": "softmax", "route_threshold": None},
 }
 
@@ -207,7 +208,7 @@ def learner_identity(cfg: DictConfig) -> dict[str, Any]:
     ``method``, ``policy``, ``replay`` and ``continual`` (without ``out_dir`` and ``progress``, which
     do not change results, nor the :data:`LATER_KEYS` at their earlier behaviour)."""
     continual = {k: v for k, v in to_container(cfg.continual).items() if k not in ("out_dir", "progress")}
-    return {"method": to_container(cfg.method), "policy": _without_later_keys("policy", to_container(cfg.policy)),
+    return {"method": _without_later_keys("method", to_container(cfg.method)), "policy": _without_later_keys("policy", to_container(cfg.policy)),
             "replay": to_container(cfg.replay), "continual": _without_later_keys("continual", continual)}
 
 

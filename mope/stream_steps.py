@@ -254,7 +254,7 @@ def learn_task(cfg: DictConfig, t: int, data: TensorDict, policy: nn.Module, met
             except TrainingError as err:
                 raise TrainingError(f"task {t}: {err}") from err
 
-        stats = fit(source, int(c.steps_per_task), 0)
+        stats = fit(source, method.task_steps(t, int(c.steps_per_task)), 0)
         if aggregate is not None:
             rounds, added = [], []
             for k in range(int(c.dagger.rounds)):

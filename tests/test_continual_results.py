@@ -258,3 +258,18 @@ def test_owl_records_the_head_that_drove_each_episode_and_the_report_tables_it(t
     bandit = [r for r in rows if r["method"] == "owl"]
     assert len(bandit) == 2 and all(0.0 <= float(r["own_head_share"]) <= 1.0 for r in bandit)
     assert "OWL: which head drove the final episodes" in (report.out / "report.md").read_text()
+
+
+def test_joint_scale_steps_trains_each_task_in_proportion_to_the_union(tmp_path, toy_expert):
+    """``method.scale_steps``: joint's task i trains (i + 1) × steps_per_task steps; off, every task the same."""
+    from mope.results import learner_identity
+
+    cfg = two_tasks(tmp_path / "scaled", toy_expert, "method=joint", "method.from_scratch=true", "method.scale_steps=true")
+    scaled = run(cfg)
+    assert [row["steps"] for row in scaled["task_stats"]] == [20, 40]
+    assert learner_identity(cfg)["method"]["scale_steps"] is True
+    cfg = two_tasks(tmp_path / "fixed", toy_expert, "method=joint")
+    fixed = run(cfg)
+    assert [row["steps"] for row in fixed["task_stats"]] == [20, 20]
+    # Off, the key is left out of the identity, so joint folders written before it existed still resume.
+    assert "scale_steps" not in learner_identity(cfg)["method"]

@@ -10,3 +10,5 @@ name: joint
 # Re-initialise the policy before every task (joint BC from scratch on the union so far: the
 # imitation ceiling); false continues from the previous task's weights.
 from_scratch: false
+# Train task i for (i + 1) × continual.steps_per_task steps (in proportion to the union's size).
+scale_steps: false

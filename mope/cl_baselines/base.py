@@ -82,6 +82,11 @@ class Method:
         """What task ``task_id`` trains on, given its buffer and the reservoir of earlier tasks."""
         return current
 
+    def task_steps(self, task_id: int, steps: int) -> int:
+        """The gradient steps task ``task_id`` trains for, given ``continual.steps_per_task``
+        (called after :meth:`train_data`; a method whose data grows may scale it)."""
+        return int(steps)
+
     def begin_fit(self, steps: int) -> None:
         """Called by ``fit_task`` before a task's ``steps`` gradient steps (a method with phases
         counts its steps from here)."""
