@@ -11,6 +11,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py offline-vs-closed runs/continual/imitation_ceiling/metadrive
     # why EWC forgets: first-order vs actual output change, inactive units, drift share (an EWC run folder)
     python scripts/diagnose.py ewc-anatomy runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000000/seed=0
+    # how well a finished run fits its own data: the last checkpoint's held-out MSE on each task's dataset
+    python scripts/diagnose.py heldout runs/continual/imitation_ceiling/metadrive/paper/joint_scaled/seed=* [...]
     # how smooth are the experts' labels? action spread, saturation, step-to-step change within episodes
     python scripts/diagnose.py smoothness metadrive [runs/datasets/metadrive/<scenario>/<key> ...]
     # are early-episode states shared between scenarios? nearest other-scenario state and label gap per step
@@ -81,7 +83,8 @@ def run_config(run_dir: Path, *overrides: str):
     records (so a run with, e.g., ``policy.gate_structure=cascade`` is rebuilt as it was), then ``overrides``."""
     res = json.loads((Path(run_dir) / "results.json").read_text())
     # Keys the identity leaves out at their earlier behaviour (a softmax gate recorded no gate_structure).
-    policy = {**LATER_KEYS["policy"], **res.get("identity", {}).get("policy", {})}
+    recorded = res.get("identity", {}).get("policy", {})
+    policy = {**(LATER_KEYS["policy"] if recorded.get("name") == "mope" else {}), **recorded}
     keep = [f"policy.{k}={json.dumps(v)}" for k, v in policy.items() if not k.startswith("_") and k != "name"]
     return compose([f"env={res['backend']}", f"method={res.get('method', 'mope')}",
                     f"protocol={res.get('protocol', 'heldout')}", *keep, *overrides])
@@ -212,6 +215,29 @@ def offline_vs_closed(root: str) -> None:
         net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / "task_0.pt")["policy"], run_dir))
         success = json.loads((run_dir / "results.json").read_text())["matrices"]["success"][-1][0]
         print(f"{s} {run_dir.parent.name} {run_dir.name}: dataset MSE {mse(net, held[s]):.4f}, closed-loop success {success:.2f}")
+
+
+def heldout(*runs: str) -> None:
+    """Per run folder: its last task checkpoint's action MSE on the held-out 10 % of episodes of every
+    task's dataset (the very datasets its results.json names; the run trained on them unless it held
+    them out with ``continual.validation.fraction``), beside the final closed-loop success."""
+    cache: dict[tuple[str, str], object] = {}
+    for run in runs:
+        run_dir = Path(run)
+        res = json.loads((run_dir / "results.json").read_text())
+        backend, tasks = res["backend"], res["tasks"]
+        last = max(run_dir.glob("checkpoints/task_*.pt"), key=lambda p: int(p.stem.split("_")[1]), default=None)
+        if last is None:
+            sys.exit(f"{run_dir} has no checkpoints/task_*.pt; run it first")
+        net = unwrap(restore_policy(run_config(run_dir), load_checkpoint(last)["policy"], run_dir))
+        final = res["matrices"]["success"][int(last.stem.split("_")[1])]
+        cells = []
+        for k, s in enumerate(tasks):
+            key = (s, res["identity"]["datasets"][s])
+            if key not in cache:
+                cache[key] = split_episodes(dataset(backend, s, run=run_dir), 0.1)[1][:]
+            cells.append(f"{s} {mse(net, cache[key]):.4f} (success {final[k]:.2f})")
+        print(f"{run_dir} after {last.stem}: held-out MSE " + ", ".join(cells), flush=True)
 
 
 # ------------------------------------------------------------------------------------------ EWC
@@ -580,6 +606,7 @@ def bias(policy: str, scenario: str, episodes: str, *offsets: str) -> None:
 
 
 COMMANDS = {"anchor": anchor, "bias": bias, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
+            "heldout": heldout,
             "ewc-anatomy": ewc_anatomy,
             "ewc-floor": ewc_floor}
 
