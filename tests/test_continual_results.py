@@ -268,7 +268,7 @@ def test_joint_scale_steps_trains_each_task_in_proportion_to_the_union(tmp_path,
     scaled = run(cfg)
     assert [row["steps"] for row in scaled["task_stats"]] == [20, 40]
     assert learner_identity(cfg)["method"]["scale_steps"] is True
-    cfg = two_tasks(tmp_path / "fixed", toy_expert, "method=joint")
+    cfg = two_tasks(tmp_path / "fixed", toy_expert, "method=joint", "method.scale_steps=false")
     fixed = run(cfg)
     assert [row["steps"] for row in fixed["task_stats"]] == [20, 20]
     # Off, the key is left out of the identity, so joint folders written before it existed still resume.
