@@ -14,5 +14,5 @@ from_scratch: false
 # that every dataset gets the passes one task alone gets. Default since session 23: with a fixed
 # budget joint BC from scratch under-fits (MetaDrive held-out action MSE 0.0130 / 0.0057 / 0.0370
 # at 20k steps, 0.0042 / 0.0018 / 0.0132 at 60k, same data) and kept 0.74 x the intersection expert;
-# scaled, 0.96 x (docs/results.md, 3 seeds). false: every task the same budget (before session 23).
+# scaled, 0.97 x (docs/results.md, 3 seeds). false: every task the same budget (before session 23).
 scale_steps: true
