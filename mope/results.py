@@ -208,7 +208,8 @@ def learner_identity(cfg: DictConfig) -> dict[str, Any]:
     ``method``, ``policy``, ``replay`` and ``continual`` (without ``out_dir`` and ``progress``, which
     do not change results, nor the :data:`LATER_KEYS` at their earlier behaviour)."""
     continual = {k: v for k, v in to_container(cfg.continual).items() if k not in ("out_dir", "progress")}
-    return {"method": _without_later_keys("method", to_container(cfg.method)), "policy": _without_later_keys("policy", to_container(cfg.policy)),
+    return {"method": _without_later_keys("method", to_container(cfg.method)),
+            "policy": _without_later_keys("policy", to_container(cfg.policy)),
             "replay": to_container(cfg.replay), "continual": _without_later_keys("continual", continual)}
 
 

@@ -19,7 +19,8 @@ class Joint(Method):
         scale_steps: train task ``i`` for ``(i + 1) × continual.steps_per_task`` steps, i.e. in
             proportion to the union's size, so that every dataset gets as many passes as one task
             alone does (measured on MetaDrive, session 22: with a fixed budget the joint policy's
-            held-out action error is 2–6 × one-task BC's on every scenario: it under-fits).
+            held-out action error is 2–6 × one-task BC's on every scenario: it under-fits; session
+            23: 3 × the steps cut it about threefold). ``conf/method/joint.yaml`` turns it on.
         **kwargs: see :class:`~mope.cl_baselines.base.Method`.
     """
 
