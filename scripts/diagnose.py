@@ -29,6 +29,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py crashes experts/highway/roundabout/policy.pt roundabout 50
     # how far actors are from a driver on its own states (the gap-acceptance demonstrator, or a policy.pt) (simulator)
     python scripts/diagnose.py anchor intersection gap_acceptance 40 experts/metadrive/intersection/policy.pt <snapshot.pt ...>
+    # where does a driver fail on urban? per episode: outcome, the blocks it drove (steps on each), where it ended (simulator)
+    python scripts/diagnose.py urban routed 20 +scenarios.urban.metadrive.map=XCO [intersection=<policy.pt>] [override ...]
     # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
     python scripts/diagnose.py ewc-floor runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000/seed=0 1e4:0.01
 
@@ -605,8 +607,49 @@ def bias(policy: str, scenario: str, episodes: str, *offsets: str) -> None:
     env.close()
 
 
+def urban(driver: str, episodes: str, *overrides: str) -> None:
+    """Where a driver fails on MetaDrive's ``urban``: ``driver`` (``routed``, the shipped experts each
+    driving its own block, as the case-generalization labeler, where ``<kind>=<policy.pt>`` arguments
+    replace a kind's expert; or one policy.pt) plays the first
+    ``episodes`` held-out urban seeds. Per episode: the outcome, length, route completion and the
+    blocks driven in order (the env's ``segment`` info, with the steps spent on each); then the
+    failures counted by outcome and the block they ended on."""
+    from collections import Counter
+    from itertools import groupby
+
+    from mope.config import to_container
+    from mope.eval import EpisodeRunner, eval_jobs
+    from mope.envs.scenarios import scenario_from_config
+    from mope.experts.labelers import ExpertActor, RoutedLabeler, shipped_paths
+    from mope.experts.checkpoint import load_policy
+
+    # `<kind>=<policy.pt>` arguments replace that kind's shipped expert in the routed driver.
+    swaps = dict(o.split("=", 1) for o in overrides if o.split("=", 1)[0] in SCENARIOS)
+    cfg = compose(["env=metadrive", "scenario=urban", *(o for o in overrides if o.split("=", 1)[0] not in SCENARIOS)])
+    spec = scenario_from_config(cfg)
+    env_cfg = to_container(cfg.env)
+    backend = env_cfg.pop("backend")
+    if driver == "routed":
+        actor = RoutedLabeler({**shipped_paths(backend, SCENARIOS, "driver"), **swaps}, key="driver")
+    else:
+        actor = ExpertActor(load_policy(driver)[0])
+    with EpisodeRunner(backend, env_cfg, 0) as runner:
+        results = runner.run(actor, eval_jobs([spec], int(episodes)), record_observations=True, desc=f"{driver} on urban")
+    ends: Counter = Counter()
+    for r in results:
+        outcome = next((k for k in ("success", "crash", "out_of_road", "timeout") if getattr(r, k)), "other")
+        blocks = " → ".join(f"{k}:{len(list(g))}" for k, g in groupby(r.segments or []))
+        last = (r.segments or [None])[-1]
+        if outcome != "success":
+            ends[(outcome, last)] += 1
+        print(f"seed {r.scenario_seed}: {outcome}, {r.length} steps, route {r.route_completion:.2f}; {blocks}", flush=True)
+    wins = sum(r.success for r in results)
+    print(f"{driver} on MetaDrive urban, {episodes} held-out episodes: success {wins}; failures by (outcome, last block) "
+          f"{dict(ends.most_common())}", flush=True)
+
+
 COMMANDS = {"anchor": anchor, "bias": bias, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
-            "heldout": heldout,
+            "heldout": heldout, "urban": urban,
             "ewc-anatomy": ewc_anatomy,
             "ewc-floor": ewc_floor}
 
