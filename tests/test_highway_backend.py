@@ -213,10 +213,65 @@ def test_urban_mixes_layouts():
     ({"bogus": 1}, "scenarios.roundabout.highway.bogus"),
     ({"lanes": 0}, "scenarios.roundabout.highway.lanes"),
     ({"radius": [30.0, 20.0]}, "scenarios.roundabout.highway.radius"),
+    ({"npc_yield": "yes"}, "scenarios.roundabout.highway.npc_yield"),
 ])
 def test_bad_highway_option_names_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         make_gym_env(load_scenario("roundabout", {"highway": override}), backend="highway")
+
+
+def test_roundabout_npc_yield_drives_whole_episodes_with_traffic():
+    """RegulatedRoad predicts every vehicle along its route; highway-env's own prediction fails where a two-lane
+    ring road leads into a one-lane exit (IndexError), which the env's replacement must not."""
+    env = make_gym_env(load_scenario("roundabout", {"traffic_density": 0.5, "highway": {"npc_yield": True}}),
+                       backend="highway")
+    for seed in range(2):
+        env.reset(options={"scenario_seed": seed})
+        for _ in range(150):
+            *_, term, trunc, _ = env.step(np.array([0.0, -1.0], dtype=np.float32))  # the ego waits at its start
+            if term or trunc:
+                break
+    assert len(env.core.road.vehicles) > 1
+    env.close()
+
+
+def test_roundabout_npc_yield_stops_an_entering_vehicle_for_ring_traffic():
+    """With ``npc_yield`` an IDM vehicle about to enter the ring stops for a ring vehicle that would meet it at the
+    merge, and drives on at its own IDM target speed once released; without it (the default) it never yields."""
+    from highway_env.road.road import Road
+
+    def play(npc_yield):
+        env = make_gym_env(load_scenario("roundabout", {"traffic_density": 0.0, "highway": {"npc_yield": npc_yield}}),
+                           backend="highway")
+        env.reset(options={"scenario_seed": 0})
+        road, rng = env.core.road, np.random.default_rng(0)
+        approach = env.layout.net.get_lane(("ao1", "ai1", 0))
+        entering = env._make_npc(road, ("ao1", "ai1", 0), approach.length - 6.0, rng)
+        entering.speed = entering.target_speed
+        ring_lane = env.layout.net.get_lane(("rx1", "re1", 1))  # the outer ring lane, into which arm 1 merges
+        ring = env._make_npc(road, ("rx1", "re1", 1), max(ring_lane.length - 14.0, 0.0), rng)
+        ring.speed = ring.target_speed
+        road.vehicles += [entering, ring]
+        yielded, released_speeds = False, []
+        for _ in range(40):  # 4 s at 10 policy steps/s, the ego braking at its start
+            env.step(np.array([0.0, -1.0], dtype=np.float32))
+            if getattr(entering, "is_yielding", False):
+                yielded = True
+            elif yielded:
+                released_speeds.append(entering.target_speed)
+        env.close()
+        return type(road), yielded, released_speeds, entering.mope_target_speed
+
+    env = make_gym_env("roundabout", backend="highway")
+    env.reset(options={"scenario_seed": 0})
+    net = env.layout.net
+    assert net.get_lane(("rx1", "re1", 1)).priority > net.get_lane(("ai1", "re1", 0)).priority  # the ring has right of way
+    road_class, yielded, _, _ = play(False)
+    assert road_class is Road and not yielded
+    road_class, yielded, released, own_speed = play(True)
+    assert issubclass(road_class, Road) and road_class is not Road
+    assert yielded, "the entering vehicle never yielded to the ring vehicle"
+    assert released and all(v == pytest.approx(own_speed) for v in released)
 
 
 def test_bad_urban_sub_option_names_the_key():

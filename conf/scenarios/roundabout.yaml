@@ -26,3 +26,6 @@ highway:
   max_vehicles: 24
   v_max: 22.22
   arrive_margin: 5.0
+  # Not written out, so that the datasets keep their keys: npc_yield (default false). Add
+  # +scenarios.roundabout.highway.npc_yield=true to make IDM traffic entering the ring yield to ring
+  # traffic, the ego included (highway-env's RegulatedRoad with right of way for the ring lanes).

@@ -65,7 +65,9 @@ Traffic: every layout lists spawn slots every ``slot_length`` m along its traffi
     flow stays steady over 1000-step episodes. IDM vehicles follow each other on their lanes but
     there is no right-of-way logic: they do not yield to the ego at merges or junctions (the ego must
     find the gap). In the intersection only the oncoming approach carries traffic so that IDM paths
-    never cross each other.
+    never cross each other. The roundabout's ``npc_yield: true`` (off by default) makes the road a
+    highway-env ``RegulatedRoad`` whose ring lanes have priority: an IDM vehicle entering the ring
+    then stops where it predicts a conflict with ring traffic (the ego included) within 3 s.
 
 Urban: each scenario seed draws one of ``layouts`` (intersection / circular / roundabout) with that
     layout's options (defaults merged with ``highway.<layout>``) and the urban scenario's denser
@@ -242,7 +244,14 @@ class HighwayDrivingEnv(gym.Env):
         layout = BUILDERS[kind](opts, layout_rng)
         self.layout, self.layout_options = layout, opts
         self._geometry()
-        core.road = Road(network=layout.net, np_random=rng, record_history=False)
+        if opts.get("npc_yield"):
+            # RegulatedRoad predicts every vehicle along its route, through highway-env's
+            # position_heading_along_route, which keeps the current lane id into a road with fewer lanes
+            # (ring lane 1 into a one-lane exit: IndexError); this instance's copy falls back to lane 0 there.
+            layout.net.position_heading_along_route = _route_position_fn(layout.net)
+            core.road = _yielding_road_class()(network=layout.net, np_random=rng, record_history=False)
+        else:
+            core.road = Road(network=layout.net, np_random=rng, record_history=False)
         lane = layout.net.get_lane(layout.ego_lane)
         ego = core.action_type.vehicle_class(core.road, lane.position(layout.ego_long, 0.0),
                                              lane.heading_at(layout.ego_long), layout.ego_speed)
@@ -268,7 +277,7 @@ class HighwayDrivingEnv(gym.Env):
         speed = float(rng.uniform(*opts["npc_speed"])) if opts["npc_speed"][1] > opts["npc_speed"][0] \
             else float(opts["npc_speed"][0])
         v = IDMVehicle.make_on_lane(road, lane_index, longitudinal=float(s), speed=speed)
-        v.target_speed = speed
+        v.target_speed = v.mope_target_speed = speed
         v.plan_route_to(self.layout.destination(lane_index, rng))
         v.randomize_behavior()
         return v
@@ -609,3 +618,49 @@ def _vehicle_route_points(vehicle, network, length: float) -> np.ndarray:
         i = vehicle.lane_index[2] if i is None else i
         lanes.append((here[min(i, len(here) - 1)], 0.0))
     return lane_points(lanes, length, np.asarray(vehicle.position, dtype=float))
+
+
+_YIELDING_ROAD = None
+
+
+def _yielding_road_class():
+    """highway-env's ``RegulatedRoad`` (a vehicle on a lower-priority lane stops where a conflict with
+    another vehicle is predicted within 3 s), except that a vehicle that stops yielding goes back to its
+    own IDM target speed (``mope_target_speed``) rather than the lane's speed limit. Built lazily, so
+    importing mope does not import highway-env."""
+    global _YIELDING_ROAD
+    if _YIELDING_ROAD is None:
+        from highway_env.road.regulation import RegulatedRoad
+
+        class YieldingRoad(RegulatedRoad):
+            def enforce_road_rules(self) -> None:
+                yielding = [v for v in self.vehicles if getattr(v, "is_yielding", False)]
+                super().enforce_road_rules()
+                for v in yielding:  # released in this call: RegulatedRoad set the lane's speed limit
+                    if not v.is_yielding and hasattr(v, "mope_target_speed"):
+                        v.target_speed = v.mope_target_speed
+
+        _YIELDING_ROAD = YieldingRoad
+    return _YIELDING_ROAD
+
+
+def _route_position_fn(net):
+    """``RoadNetwork.position_heading_along_route`` for ``net``, with the lane id checked against the lane count
+    of the road it is used on (highway-env checks the current road's, and fails where a road has fewer lanes)."""
+
+    def head(route, current_lane_index):
+        _from, _to, _id = route[0]
+        if _id is None:
+            _id = current_lane_index[2] if current_lane_index[2] < len(net.graph[_from][_to]) else 0
+        return _from, _to, _id
+
+    def position_heading_along_route(route, longitudinal, lateral, current_lane_index):
+        lane_index = head(route, current_lane_index)
+        while len(route) > 1 and longitudinal > net.get_lane(lane_index).length:
+            longitudinal -= net.get_lane(lane_index).length
+            route = route[1:]
+            lane_index = head(route, current_lane_index)
+        lane = net.get_lane(lane_index)
+        return lane.position(longitudinal, lateral), lane.heading_at(longitudinal)
+
+    return position_heading_along_route

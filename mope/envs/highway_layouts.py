@@ -84,6 +84,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         exit=2,  # 1: first exit (east), 2: second (north), 3: third (west)
         npc_speed=[6.0, 9.0],
         lane_width=4.0,
+        # true: IDM vehicles entering the ring yield to ring traffic (highway-env's RegulatedRoad: the ring
+        # lanes have priority 1, and a vehicle on a lower-priority lane stops where a conflict is predicted
+        # within 3 s). false (default, every result so far): no right-of-way at the entries.
+        npc_yield=False,
     ),
 }
 URBAN_DEFAULTS: dict[str, Any] = dict(layouts=list(LAYOUT_KINDS), intersection={}, circular={}, roundabout={})
@@ -93,6 +97,7 @@ _POSITIVE_KEYS = {"lane_width", "v_max", "max_acceleration", "max_steering_deg",
                   "arrive_margin", "render_scaling", "access_length", "exit_length", "turn_speed_limit",
                   "entry_length", "entry_radius"}
 _INT_KEYS = {"lanes": (1, 4), "max_vehicles": (0, 200), "render_size": (64, 4096), "exit": (1, 3)}
+_BOOL_KEYS = {"npc_yield"}
 _CHOICE_LIST_KEYS = {"npc_turns": ("straight", "left", "right"), "directions": ("left", "right"),
                      "layouts": LAYOUT_KINDS}
 
@@ -151,6 +156,9 @@ def _check_value(prefix: str, key: str, value: Any) -> None:
         lo, hi = _INT_KEYS[key]
         if not (isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi):
             _fail(full, f"got {value!r}; it must be an integer in [{lo}, {hi}]")
+    elif key in _BOOL_KEYS:
+        if not isinstance(value, bool):
+            _fail(full, f"got {value!r}; use true or false")
     elif key in _CHOICE_LIST_KEYS:
         choices = _CHOICE_LIST_KEYS[key]
         if not (isinstance(value, (list, tuple)) and value and all(v in choices for v in value)):
@@ -345,11 +353,13 @@ def build_roundabout(o: Mapping[str, Any], rng) -> Layout:
         for i in range(nl):
             lt = [c if i == 0 else s, c if i == nl - 1 else n]
             r_i = radius + i * w
+            # Ring lanes have right of way over the entries (priority 1), which only a RegulatedRoad
+            # enforces (option npc_yield); on a plain Road the priority is unused.
             net.add_lane(f"rx{k}", f"re{k}", CircularLane([0.0, 0.0], r_i, phi_x, phi_e, clockwise=False, width=w,
-                                                          line_types=lt, speed_limit=vlim))
+                                                          line_types=lt, speed_limit=vlim, priority=1))
             net.add_lane(f"re{k}", f"rx{(k + 1) % 4}", CircularLane([0.0, 0.0], r_i, phi_e, phi_x_next,
                                                                     clockwise=False, width=w, line_types=lt,
-                                                                    speed_limit=vlim))
+                                                                    speed_limit=vlim, priority=1))
     ex = int(o["exit"])
     route = [("ao0", "ai0"), ("ai0", "re0")]
     for k in range(ex):
