@@ -220,18 +220,23 @@ def test_bad_highway_option_names_the_key(override, key):
         make_gym_env(load_scenario("roundabout", {"highway": override}), backend="highway")
 
 
-def test_roundabout_npc_yield_drives_whole_episodes_with_traffic():
-    """RegulatedRoad predicts every vehicle along its route; highway-env's own prediction fails where a two-lane
-    ring road leads into a one-lane exit (IndexError), which the env's replacement must not."""
-    env = make_gym_env(load_scenario("roundabout", {"traffic_density": 0.5, "highway": {"npc_yield": True}}),
+def test_roundabout_npc_yield_predicts_routes_into_one_lane_roads():
+    """RegulatedRoad predicts every vehicle along its route. highway-env's prediction keeps the current lane id
+    into the next road, so from the ring's lane 1 into a one-lane exit it asks for a lane that does not exist
+    (IndexError); with npc_yield the env's network uses a copy that falls back to lane 0 there."""
+    from highway_env.road.road import RoadNetwork
+
+    env = make_gym_env(load_scenario("roundabout", {"traffic_density": 0.0, "highway": {"npc_yield": True}}),
                        backend="highway")
-    for seed in range(2):
-        env.reset(options={"scenario_seed": seed})
-        for _ in range(150):
-            *_, term, trunc, _ = env.step(np.array([0.0, -1.0], dtype=np.float32))  # the ego waits at its start
-            if term or trunc:
-                break
-    assert len(env.core.road.vehicles) > 1
+    env.reset(options={"scenario_seed": 0})
+    net = env.layout.net
+    route, current = [("rx1", "xi1", None)], ("re0", "rx1", 1)
+    assert len(net.graph["rx1"]["xi1"]) == 1 and len(net.graph["re0"]["rx1"]) == 2
+    with pytest.raises(IndexError):
+        RoadNetwork.position_heading_along_route(net, route, 1.0, 0.0, current)
+    position, heading = net.position_heading_along_route(route, 1.0, 0.0, current)
+    lane = net.get_lane(("rx1", "xi1", 0))
+    assert np.allclose(position, lane.position(1.0, 0.0)) and heading == pytest.approx(lane.heading_at(1.0))
     env.close()
 
 
