@@ -619,6 +619,7 @@ def urban(driver: str, episodes: str, *overrides: str) -> None:
 
     from mope.config import to_container
     from mope.eval import EpisodeRunner, eval_jobs
+    from mope.envs.layout import OUTCOME_KEYS
     from mope.envs.scenarios import scenario_from_config
     from mope.experts.labelers import ExpertActor, RoutedLabeler, shipped_paths
     from mope.experts.checkpoint import load_policy
@@ -637,7 +638,7 @@ def urban(driver: str, episodes: str, *overrides: str) -> None:
         results = runner.run(actor, eval_jobs([spec], int(episodes)), record_observations=True, desc=f"{driver} on urban")
     ends: Counter = Counter()
     for r in results:
-        outcome = next((k for k in ("success", "crash", "out_of_road", "timeout") if getattr(r, k)), "other")
+        outcome = next((k for k in OUTCOME_KEYS if getattr(r, k)), "other")
         blocks = " → ".join(f"{k}:{len(list(g))}" for k, g in groupby(r.segments or []))
         last = (r.segments or [None])[-1]
         if outcome != "success":

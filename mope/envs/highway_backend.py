@@ -86,6 +86,7 @@ Seeding: ``reset(seed=s)`` seeds ``self.np_random``, which draws the scenario se
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from typing import Any
@@ -620,28 +621,23 @@ def _vehicle_route_points(vehicle, network, length: float) -> np.ndarray:
     return lane_points(lanes, length, np.asarray(vehicle.position, dtype=float))
 
 
-_YIELDING_ROAD = None
-
-
+@functools.cache
 def _yielding_road_class():
     """highway-env's ``RegulatedRoad`` (a vehicle on a lower-priority lane stops where a conflict with
     another vehicle is predicted within 3 s), except that a vehicle that stops yielding goes back to its
     own IDM target speed (``mope_target_speed``) rather than the lane's speed limit. Built lazily, so
     importing mope does not import highway-env."""
-    global _YIELDING_ROAD
-    if _YIELDING_ROAD is None:
-        from highway_env.road.regulation import RegulatedRoad
+    from highway_env.road.regulation import RegulatedRoad
 
-        class YieldingRoad(RegulatedRoad):
-            def enforce_road_rules(self) -> None:
-                yielding = [v for v in self.vehicles if getattr(v, "is_yielding", False)]
-                super().enforce_road_rules()
-                for v in yielding:  # released in this call: RegulatedRoad set the lane's speed limit
-                    if not v.is_yielding and hasattr(v, "mope_target_speed"):
-                        v.target_speed = v.mope_target_speed
+    class YieldingRoad(RegulatedRoad):
+        def enforce_road_rules(self) -> None:
+            yielding = [v for v in self.vehicles if getattr(v, "is_yielding", False)]
+            super().enforce_road_rules()
+            for v in yielding:  # released in this call: RegulatedRoad set the lane's speed limit
+                if not v.is_yielding and hasattr(v, "mope_target_speed"):
+                    v.target_speed = v.mope_target_speed
 
-        _YIELDING_ROAD = YieldingRoad
-    return _YIELDING_ROAD
+    return YieldingRoad
 
 
 def _route_position_fn(net):
