@@ -208,6 +208,63 @@ def test_metadrive_segment_handover_hands_a_curve_to_the_next_block_that_many_me
     assert "C" in end_node and 0.0 < left <= 40.0, early  # still on the curve block, within 40 m
 
 
+def _navigation_on_block_ends(md_env, overrides, scenario="urban"):
+    """A scripted drive with traffic 0 (first eval seed): per step the observation's two checkpoints, and
+    whether the ego is on the last road of an intersection / curve / roundabout block with the route
+    going on into another block."""
+    from mope.envs.metadrive_backend import _BLOCK_KINDS, _route_block
+    from mope.envs.layout import NAV
+    from mope.envs.scenarios import load_scenario
+
+    spec = load_scenario(scenario, {"traffic_density": 0.0, "metadrive": overrides})
+    env = md_env(spec, split="eval")
+    obs, _ = env.reset(options={"scenario_seed": spec.eval_seeds.start})
+    nav, rows = env.metadrive.agent.navigation, []
+    for _ in range(700):
+        obs, _, term, trunc, info = env.step(env.scripted_action())
+        here, ahead = nav.current_road, nav.next_road
+        end = (ahead is not None and _route_block(here) != _route_block(ahead)
+               and _route_block(here)[-1] in _BLOCK_KINDS)
+        rows.append((obs[NAV][:5].copy(), obs[NAV][5:].copy(), end, info["segment"]))
+        if term or trunc:
+            break
+    return rows
+
+
+def test_metadrive_block_local_navigation_ends_the_route_at_the_blocks_exit(md_env):
+    """``metadrive.block_local_navigation: true`` on urban X-C-O: on the last road of the junction and of
+    the curve the second checkpoint repeats the first (MetaDrive's own view of a route's last road),
+    where without the option it shows the next block; elsewhere the two differ as before."""
+    urban = {"map": "XCO", "curve_radius": [20.0, 25.0], "curve_angle": [90.0, 135.0]}
+    plain = _navigation_on_block_ends(md_env, urban)
+    local = _navigation_on_block_ends(md_env, {**urban, "block_local_navigation": True})
+    assert len(plain) == len(local)  # the scripted driver does not read the observation
+    ends = [i for i, row in enumerate(local) if row[2]]
+    assert {local[i][3] for i in ends} == {"intersection", "circular"}, "no step on the junction's or the curve's last road"
+    for i in ends:
+        assert np.array_equal(local[i][1], local[i][0])
+    assert any(not np.allclose(plain[i][1], plain[i][0]) for i in ends)
+    for i, (p, q) in enumerate(zip(plain, local)):
+        if not q[2]:
+            assert np.array_equal(p[0], q[0]) and np.array_equal(p[1], q[1]), i
+
+
+def test_metadrive_block_local_navigation_leaves_a_one_block_scenario_as_it_was(md_env):
+    """On the intersection scenario the route ends at the junction's exit: the option changes nothing."""
+    plain = _navigation_on_block_ends(md_env, {}, "intersection")
+    local = _navigation_on_block_ends(md_env, {"block_local_navigation": True}, "intersection")
+    assert not any(row[2] for row in local)
+    assert all(np.array_equal(p[1], q[1]) for p, q in zip(plain, local)) and len(plain) == len(local)
+
+
+def test_bad_block_local_navigation_names_the_key():
+    from mope.envs.metadrive_backend import block_local_navigation
+
+    cfg = compose(["+experiment=case_generalization", "++scenarios.urban.metadrive.block_local_navigation=yes"])
+    with pytest.raises(ConfigError, match="scenarios.urban.metadrive.block_local_navigation"):
+        block_local_navigation(scenario_from_config(cfg, "urban"))
+
+
 @pytest.mark.parametrize("handover,match", [
     ("[40.0]", "give a mapping"),
     ("{merge: 40.0}", "unknown block kind 'merge'"),

@@ -12,13 +12,14 @@ MetaDrive allows one engine per process: build one env per worker process (the T
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from mope.envs.layout import ACTION_DIM, LIDAR, LIDAR_BEAMS, OBS_DIM, SEGMENT_KEY, make_info, terminal_reward
+from mope.envs.layout import ACTION_DIM, LIDAR, LIDAR_BEAMS, NAV, OBS_DIM, SEGMENT_KEY, make_info, terminal_reward
 from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
 from mope.envs.yielding import GapAcceptance, lane_points
 
@@ -29,7 +30,10 @@ _BLOCK_KINDS = {"X": "intersection", "C": "circular", "O": "roundabout"}
 _CLOCKWISE = np.r_[np.arange(LIDAR.start), LIDAR.start + (-np.arange(LIDAR_BEAMS)) % LIDAR_BEAMS]
 
 _METADRIVE_KEYS = {"map", "destination", "lane_num", "curve_radius", "curve_angle", "num_blocks", "lane_width",
-                   "segment_handover", "traffic_follows_ego_destination"}
+                   "segment_handover", "traffic_follows_ego_destination", "block_local_navigation"}
+#: The two route checkpoints of the observation's navigation part (mope.envs.layout.NAV).
+_CURRENT_CHECKPOINT = slice(NAV.start, NAV.start + 5)
+_NEXT_CHECKPOINT = slice(NAV.start + 5, NAV.stop)
 
 
 def disable_asset_download() -> None:
@@ -103,6 +107,26 @@ def segment_handover(spec: ScenarioSpec) -> dict[str, float]:
             raise ConfigError(f"config key `{key}.{kind}`: got {metres!r}; it must be a distance in metres >= 0")
         out[str(kind)] = float(metres)
     return out
+
+
+def block_local_navigation(spec: ScenarioSpec) -> bool:
+    """``scenarios.<name>.metadrive.block_local_navigation`` checked: a bool, false when absent."""
+    from mope.config import ConfigError
+
+    value = spec.metadrive.get("block_local_navigation", False)
+    if not isinstance(value, bool):
+        raise ConfigError(f"config key `scenarios.{spec.name}.metadrive.block_local_navigation`: got {value!r}; "
+                          f"give true or false")
+    return value
+
+
+def _route_block(road) -> str:
+    """The block a route road belongs to, as ``<index><ID>`` (e.g. ``1X``; ``>`` for the start block):
+    the block of its end node, or of its start node on a negative road (MetaDrive's ``Road.block_ID``,
+    with the block's index so that two blocks of one kind stay apart)."""
+    node = road.start_node if road.is_negative_road() else road.end_node
+    match = re.match(r"-?(\d+[A-Za-z$])", node)
+    return match.group(1) if match else ">"
 
 
 def metadrive_config(spec: ScenarioSpec, split: str, env_cfg: dict[str, Any]) -> dict[str, Any]:
@@ -278,6 +302,7 @@ class MetaDriveDrivingEnv(gym.Env):
         self._driver = None
         self._route_kinds = None
         self._handover = segment_handover(spec)
+        self._block_local = block_local_navigation(spec)
 
     @property
     def metadrive(self):
@@ -294,7 +319,8 @@ class MetaDriveDrivingEnv(gym.Env):
         else:  # the one map; the episode's seed draws its traffic
             self._env.mope_traffic_seed = scenario_seed
             obs, info = self._env.reset(seed=self.spec_.map_seed)
-        return self._obs(obs), self._info(info, reset=True)
+        out = self._info(info, reset=True)
+        return self._observe(obs, out[SEGMENT_KEY]), out
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self._env.step(np.asarray(action, dtype=np.float32))
@@ -302,11 +328,33 @@ class MetaDriveDrivingEnv(gym.Env):
         # MetaDrive ends the episode on arrival, crash and leaving the road (terminated) and at the
         # horizon (truncated); an episode that ends both ways counts as terminated.
         truncated = bool(truncated) and not bool(terminated)
-        return self._obs(obs), float(reward), bool(terminated), truncated, out
+        return self._observe(obs, out[SEGMENT_KEY]), float(reward), bool(terminated), truncated, out
 
     @staticmethod
     def _obs(obs: np.ndarray) -> np.ndarray:
         return np.asarray(obs, dtype=np.float32)[_CLOCKWISE]
+
+    def _observe(self, obs: np.ndarray, segment: str) -> np.ndarray:
+        """MetaDrive's observation in mope's layout; with ``block_local_navigation``, the route ends at the
+        block of the current ``segment`` (:meth:`segment`), as far as the observation shows.
+
+        On the last road of an intersection, curve or roundabout block, MetaDrive's second checkpoint lies
+        in the next block. With the option on, while the segment is still that block's kind (not yet
+        handed over by ``segment_handover``), it is replaced by the first checkpoint, which is what
+        MetaDrive itself reports on a route's last road. An expert trained on a one-block map only ever saw that: on
+        ``urban`` the next block's bend (a curve bending the other way, sharper than any turn of the
+        junction) reached the intersection expert's input on its last road and drove it off the road
+        (experts/README.md, "Session 25"). Off by default: it changes what the ego's policy sees.
+        """
+        obs = self._obs(obs)
+        if self._block_local:
+            nav = self._env.agent.navigation
+            road, ahead = getattr(nav, "current_road", None), getattr(nav, "next_road", None)
+            if road is not None and ahead is not None:
+                here = _route_block(road)
+                if here != _route_block(ahead) and _BLOCK_KINDS.get(here[-1]) == segment:
+                    obs[_NEXT_CHECKPOINT] = obs[_CURRENT_CHECKPOINT]
+        return obs
 
     def _info(self, info: dict, reset: bool = False) -> dict:
         return make_info(
