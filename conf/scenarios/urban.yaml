@@ -12,6 +12,11 @@ metadrive:
   lane_num: 2
   curve_radius: [20.0, 40.0]
   curve_angle: [45.0, 135.0]
+  # Options left out here so that dataset keys stay as they were (add them with `+`):
+  #   +scenarios.urban.metadrive.map=XCO                 the paper's form: intersection, curve, roundabout
+  #   "+scenarios.urban.metadrive.segment_handover={circular: 40.0}"   hand a block to the next expert early
+  #   +scenarios.urban.metadrive.block_local_navigation=true           the state's route ends at the current
+  #       block's exit, as on the one-block maps the experts learnt (experts/README.md, "Session 25")
 highway:
   # Every scenario seed draws one layout; each layout uses the backend defaults (the values written out
   # in conf/scenarios/<layout>.yaml) merged with the overrides below, and this scenario's traffic_density.
