@@ -251,3 +251,45 @@ def test_one_map_protocol_keeps_the_map_and_draws_the_traffic_per_episode(md_env
         assert env.scenario_seed == k
     assert [s[0] for s in seen] == [5, 5, 5] and seen[0][1] == seen[1][1]
     assert seen[0][2] and seen[0][2] != seen[1][2] and seen[0][2] == seen[2][2]
+
+
+def test_spawn_variation_draws_the_egos_start_per_scenario_seed(md_env):
+    """``metadrive.spawn: {speed, longitude}``: the ego starts moving, further along the start block, with a
+    start drawn from the episode's own scenario seed (the same seed, the same start); without it MetaDrive's
+    standing start 5 m along the first lane."""
+    def starts(spawn, seeds):
+        spec = load_scenario("circular", {"traffic_density": 0.0, "metadrive": {"spawn": spawn} if spawn else {}})
+        env = md_env(spec, split="eval")
+        out = []
+        for seed in seeds:
+            env.reset(options={"scenario_seed": seed})
+            agent = env.metadrive.agent
+            out.append((round(agent.speed_km_h, 3), round(float(agent.position[0]), 3)))
+        return out
+
+    seeds = [100000, 100003, 100000]
+    plain = starts(None, seeds)
+    assert plain[0] == plain[1] == plain[2] and plain[0][0] == 0.0
+    fixed = starts({"speed": [8.0, 8.0], "longitude": [30.0, 30.0]}, seeds[:1])
+    assert fixed[0][0] == pytest.approx(28.8, abs=0.5)  # 8 m/s
+    assert fixed[0][1] == pytest.approx(plain[0][1] + 25.0, abs=0.5)  # the start block runs along x from the origin
+    drawn = starts({"speed": [0.0, 9.0], "longitude": [5.0, 45.0]}, seeds)
+    assert drawn[0] == drawn[2] and drawn[0] != drawn[1]
+    assert all(0.0 <= speed <= 9.0 * 3.6 + 0.5 for speed, _ in drawn)
+
+
+@pytest.mark.parametrize("spawn,match", [
+    ("[0.0, 9.0]", "give a mapping"),
+    ("{heading: [0.0, 1.0]}", "unknown entry 'heading'"),
+    ("{speed: [9.0, 1.0]}", "spawn.speed"),
+    ("{longitude: 5.0}", "spawn.longitude"),
+])
+def test_bad_spawn_variation_names_the_key(spawn, match):
+    from mope.config import ConfigError, compose
+    from mope.envs.metadrive_backend import spawn_variation
+    from mope.envs.scenarios import scenario_from_config
+
+    cfg = compose(["env=metadrive", "scenario=circular", f"++scenarios.circular.metadrive.spawn={spawn}"])
+    with pytest.raises(ConfigError, match="scenarios.circular.metadrive.spawn") as err:
+        spawn_variation(scenario_from_config(cfg))
+    assert match in str(err.value)

@@ -12,6 +12,10 @@ metadrive:
   # Curve radius and angle ranges (m, degrees) sampled per seed; MetaDrive's own are 25–60 m, 45–135°.
   curve_radius: [20.0, 25.0]
   curve_angle: [90.0, 135.0]
+  # Kept out of the yaml so that dataset keys stay as they were: the ego's start drawn per episode,
+  #   "+scenarios.circular.metadrive.spawn={speed: [0.0, 10.0], longitude: [5.0, 45.0]}"   (m/s; m along the
+  #   50 m start block), so that the curve is met at speed with little straight left, as after a junction
+  #   on urban (experts/README.md, "Session 25").
 highway:
   # Entry straight -> one arc (radius = innermost lane centre, <= 25 m) -> exit straight, same-direction IDM traffic.
   lane_width: 3.5

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -30,7 +30,7 @@ _BLOCK_KINDS = {"X": "intersection", "C": "circular", "O": "roundabout"}
 _CLOCKWISE = np.r_[np.arange(LIDAR.start), LIDAR.start + (-np.arange(LIDAR_BEAMS)) % LIDAR_BEAMS]
 
 _METADRIVE_KEYS = {"map", "destination", "lane_num", "curve_radius", "curve_angle", "num_blocks", "lane_width",
-                   "segment_handover", "traffic_follows_ego_destination", "block_local_navigation"}
+                   "segment_handover", "traffic_follows_ego_destination", "block_local_navigation", "spawn"}
 #: The two route checkpoints of the observation's navigation part (mope.envs.layout.NAV).
 _CURRENT_CHECKPOINT = slice(NAV.start, NAV.start + 5)
 _NEXT_CHECKPOINT = slice(NAV.start + 5, NAV.stop)
@@ -118,6 +118,33 @@ def block_local_navigation(spec: ScenarioSpec) -> bool:
         raise ConfigError(f"config key `scenarios.{spec.name}.metadrive.block_local_navigation`: got {value!r}; "
                           f"give true or false")
     return value
+
+
+#: ``scenarios.<name>.metadrive.spawn`` keys: the ego's speed at the start (m/s, along its heading) and how far along
+#: the start block it starts (m; MetaDrive's own start is 5 m).
+_SPAWN_KEYS = ("speed", "longitude")
+
+
+def spawn_variation(spec: ScenarioSpec) -> dict[str, tuple[float, float]]:
+    """``scenarios.<name>.metadrive.spawn`` checked: ``{speed: [lo, hi], longitude: [lo, hi]}`` (each optional;
+    empty when absent). Each episode draws both uniformly from its own scenario seed, so an episode is the same
+    every time it is played."""
+    from mope.config import ConfigError
+
+    raw = spec.metadrive.get("spawn") or {}
+    key = f"scenarios.{spec.name}.metadrive.spawn"
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"config key `{key}`: got {raw!r}; give a mapping, e.g. {{speed: [0.0, 9.0], longitude: [5.0, 45.0]}}")
+    out = {}
+    for name, bounds in raw.items():
+        if name not in _SPAWN_KEYS:
+            raise ConfigError(f"config key `{key}`: unknown entry {name!r}; known entries are {list(_SPAWN_KEYS)}")
+        ok = (isinstance(bounds, Sequence) and not isinstance(bounds, str) and len(bounds) == 2
+              and all(isinstance(b, (int, float)) and not isinstance(b, bool) for b in bounds))
+        if not ok or not 0.0 <= bounds[0] <= bounds[1]:
+            raise ConfigError(f"config key `{key}.{name}`: got {bounds!r}; give [low, high] with 0 <= low <= high")
+        out[str(name)] = (float(bounds[0]), float(bounds[1]))
+    return out
 
 
 def _route_block(road) -> str:
@@ -303,6 +330,7 @@ class MetaDriveDrivingEnv(gym.Env):
         self._route_kinds = None
         self._handover = segment_handover(spec)
         self._block_local = block_local_navigation(spec)
+        self._spawn = spawn_variation(spec)
 
     @property
     def metadrive(self):
@@ -314,6 +342,8 @@ class MetaDriveDrivingEnv(gym.Env):
         self.scenario_seed = scenario_seed = choose_scenario_seed(self.spec_, self.split, self.np_random, options)
         self._driver = None
         self._route_kinds = None
+        if self._spawn:
+            self._draw_spawn(scenario_seed)
         if self.spec_.map_seed is None:
             obs, info = self._env.reset(seed=scenario_seed)
         else:  # the one map; the episode's seed draws its traffic
@@ -321,6 +351,18 @@ class MetaDriveDrivingEnv(gym.Env):
             obs, info = self._env.reset(seed=self.spec_.map_seed)
         out = self._info(info, reset=True)
         return self._observe(obs, out[SEGMENT_KEY]), out
+
+    def _draw_spawn(self, scenario_seed: int) -> None:
+        """The ego's start of this episode (``scenarios.<name>.metadrive.spawn``), drawn from its scenario seed."""
+        from metadrive.constants import DEFAULT_AGENT
+
+        rng = np.random.default_rng([int(scenario_seed), 0x5BA5])
+        ego = self._env.config["agent_configs"][DEFAULT_AGENT]
+        if "speed" in self._spawn:
+            ego["spawn_velocity"] = [float(rng.uniform(*self._spawn["speed"])), 0.0]
+            ego["spawn_velocity_car_frame"] = True
+        if "longitude" in self._spawn:
+            ego["spawn_longitude"] = float(rng.uniform(*self._spawn["longitude"]))
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self._env.step(np.asarray(action, dtype=np.float32))
