@@ -31,6 +31,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py anchor intersection gap_acceptance 40 experts/metadrive/intersection/policy.pt <snapshot.pt ...>
     # where does a driver fail on urban? per episode: outcome, the blocks it drove (steps on each), where it ended (simulator)
     python scripts/diagnose.py urban routed 20 +scenarios.urban.metadrive.map=XCO [intersection=<policy.pt>] [override ...]
+    # where does a MetaDrive roundabout driver fail, by ring size and exit? optionally a speed cap on the smallest rings (simulator)
+    python scripts/diagnose.py roundabout experts/metadrive/roundabout/policy.pt experts/metadrive/roundabout/eval.json 20 50
     # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
     python scripts/diagnose.py ewc-floor runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000/seed=0 1e4:0.01
 
@@ -649,8 +651,77 @@ def urban(driver: str, episodes: str, *overrides: str) -> None:
           f"{dict(ends.most_common())}", flush=True)
 
 
+def roundabout(driver: str, eval_json: str, cap_kmh: str = "0", smallest: str = "50", *overrides: str) -> None:
+    """Where a MetaDrive roundabout driver fails, by ring size: each quote seed of ``eval_json``
+    (an ``expert_eval``/``expert_select`` file with ``episodes_detail``) is reset once to read its
+    ``Roundabout`` block config (ring radius, exit arcs) and exit; its outcome there is tabulated by
+    quarter of ring radius and by exit. With ``cap_kmh`` > 0, ``driver`` (a policy.pt) then plays the
+    ``smallest`` smallest-ring seeds twice, a fresh simulator per episode: as it is, and with its
+    acceleration cut to 0 (to −0.3 above cap + 3 km/h) while on a roundabout road above ``cap_kmh``;
+    prints both outcome counts and the paired changes (a causal check of "too fast for the ring")."""
+    from collections import Counter
+
+    import numpy as np
+
+    from mope.config import to_container
+    from mope.envs.metadrive_backend import MetaDriveDrivingEnv
+    from mope.envs.scenarios import scenario_from_config
+    from mope.experts.checkpoint import load_policy
+    from mope.experts.labelers import ExpertActor
+
+    cfg = compose(["env=metadrive", "scenario=roundabout", *overrides])
+    spec = scenario_from_config(cfg)
+    env_cfg = to_container(cfg.env)
+    env_cfg.pop("backend")
+    detail = json.loads(Path(eval_json).read_text())["episodes_detail"]
+    outcome = lambda e: next((k for k in ("success", "crash", "out_of_road") if e.get(k)), "timeout")  # noqa: E731
+    env = MetaDriveDrivingEnv(spec, "eval", env_cfg)
+    rows = []
+    for e in detail:
+        env.reset(options={"scenario_seed": e["seed"]})
+        block = env._env.current_map.blocks[-1].get_config()
+        rows.append({"seed": e["seed"], "out": outcome(e), "exit": str(env._env.agent.navigation.checkpoints[-1]),
+                     "ring": float(block["inner_radius"]), "arc": float(block["exit_radius"])})
+    env.close()
+    rows.sort(key=lambda r: r["ring"])
+    n = len(rows)
+    for q in range(4):
+        part = rows[q * n // 4:(q + 1) * n // 4]
+        c = Counter(r["out"] for r in part)
+        print(f"ring {part[0]['ring']:.1f}-{part[-1]['ring']:.1f} m (exit arcs {min(r['arc'] for r in part):.1f}-"
+              f"{max(r['arc'] for r in part):.1f} m): {len(part)} episodes, " +
+              ", ".join(f"{k} {c[k] / len(part):.2f}" for k in ("success", "out_of_road", "crash", "timeout")), flush=True)
+    for ex in sorted({r["exit"] for r in rows}):
+        part = [r for r in rows if r["exit"] == ex]
+        print(f"exit {ex}: {len(part)} episodes, success {sum(r['out'] == 'success' for r in part) / len(part):.2f}")
+    if float(cap_kmh) <= 0:
+        return
+    actor = ExpertActor(load_policy(driver)[0])
+
+    def play(seed: int, cap: float) -> str:
+        env = MetaDriveDrivingEnv(spec, "eval", env_cfg)
+        obs, info = env.reset(options={"scenario_seed": seed})
+        for _ in range(spec.horizon):
+            a = actor.act(np.asarray(obs, dtype=np.float32)[None], [0])[0].copy()
+            v = env._env.agent
+            if cap > 0 and ("O" in v.lane_index[0] or "O" in v.lane_index[1]) and v.speed_km_h > cap:
+                a[1] = min(a[1], 0.0 if v.speed_km_h < cap + 3 else -0.3)
+            obs, _, terminated, truncated, info = env.step(a)
+            if terminated or truncated:
+                break
+        env.close()
+        return outcome(info)
+
+    seeds = [r["seed"] for r in rows[: int(smallest)]]
+    free = {s: play(s, 0.0) for s in seeds}
+    capped = {s: play(s, float(cap_kmh)) for s in seeds}
+    print(f"{len(seeds)} smallest rings, as it drives: {dict(Counter(free.values()))}; capped at {cap_kmh} km/h on the "
+          f"roundabout: {dict(Counter(capped.values()))}; paired changes "
+          f"{dict(Counter((free[s], capped[s]) for s in seeds if free[s] != capped[s]))}", flush=True)
+
+
 COMMANDS = {"anchor": anchor, "bias": bias, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
-            "heldout": heldout, "urban": urban,
+            "heldout": heldout, "urban": urban, "roundabout": roundabout,
             "ewc-anatomy": ewc_anatomy,
             "ewc-floor": ewc_floor}
 
