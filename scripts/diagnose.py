@@ -664,6 +664,7 @@ def roundabout(driver: str, eval_json: str, cap_kmh: str = "0", smallest: str = 
     import numpy as np
 
     from mope.config import to_container
+    from mope.envs.layout import OUTCOME_KEYS
     from mope.envs.metadrive_backend import MetaDriveDrivingEnv
     from mope.envs.scenarios import scenario_from_config
     from mope.experts.checkpoint import load_policy
@@ -674,7 +675,7 @@ def roundabout(driver: str, eval_json: str, cap_kmh: str = "0", smallest: str = 
     env_cfg = to_container(cfg.env)
     env_cfg.pop("backend")
     detail = json.loads(Path(eval_json).read_text())["episodes_detail"]
-    outcome = lambda e: next((k for k in ("success", "crash", "out_of_road") if e.get(k)), "timeout")  # noqa: E731
+    outcome = lambda e: next((k for k in OUTCOME_KEYS if e.get(k)), "timeout")  # noqa: E731
     env = MetaDriveDrivingEnv(spec, "eval", env_cfg)
     rows = []
     for e in detail:
