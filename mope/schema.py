@@ -113,6 +113,7 @@ class ExpertEvalEverySchema:
     every_frames: int = 10000
     episodes: int = 10
     keep_snapshots: bool = True
+    ema: bool = True
 
 
 @dataclass
@@ -153,6 +154,7 @@ class ExpertSchema:
     init_policy: Optional[str] = None
     critic_pretrain_updates: int = 0
     critic_pretrain_tau: Optional[float] = None
+    actor_ema: Optional[float] = None
     # {std, bias_std}: numbers or one per action dimension (checked by the trainer).
     actuator_noise: Dict[str, Any] = field(default_factory=lambda: {"std": 0.0, "bias_std": 0.0})
     demonstrations: DemonstrationsSchema = field(default_factory=DemonstrationsSchema)

@@ -554,3 +554,78 @@ def test_buffer_file_round_trips_items_writer_and_the_buffers_own_generator(tmp_
     assert len(back) == 8 and torch.equal(back.storage.get(torch.arange(8))["x"], rb.storage.get(torch.arange(8))["x"])
     assert back.writer.state_dict() == rb.writer.state_dict()
     assert torch.equal(back.sample()["x"], rb.sample()["x"])  # the same next draw: the generator came back
+
+
+def _actor_params(policy_file) -> list[torch.Tensor]:
+    return list(torch.load(policy_file, weights_only=True)["actor"].values())
+
+
+def test_actor_ema_is_the_moving_average_of_the_actor_and_resumes_exactly(tmp_path, monkeypatch):
+    """``expert.actor_ema``: the average of the actor's weights over its updates (critic-only updates
+    excluded), written and evaluated at every evaluation, restored exactly from a checkpoint."""
+    decay = 0.95
+    common = ["expert.frames=1500", "expert.checkpoint_every_frames=1000", "expert.eval.every_frames=500",
+              "expert.eval.episodes=2", "expert.hidden=[32,32]", "expert.batch_size=64",
+              "expert.critic_pretrain_updates=50", f"expert.actor_ema={decay}"]
+    trajectory: list[list[torch.Tensor]] = []  # the actor's parameters after every update that moved it
+    original_update, original_start = SACUpdater.update, trainer.ExpertTraining.start_ema
+
+    def recording_update(self, batch):
+        out = original_update(self, batch)
+        if not self.critic_only:
+            trajectory.append([p.detach().clone() for p in self.actor.parameters()])
+        return out
+
+    def recording_start(self):
+        if self.ema is None:
+            trajectory.append([p.detach().clone() for p in self.actor.parameters()])
+        original_start(self)
+
+    monkeypatch.setattr(SACUpdater, "update", recording_update)
+    monkeypatch.setattr(trainer.ExpertTraining, "start_ema", recording_start)
+    result = run(toy_cfg(tmp_path / "a", *common))
+    out = tmp_path / "a" / "expert"
+
+    expected = [p.clone() for p in trajectory[0]]
+    for t, params in enumerate(trajectory[1:]):
+        d = min(decay, (1 + t) / (10 + t))
+        expected = [d * e + (1 - d) * p for e, p in zip(expected, params)]
+    assert len(trajectory) - 1 == result["updates"] - 50  # every update but the critic-only ones
+    for got, want in zip(_actor_params(out / "policy_ema.pt"), expected, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    assert any(not torch.equal(a, b) for a, b in zip(_actor_params(out / "policy.pt"), expected))  # not the actor
+    assert sorted(p.name for p in (out / "snapshots_ema").glob("*.pt")) == [
+        "policy_00000500.pt", "policy_00001000.pt", "policy_00001500.pt"]
+    # it was evaluated on the held-out episodes, and its file and expert.json say how it did
+    _, info = load_policy(out / "policy_ema.pt")
+    assert info["eval"]["frames"] == 1500 and "eval/success" in info["eval"]
+    assert result["eval_ema"] == info["eval"]
+
+    # killed right after its first checkpoint (1000 frames, before that batch's updates) and resumed: the
+    # average comes back from the checkpoint, so after the batch's updates it is the uninterrupted run's
+    # (later batches differ: a resumed collector starts new episodes)
+    original_publish = trainer.publish_dir
+
+    def publish_then_die(tmp, final):
+        original_publish(tmp, final)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(trainer, "publish_dir", publish_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        run(toy_cfg(tmp_path / "b", *common))
+    monkeypatch.setattr(trainer, "publish_dir", original_publish)
+    resumed = run(toy_cfg(tmp_path / "b", *common))
+    assert resumed["frames"] == 1500
+    snap = "snapshots_ema/policy_00001000.pt"
+    for got, want in zip(_actor_params(tmp_path / "b" / "expert" / snap), _actor_params(out / snap), strict=True):
+        assert torch.equal(got, want)
+    assert load_policy(tmp_path / "b" / "expert" / snap)[1]["eval"] == load_policy(out / snap)[1]["eval"]
+
+    # a run without the average can switch it on when resumed (it is not part of the expert's identity)
+    plain = [c for c in common if not c.startswith("expert.actor_ema")]
+    run(toy_cfg(tmp_path / "c", *plain[1:], "expert.frames=1000"))
+    assert not (tmp_path / "c" / "expert" / "policy_ema.pt").exists()
+    run(toy_cfg(tmp_path / "c", *common))
+    assert (tmp_path / "c" / "expert" / "snapshots_ema" / "policy_00001500.pt").is_file()
+    with pytest.raises(ConfigError, match=r"`expert\.actor_ema`"):
+        run(toy_cfg(tmp_path / "d", *plain, "expert.actor_ema=1.0"))

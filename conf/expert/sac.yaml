@@ -32,6 +32,17 @@ eval:
   # Keep every evaluated actor as snapshots/policy_<frames>.pt (10 episodes cannot rank actors;
   # `stage=expert_select` on 100+ episodes does).
   keep_snapshots: true
+  # With actor_ema set: evaluate the average too, on the same episodes (eval_ema/* in TensorBoard);
+  # false only writes its files.
+  ema: true
+# Exponential moving average of the actor's weights (Polyak averaging of the policy), stepped after
+# every update that moves the actor: a decay in (0, 1), e.g. 0.9999 (an average over the last ~10k
+# updates), or null (off). Training never reads it; at every evaluation it is written to
+# policy_ema.pt and snapshots_ema/policy_<frames>.pt, which stage=expert_select ranks like any other
+# file ('expert_select.files=[snapshots_ema/policy_00150000.pt]'). Not part of the expert's identity:
+# it can be switched on when a run is resumed, and then starts from that run's actor. Session 26: the
+# mean of a finished run's snapshots removed its collapses (mope.experts.average).
+actor_ema: null
 # Warm start: a policy.pt (e.g. experts/metadrive/roundabout/policy.pt, same hidden sizes) whose
 # actor weights start training (null: random init). With a warm start the warm-up frames are
 # collected by that actor, not uniformly at random, so the critics learn its own state distribution.

@@ -4,7 +4,8 @@
 
 Reads every event file in ``<out_dir>/logs/`` (a resumed run adds one per start), keeps the last
 value logged at each frame count, and plots the periodic held-out evaluation (``eval/success``,
-``eval/crash``, ``eval/out_of_road``) and the rolling training success against frames. The wall
+``eval/crash``, ``eval/out_of_road``; ``eval_ema/success`` of the actor's moving average where
+``expert.actor_ema`` kept one) and the rolling training success against frames. The wall
 time is summed over the runs' logging intervals, leaving out gaps longer than ``--gap`` seconds
 (the time a run was stopped).
 """
@@ -17,7 +18,8 @@ from pathlib import Path
 
 from mope.plotting import figure, label_axes, write_png
 
-TAGS = ("eval/success", "eval/crash", "eval/out_of_road", "eval/return", "train/success")
+TAGS = ("eval/success", "eval/crash", "eval/out_of_road", "eval/return", "train/success",
+        "eval_ema/success")  # the last: the actor's moving average (expert.actor_ema), where the run kept one
 
 
 def read_scalars(log_dir: Path) -> dict[str, list[tuple[int, float, float]]]:
@@ -55,7 +57,7 @@ def write_curve(out_dir: Path, dest: Path, gap: float = 600.0) -> dict:
     fig = figure(7, 3.6, layout=None, dpi=110)
     ax = fig.add_subplot(1, 1, 1)
     styles = {"eval/success": ("C2", "-o"), "eval/crash": ("C3", "-"), "eval/out_of_road": ("C1", "-"),
-              "train/success": ("C0", ":")}
+              "train/success": ("C0", ":"), "eval_ema/success": ("C4", "-s")}
     for tag, (color, style) in styles.items():
         pts = scalars.get(tag, [])
         if pts:

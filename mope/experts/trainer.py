@@ -9,6 +9,9 @@ config-determined ``expert.out_dir`` (``runs/experts/<backend>/<scenario>/``):
 - ``policy.pt``: the small actor file (:func:`mope.experts.checkpoint.save_policy`), the latest one;
   ``policy_best.pt`` the one of the best held-out evaluation so far; ``snapshots/policy_<frames>.pt``
   every evaluated actor (``expert.eval.keep_snapshots``), to rank later on many more episodes.
+- with ``expert.actor_ema`` set: ``policy_ema.pt`` and ``snapshots_ema/policy_<frames>.pt``, the
+  exponential moving average of the actor's weights at each evaluation (evaluated on the same episodes
+  when ``expert.eval.ema``), a shadow that does not change what is learnt.
 - ``logs/``: TensorBoard curves (``eval/*``, ``train/*``), continued across resumes.
 
 A checkpoint is taken after a collected batch is in the replay buffer and before the updates
@@ -42,8 +45,10 @@ from mope.experts.demos import scripted_demonstrations
 from mope.experts.sac import ACTIVATIONS, BATCH_KEYS, UPDATES, SACUpdater, make_actor, make_loss, make_optimizer, make_qvalue
 
 #: ``expert`` keys that may change between a run and its resume (they do not change what is learnt).
+#: ``actor_ema`` is among them: the average is a shadow of the actor that training never reads, so it can be
+#: switched on when a run is resumed (it then starts from that run's actor).
 SCHEDULE_KEYS = ("frames", "eval", "checkpoint_every_frames", "log_every_frames", "progress_bar", "num_workers",
-                 "out_dir", "train_window")
+                 "out_dir", "train_window", "actor_ema")
 STATE_FILE = "state.pt"
 
 
@@ -69,6 +74,9 @@ def check_expert_config(ex: Any) -> None:
     positive_int("warmup_frames", allow_zero=True)
     positive_int("eval.episodes", allow_zero=True)
     positive_int("demonstrations.episodes", allow_zero=True)
+    ema = ex.get("actor_ema")
+    require(ema is None or (isinstance(ema, (int, float)) and not isinstance(ema, bool) and 0.0 < ema < 1.0),
+            "expert.actor_ema", f"got {ema!r}; it must be a decay in (0, 1) (e.g. 0.9999) or null (no average)")
     bc = ex.demonstrations.get("bc_weight", 0.0)
     require(isinstance(bc, (int, float)) and not isinstance(bc, bool) and bc >= 0, "expert.demonstrations.bc_weight",
             f"got {bc!r}; it must be a number >= 0")
@@ -383,6 +391,14 @@ class ExpertTraining:
         #: signed change of action dimension i).
         self.drift_obs: torch.Tensor | None = None
         self.drift_ref: torch.Tensor | None = None
+        #: ``expert.actor_ema``: the moving average of the actor's parameters (Polyak averaging of the
+        #: policy), stepped after every update that moves the actor, with the warm-up decay
+        #: min(decay, (1 + t) / (10 + t)) of ``continual.ema_decay``. Started by :meth:`start_ema`.
+        ema = ex.get("actor_ema")
+        self.ema_decay = None if ema is None else float(ema)
+        self.ema: list[torch.Tensor] | None = None
+        self.ema_updates = 0
+        self.ema_history: list[dict] = []
 
     # --- start ----------------------------------------------------------------------------
     def resume(self) -> None:
@@ -406,6 +422,11 @@ class ExpertTraining:
         self.eval_history = json.loads(state["eval_history"])
         self.rng_state = state["torch_rng"]
         self.saved = state
+        if self.ema_decay is not None and "actor_ema" in state:
+            saved = state["actor_ema"]
+            self.ema = [t.clone() for t in saved["params"]]
+            self.ema_updates = int(saved["updates"])
+            self.ema_history = json.loads(saved["history"])
         print(f"resuming the {self.cfg.scenario} expert from {self.ckpt_dir} at {self.counters['frames']} frames")
 
     def seed_demonstrations(self) -> None:
@@ -499,16 +520,22 @@ class ExpertTraining:
             "eval_history": json.dumps(self.eval_history), "torch_rng": torch.get_rng_state(),
             **({"bc_rng": self.updater.bc_state()} if self.updater.bc is not None else {}),
             **({"demo_rng": self.demo_gen.get_state()} if self.demo_gen is not None else {}),
+            **({"actor_ema": {"params": [t.clone() for t in self.ema], "updates": self.ema_updates,
+                              "history": json.dumps(self.ema_history)}} if self.ema is not None else {}),
         }, tmp / STATE_FILE)
         publish_dir(tmp, self.ckpt_dir)
         self.write_policy()
+        if self.ema is not None:
+            self.write_ema_policy("policy_ema.pt")
 
-    def write_policy(self, name: str = "policy.pt", metrics: dict | None = None) -> None:
-        """The actor as a small policy file ``out_dir/name`` (with its evaluation, if any)."""
+    def write_policy(self, name: str = "policy.pt", metrics: dict | None = None, actor=None) -> None:
+        """The actor (or ``actor``, e.g. :meth:`ema_actor`) as a small policy file ``out_dir/name``
+        (with its evaluation, if any)."""
         history = self.eval_history
-        if metrics is None and history and history[-1]["frames"] == self.counters["frames"]:
+        if actor is None and metrics is None and history and history[-1]["frames"] == self.counters["frames"]:
             metrics = history[-1]  # only an evaluation of this very actor
-        save_policy(self.out_dir / name, self.actor, obs_dim=self.obs_dim, action_low=self.action_spec.space.low,
+        save_policy(self.out_dir / name, self.actor if actor is None else actor, obs_dim=self.obs_dim,
+                    action_low=self.action_spec.space.low,
                     action_high=self.action_spec.space.high, hidden=list(self.ex.hidden), activation=self.ex.activation,
                     config=self.identity, frames=self.counters["frames"], eval_metrics=metrics)
 
@@ -524,6 +551,38 @@ class ExpertTraining:
                 self.updater.bc["weight"] = self.bc_weight * max(0.0, 1.0 - done / self.bc_decay)
             self.means.add(self.updater.update(self.sample_batch()))
             self.counters["updates"] += 1
+            if self.ema is not None and not self.updater.critic_only:
+                self.step_ema()
+
+    # --- the actor's moving average ---------------------------------------------------------
+    def start_ema(self) -> None:
+        """With ``expert.actor_ema``: the average starts as a copy of the actor (unless the checkpoint held one)."""
+        if self.ema_decay is not None and self.ema is None:
+            self.ema = [p.detach().clone() for p in self.actor.parameters()]
+            self.ema_updates = 0
+
+    @torch.no_grad()
+    def step_ema(self) -> None:
+        t = self.ema_updates
+        decay = min(self.ema_decay, (1 + t) / (10 + t))
+        torch._foreach_lerp_(self.ema, [p.detach() for p in self.actor.parameters()], 1.0 - decay)
+        self.ema_updates += 1
+
+    def write_ema_policy(self, name: str, actor=None) -> None:
+        """The moving average as a policy file, with its evaluation when it was evaluated at this frame count."""
+        history = self.ema_history
+        metrics = history[-1] if history and history[-1]["frames"] == self.counters["frames"] else None
+        self.write_policy(name, metrics, actor=self.ema_actor() if actor is None else actor)
+
+    def ema_actor(self):
+        """A new actor module holding the moving average's weights (the live actor is untouched)."""
+        ex = self.ex
+        with torch.random.fork_rng(devices=[]):  # its random init must not move training's RNG stream
+            actor = make_actor(self.obs_dim, self.action_spec, list(ex.hidden), ex.activation)
+        with torch.no_grad():
+            for p, avg in zip(actor.parameters(), self.ema, strict=True):
+                p.copy_(avg)
+        return actor
 
     def sample_batch(self) -> TensorDictBase:
         """A replay batch; with ``expert.demonstrations.ratio`` > 0, that share of it drawn
@@ -550,12 +609,23 @@ class ExpertTraining:
         best = self.out_dir / "policy_best.pt"
         if not best.is_file() or all(key(history[-1]) >= key(h) for h in history):
             self.write_policy(best.name, history[-1])
+        frames = self.counters["frames"]
         if ex.eval.get("keep_snapshots", True):
             # A few evaluation episodes cannot rank actors reliably: every evaluated actor is kept
             # (~0.5 MB each) so that `stage=expert_select` can rank them on many episodes.
-            self.write_policy(f"snapshots/policy_{self.counters['frames']:08d}.pt", history[-1])
-        tqdm.write(f"[{self.cfg.scenario}] frames {self.counters['frames']}: "
-                   + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
+            self.write_policy(f"snapshots/policy_{frames:08d}.pt", history[-1])
+        tqdm.write(f"[{self.cfg.scenario}] frames {frames}: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
+        if self.ema is not None:
+            actor, ema_metrics = self.ema_actor(), {}
+            if ex.eval.get("ema", True):
+                ema_metrics = evaluate(actor, self.eval_env, int(ex.eval.episodes), self.seed, self.cap)
+                self.ema_history.append({"frames": frames, **ema_metrics})
+                self.log({k.replace("eval/", "eval_ema/", 1): v for k, v in ema_metrics.items()}, frames)
+                tqdm.write(f"[{self.cfg.scenario}] frames {frames}, actor average: "
+                           + ", ".join(f"{k} {v:.3f}" for k, v in ema_metrics.items()))
+            self.write_ema_policy("policy_ema.pt", actor)
+            if ex.eval.get("keep_snapshots", True):
+                self.write_ema_policy(f"snapshots_ema/policy_{frames:08d}.pt", actor)
 
     def store_batch(self, batch: TensorDictBase) -> int:
         """Puts a collected batch into the replay buffer and the episode window; returns the
@@ -601,13 +671,28 @@ class ExpertTraining:
                                    self.seed + start_frames)
         if self.rng_state is not None:
             torch.set_rng_state(self.rng_state)
-        self.run_updates(counters["pending_updates"])
-        counters["pending_updates"] = 0
+        self.start_ema()
         t0 = time.perf_counter()
         bar = tqdm(total=self.total, initial=start_frames, desc=f"expert {self.cfg.scenario}", unit="frame",
                    disable=not ex.progress_bar, dynamic_ncols=True,
                    mininterval=0.1 if sys.stderr.isatty() else 30.0)  # a log file gets a line every 30 s
+
+        def after_updates() -> None:  # what follows a batch's updates: the log and evaluation due
+            if counters["frames"] >= counters["next_log"]:
+                counters["next_log"] += int(ex.log_every_frames)
+                self.log_training(start_frames, t0, bar)
+            if counters["frames"] >= counters["next_eval"]:
+                counters["next_eval"] += int(ex.eval.every_frames)
+                self.run_eval()
+
         try:
+            if counters["pending_updates"]:
+                # Resumed from a checkpoint taken between a batch and its updates: finish that batch as the
+                # uninterrupted run did, updates then the log and evaluation due at its frame count, so that
+                # evaluations fall on the same frames and draw from the same RNG state.
+                pending, counters["pending_updates"] = counters["pending_updates"], 0
+                self.run_updates(pending)
+                after_updates()
             for batch in collector:
                 n_updates = self.store_batch(batch)
                 if counters["frames"] >= counters["next_checkpoint"]:
@@ -616,12 +701,7 @@ class ExpertTraining:
                 self.run_updates(n_updates)
                 collector.update_policy_weights_()
                 bar.update(batch.numel())
-                if counters["frames"] >= counters["next_log"]:
-                    counters["next_log"] += int(ex.log_every_frames)
-                    self.log_training(start_frames, t0, bar)
-                if counters["frames"] >= counters["next_eval"]:
-                    counters["next_eval"] += int(ex.eval.every_frames)
-                    self.run_eval()
+                after_updates()
                 if counters["frames"] >= self.total:
                     break
             if not self.eval_history or self.eval_history[-1]["frames"] != counters["frames"]:
@@ -639,6 +719,8 @@ class ExpertTraining:
             self.write_policy()
         result = {"out_dir": str(self.out_dir), "frames": self.counters["frames"], "updates": self.counters["updates"],
                   "eval": self.eval_history[-1] if self.eval_history else {}}
+        if self.ema_history:
+            result["eval_ema"] = self.ema_history[-1]
         atomic_write_text(self.run_dir / "expert.json", json.dumps(result, indent=2))
         return result
 
