@@ -14,6 +14,7 @@ from torch import nn
 from mope.cl_baselines.base import Method
 from mope.config import require
 from mope.errors import TrainingError
+from mope.modules.averaging import ParameterEMA
 from mope.replay.buffers import DataSource
 
 
@@ -144,8 +145,7 @@ def fit_task(
             f"got {ema_decay!r}; it must be in (0, 1) (e.g. 0.999) or null (no averaging)")
     require(ema_decay is None or not keep_best, "continual.ema_decay",
             "and continual.validation.keep_best both choose the final weights; set one of them")
-    ema = None if ema_decay is None else [p.detach().clone() for p in params]
-    live = [p.detach() for p in params]  # views of the parameters (they follow every step)
+    ema = None if ema_decay is None else ParameterEMA(params, ema_decay)
     optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
     schedule = None if lr_schedule == "constant" else torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: lr_at(step, steps, 1.0, lr_schedule, lr_final_ratio))
@@ -187,9 +187,7 @@ def fit_task(
             if schedule is not None:
                 schedule.step()
             if ema is not None:
-                with torch.no_grad():
-                    decay = min(ema_decay, (1 + state["step"]) / (10 + state["step"]))
-                    torch._foreach_lerp_(ema, live, 1.0 - decay)
+                ema.update()
             state["step"] += 1
             for k, v in values.items():
                 window[k].append(v)
@@ -222,9 +220,7 @@ def fit_task(
         if keep_best and best["weights"] is not None and best["step"] != state["step"]:
             policy.load_state_dict(best["weights"])
     if ema is not None:
-        with torch.no_grad():
-            for p, avg in zip(params, ema):
-                p.copy_(avg)
+        ema.copy_to(params)
         stats["ema_decay"] = float(ema_decay)
     seconds = time.perf_counter() - start
     if window:

@@ -38,6 +38,7 @@ from mope.config import ConfigError, check_choice, require, to_container
 from mope.envs.factory import episode_cap, make_env_factory, make_isolated_env, task_identity
 from mope.envs.yielding import GapAcceptance
 from mope.io import atomic_write_text
+from mope.modules.averaging import ParameterEMA
 from mope.experts.checkpoint import (atomic_torch_save, changed_keys, config_hash, file_sha256, publish_dir,
                                     recover_published, save_policy)
 from mope.experts.buffer_io import load_buffer, save_buffer
@@ -393,11 +394,11 @@ class ExpertTraining:
         self.drift_ref: torch.Tensor | None = None
         #: ``expert.actor_ema``: the moving average of the actor's parameters (Polyak averaging of the
         #: policy), stepped after every update that moves the actor, with the warm-up decay
-        #: min(decay, (1 + t) / (10 + t)) of ``continual.ema_decay``. Started by :meth:`start_ema`.
+        #: of ``continual.ema_decay`` (:class:`~mope.modules.averaging.ParameterEMA`). Started by :meth:`start_ema`.
         ema = ex.get("actor_ema")
         self.ema_decay = None if ema is None else float(ema)
-        self.ema: list[torch.Tensor] | None = None
-        self.ema_updates = 0
+        self.ema: ParameterEMA | None = None
+        self.ema_saved: dict | None = None  # the checkpoint's average, loaded by start_ema
         self.ema_history: list[dict] = []
 
     # --- start ----------------------------------------------------------------------------
@@ -423,10 +424,8 @@ class ExpertTraining:
         self.rng_state = state["torch_rng"]
         self.saved = state
         if self.ema_decay is not None and "actor_ema" in state:
-            saved = state["actor_ema"]
-            self.ema = [t.clone() for t in saved["params"]]
-            self.ema_updates = int(saved["updates"])
-            self.ema_history = json.loads(saved["history"])
+            self.ema_saved = state["actor_ema"]
+            self.ema_history = json.loads(self.ema_saved["history"])
         print(f"resuming the {self.cfg.scenario} expert from {self.ckpt_dir} at {self.counters['frames']} frames")
 
     def seed_demonstrations(self) -> None:
@@ -520,8 +519,8 @@ class ExpertTraining:
             "eval_history": json.dumps(self.eval_history), "torch_rng": torch.get_rng_state(),
             **({"bc_rng": self.updater.bc_state()} if self.updater.bc is not None else {}),
             **({"demo_rng": self.demo_gen.get_state()} if self.demo_gen is not None else {}),
-            **({"actor_ema": {"params": [t.clone() for t in self.ema], "updates": self.ema_updates,
-                              "history": json.dumps(self.ema_history)}} if self.ema is not None else {}),
+            **({"actor_ema": {**self.ema.state_dict(), "history": json.dumps(self.ema_history)}}
+               if self.ema is not None else {}),
         }, tmp / STATE_FILE)
         publish_dir(tmp, self.ckpt_dir)
         self.write_policy()
@@ -552,21 +551,15 @@ class ExpertTraining:
             self.means.add(self.updater.update(self.sample_batch()))
             self.counters["updates"] += 1
             if self.ema is not None and not self.updater.critic_only:
-                self.step_ema()
+                self.ema.update()
 
     # --- the actor's moving average ---------------------------------------------------------
     def start_ema(self) -> None:
         """With ``expert.actor_ema``: the average starts as a copy of the actor (unless the checkpoint held one)."""
         if self.ema_decay is not None and self.ema is None:
-            self.ema = [p.detach().clone() for p in self.actor.parameters()]
-            self.ema_updates = 0
-
-    @torch.no_grad()
-    def step_ema(self) -> None:
-        t = self.ema_updates
-        decay = min(self.ema_decay, (1 + t) / (10 + t))
-        torch._foreach_lerp_(self.ema, [p.detach() for p in self.actor.parameters()], 1.0 - decay)
-        self.ema_updates += 1
+            self.ema = ParameterEMA(self.actor.parameters(), self.ema_decay)
+            if self.ema_saved is not None:
+                self.ema.load_state_dict(self.ema_saved)
 
     def write_ema_policy(self, name: str, actor=None) -> None:
         """The moving average as a policy file, with its evaluation when it was evaluated at this frame count."""
@@ -579,9 +572,7 @@ class ExpertTraining:
         ex = self.ex
         with torch.random.fork_rng(devices=[]):  # its random init must not move training's RNG stream
             actor = make_actor(self.obs_dim, self.action_spec, list(ex.hidden), ex.activation)
-        with torch.no_grad():
-            for p, avg in zip(actor.parameters(), self.ema, strict=True):
-                p.copy_(avg)
+        self.ema.copy_to(actor.parameters())
         return actor
 
     def sample_batch(self) -> TensorDictBase:
