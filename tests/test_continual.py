@@ -14,9 +14,18 @@ from mope.stream_steps import PolicyActor
 TASKS = ["intersection", "circular", "roundabout"]
 
 
-def tiny(tmp_path, experts, *overrides):
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    """One MetaDrive dataset root for the module: every run below draws the same tiny datasets (same stand-in
+    experts, sizes and seeds), so each scenario's is collected once and later runs load it, as a sweep's jobs do.
+    Loading a cached dataset gives the same results as collecting it
+    (``tests/test_reliability.py::test_same_seed_same_results_whether_or_not_the_datasets_were_cached``)."""
+    return tmp_path_factory.mktemp("metadrive_data")
+
+
+def tiny(tmp_path, experts, *overrides, data=None):
     return compose([
-        "stage=continual", "~logger", f"continual.out_dir={tmp_path / 'run'}", f"dataset.root={tmp_path / 'data'}",
+        "stage=continual", "~logger", f"continual.out_dir={tmp_path / 'run'}", f"dataset.root={data or tmp_path / 'data'}",
         f"dataset.expert={experts}/${{scenario}}/policy.pt", "dataset.transitions=150", "dataset.only_success=false",
         "continual.steps_per_task=30", "continual.batch_size=64", "continual.eval.episodes=2",
         "continual.eval.num_workers=0", "continual.progress=false", "continual.log_every=10",
@@ -24,8 +33,8 @@ def tiny(tmp_path, experts, *overrides):
 
 
 @pytest.mark.slow  # the longest default test (~150 s); MetaDrive streams stay in the default run through the resume tests below
-def test_mope_stream_writes_matrices_gates_and_checkpoints(tmp_path, random_experts):
-    cfg = tiny(tmp_path, random_experts)
+def test_mope_stream_writes_matrices_gates_and_checkpoints(tmp_path, random_experts, datasets):
+    cfg = tiny(tmp_path, random_experts, data=datasets)
     res = run_continual(cfg, tmp_path / "hydra")
     R = np.array(res["matrices"]["success"], dtype=float)
     assert R.shape == (3, 3) and res["complete"]
@@ -46,10 +55,10 @@ def test_mope_stream_writes_matrices_gates_and_checkpoints(tmp_path, random_expe
 
 
 @pytest.mark.parametrize("method", ["er", "joint", "ewc"])
-def test_rerun_after_a_kill_resumes_at_the_first_unfinished_task(tmp_path, random_experts, capsys, method):
+def test_rerun_after_a_kill_resumes_at_the_first_unfinished_task(tmp_path, random_experts, datasets, capsys, method):
     """ER and joint sample earlier tasks' data during later tasks: their replay state must resume too."""
     cfg = tiny(tmp_path, random_experts, f"method={method}", "tasks.order=[intersection,circular]",
-               "continual.eval.initial=false")
+               "continual.eval.initial=false", data=datasets)
     full = run_continual(cfg, tmp_path / "hydra")
     (tmp_path / "run" / "checkpoints" / "task_1.pt").unlink()  # as if killed during the last task
     resumed = run_continual(cfg, tmp_path / "hydra")
@@ -58,10 +67,11 @@ def test_rerun_after_a_kill_resumes_at_the_first_unfinished_task(tmp_path, rando
     assert [s["loss_bc"] for s in resumed["task_stats"]] == [s["loss_bc"] for s in full["task_stats"]]
 
 
-def test_a_changed_config_does_not_resume_into_an_old_folder(tmp_path, random_experts):
-    run_continual(tiny(tmp_path, random_experts, "tasks.order=[circular]"), tmp_path / "hydra")
+def test_a_changed_config_does_not_resume_into_an_old_folder(tmp_path, random_experts, datasets):
+    run_continual(tiny(tmp_path, random_experts, "tasks.order=[circular]", data=datasets), tmp_path / "hydra")
     with pytest.raises(ConfigError, match="different config"):
-        run_continual(tiny(tmp_path, random_experts, "tasks.order=[circular]", "continual.lr=0.5"), tmp_path / "hydra")
+        run_continual(tiny(tmp_path, random_experts, "tasks.order=[circular]", "continual.lr=0.5", data=datasets),
+                      tmp_path / "hydra")
 
 
 @pytest.mark.parametrize("override,key", [
@@ -106,9 +116,9 @@ def test_policy_actor_records_gates_and_feeds_the_method():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["finetune", "joint", "er", "ewc", "owl", "pen", "mope"])
-def test_smoke_every_method_end_to_end_on_metadrive(tmp_path, random_experts, method):
+def test_smoke_every_method_end_to_end_on_metadrive(tmp_path, random_experts, datasets, method):
     """Smoke run: each method through the whole stream with tiny budgets (checks it runs, not how well)."""
-    res = run_continual(tiny(tmp_path, random_experts, f"method={method}", "continual.eval.initial=false"),
-                        tmp_path / "hydra")
+    res = run_continual(tiny(tmp_path, random_experts, f"method={method}", "continual.eval.initial=false",
+                             data=datasets), tmp_path / "hydra")
     assert res["complete"] and res["method"] == method
     assert np.array(res["matrices"]["success"], dtype=float).shape == (3, 3)
