@@ -31,7 +31,8 @@ def test_expert_select_plays_the_top_candidates_and_ships_the_winner(tmp_path, m
     _save(out / "policy.pt", 3, 3000, 0.95)  # the same actor as the 3000-frame snapshot, other metadata
     cfg = compose(["stage=expert_select", "scenario=circular", "~logger", f"expert.out_dir={out}",
                    "expert_select.candidates=2", "expert_select.select_episodes=2", "expert_select.report_episodes=3",
-                   "expert_select.num_workers=0", f"+run_dir={tmp_path / 'run'}"])
+                   "expert_select.num_workers=0", f"+run_dir={tmp_path / 'run'}",
+                   "scenarios.circular.horizon=150"])  # untrained actors: short episodes, same selection logic
     result = run(cfg)
     played = [c["file"] for c in result["selection"]["candidates"]]
     assert played == ["policy_00001000.pt", "policy_00003000.pt"]  # policy.pt is the 3000 actor again
