@@ -136,3 +136,63 @@ def test_the_demonstrator_cli_takes_the_rule_from_the_config(capsys):
               "+expert.demonstrations.gap_acceptance.gap=1"])
     assert exc.value.code == 2
     assert "mope: config key `expert.demonstrations.gap_acceptance.gap`" in capsys.readouterr().err
+
+
+def test_the_turn_speed_limit_cuts_the_throttle_above_it_and_brakes_above_it_plus_one():
+    rule = GapAcceptance(turn_speed=5.5)
+    assert rule.turn_throttle(0.8, 5.0) == 0.8  # below the limit: the driver's own throttle
+    assert rule.turn_throttle(0.8, 6.0) == 0.0 and rule.turn_throttle(-0.5, 6.0) == -0.5  # never more throttle
+    assert rule.turn_throttle(0.8, 7.0) == -0.3
+    assert GapAcceptance().turn_throttle(0.8, 20.0) == 0.8  # 0: off
+    from mope.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"gap_acceptance`.*turn_speed must be >= 0"):
+        GapAcceptance.from_config({"turn_speed": -1})
+    with pytest.raises(ConfigError, match=r"gap_acceptance`.*turn_approach must be > 0"):
+        GapAcceptance.from_config({"turn_approach": 0})
+
+
+def _right_turn_speeds(rule: GapAcceptance, seed: int = 100100):
+    """The scripted driver's speeds (m/s) on the turning lane of MetaDrive's right exit, without traffic."""
+    from mope.config import compose, to_container
+    from mope.envs.factory import make_gym_env
+    from mope.envs.scenarios import scenario_from_config
+
+    cfg = compose(["env=metadrive", "scenario=intersection", "scenarios.intersection.metadrive.destination=1X0_1_",
+                   "scenarios.intersection.traffic_density=0"])
+    env_cfg = to_container(cfg.env)
+    backend = env_cfg.pop("backend")
+    env = make_gym_env(scenario_from_config(cfg), backend=backend, split="eval", env_cfg=env_cfg)
+    speeds, info = [], {}
+    try:
+        env.reset(options={"scenario_seed": seed})
+        md = env.unwrapped
+        for _ in range(600):
+            _, _, terminated, truncated, info = env.step(md.scripted_action(gap_acceptance=rule))
+            if md.near_turn(0.0):  # on the turning lane itself
+                speeds.append(float(md.metadrive.agent.speed))
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    return speeds, bool(info.get("success"))
+
+
+def test_the_turn_speed_limit_slows_metadrives_driver_on_a_right_turn_and_it_still_arrives():
+    """Without the limit the IDM driver takes the right turn at about 30 km/h; with ``turn_speed=5.5`` it holds
+    the turn near 20 km/h, and arrives either way."""
+    fast, arrived_fast = _right_turn_speeds(GapAcceptance())
+    slow, arrived_slow = _right_turn_speeds(GapAcceptance(turn_speed=5.5))
+    assert fast and slow and arrived_fast and arrived_slow
+    assert max(fast) > 7.5 and max(slow) < 6.5
+
+
+def test_the_turn_speed_limit_is_refused_on_highway_env():
+    from mope.config import ConfigError
+
+    from mope.config import compose
+    from mope.experts.demos import score_scripted_driver
+
+    with pytest.raises(ConfigError, match=r"gap_acceptance\.turn_speed`.*MetaDrive"):
+        score_scripted_driver(compose(["env=highway", "scenario=intersection"]), "gap_acceptance", episodes=1,
+                              rule=GapAcceptance(turn_speed=5.0))

@@ -343,6 +343,10 @@ class HighwayDrivingEnv(gym.Env):
         ``gap_acceptance`` it brakes while another vehicle's route would cross its own within that
         rule's time gap (:mod:`mope.envs.yielding`). Used by the demo, tests and as a demonstrator.
         """
+        if gap_acceptance is not None and gap_acceptance.turn_speed > 0:
+            raise ConfigError("config key `expert.demonstrations.gap_acceptance.turn_speed`: the turn speed limit is "
+                              "MetaDrive's (its IDM driver takes turns at lane speed); highway-env's driver already "
+                              f"drives at {target_speed} m/s. Leave it at 0 here")
         if self._route_path is None:
             self._route_path = self.route_polyline()
         path, ego = self._route_path, self.ego

@@ -471,9 +471,25 @@ class MetaDriveDrivingEnv(gym.Env):
 
             self._driver = IDMPolicy(self._env.agent, random_seed=self.scenario_seed)
         action = np.clip(np.asarray(self._driver.act(), dtype=np.float32), -1.0, 1.0)
+        if gap_acceptance is not None and gap_acceptance.turn_speed > 0 and self.near_turn(gap_acceptance.turn_approach):
+            action[1] = gap_acceptance.turn_throttle(float(action[1]), float(self._env.agent.speed))
         if gap_acceptance is not None and self.must_yield(gap_acceptance):
             action[1] = gap_acceptance.brake
         return action
+
+    def near_turn(self, approach: float) -> bool:
+        """Whether the ego is on a junction's turning lane (a curved lane into an intersection block's exit), or
+        within ``approach`` m of the end of the road before one on its route."""
+        from metadrive.component.lane.circular_lane import CircularLane
+
+        def turning(lane) -> bool:
+            return isinstance(lane, CircularLane) and lane.index is not None and "X" in str(lane.index[1])
+
+        ego = self._env.agent
+        if turning(ego.lane):
+            return True
+        long, _ = ego.lane.local_coordinates(ego.position)
+        return ego.lane.length - long <= approach and any(turning(lane) for lane in ego.navigation.next_ref_lanes or [])
 
     def must_yield(self, rule: GapAcceptance) -> bool:
         """Whether ``rule`` tells the ego to yield now, from every traffic vehicle's route and speed."""

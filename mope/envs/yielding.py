@@ -50,13 +50,29 @@ class GapAcceptance:
     # any distance (the rule as session 17 measured it).
     stop_margin: float = 0.0
     stop_decel: float = 3.0
+    # MetaDrive only: the speed limit (m/s) on a junction's turning lane and on the last ``turn_approach`` m of the
+    # road before it. Above it the throttle is cut to 0, and above it + 1 m/s the driver brakes at -0.3. 0: off (the
+    # IDM's own speed, about 30 km/h, on turns too). Session 28: the any-exit intersection expert, trained from these
+    # demonstrations, took urban's right turns at 30-35 km/h and left the road on 7 of 8 once traffic was on
+    # (experts/README.md, "Session 28").
+    turn_speed: float = 0.0
+    turn_approach: float = 15.0
 
     def __post_init__(self):
-        for name in ("path_width", "time_gap", "go_speed", "go_accel", "look_ahead", "horizon", "radius", "stop_decel"):
+        for name in ("path_width", "time_gap", "go_speed", "go_accel", "look_ahead", "horizon", "radius", "stop_decel",
+                     "turn_approach"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"GapAcceptance.{name} must be > 0, got {getattr(self, name)}")
         if not self.stop_margin >= 0:
             raise ValueError(f"GapAcceptance.stop_margin must be >= 0 (0: off), got {self.stop_margin}")
+        if not self.turn_speed >= 0:
+            raise ValueError(f"GapAcceptance.turn_speed must be >= 0 (0: off), got {self.turn_speed}")
+
+    def turn_throttle(self, throttle: float, speed: float) -> float:
+        """``throttle`` limited by ``turn_speed`` at ``speed`` (m/s), for a driver on or just before a turn."""
+        if self.turn_speed <= 0 or speed <= self.turn_speed:
+            return float(throttle)
+        return float(min(throttle, 0.0 if speed < self.turn_speed + 1.0 else -0.3))
 
     @classmethod
     def from_config(cls, overrides: Mapping | None, key: str = "expert.demonstrations.gap_acceptance") -> "GapAcceptance":
