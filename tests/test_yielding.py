@@ -188,9 +188,7 @@ def test_the_turn_speed_limit_slows_metadrives_driver_on_a_right_turn_and_it_sti
 
 
 def test_the_turn_speed_limit_is_refused_on_highway_env():
-    from mope.config import ConfigError
-
-    from mope.config import compose
+    from mope.config import ConfigError, compose
     from mope.experts.demos import score_scripted_driver
 
     with pytest.raises(ConfigError, match=r"gap_acceptance\.turn_speed`.*MetaDrive"):

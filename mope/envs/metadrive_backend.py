@@ -481,9 +481,11 @@ class MetaDriveDrivingEnv(gym.Env):
         """Whether the ego is on a junction's turning lane (a curved lane into an intersection block's exit), or
         within ``approach`` m of the end of the road before one on its route."""
         from metadrive.component.lane.circular_lane import CircularLane
+        from metadrive.component.road_network.road import Road
 
-        def turning(lane) -> bool:
-            return isinstance(lane, CircularLane) and lane.index is not None and "X" in str(lane.index[1])
+        def turning(lane) -> bool:  # a curved lane of a road that belongs to an intersection block
+            return (isinstance(lane, CircularLane) and lane.index is not None
+                    and _BLOCK_KINDS.get(Road(*lane.index[:2]).block_ID()) == "intersection")
 
         ego = self._env.agent
         if turning(ego.lane):
