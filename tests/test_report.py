@@ -183,8 +183,10 @@ def test_the_report_never_modifies_run_results_and_defaults_to_folder_report(swe
     first = make_report(sweep)
     second = make_report(sweep)
     assert first.out == sweep / "report" and set(first.files) == set(second.files)
-    assert {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in sweep.rglob("results.json")} == before
-    assert all(f.parent == sweep / "report" for f in second.files)
+    runs_now = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in sweep.rglob("results.json")
+                if not p.is_relative_to(sweep / "report")}
+    assert runs_now == before
+    assert all(f.parent == sweep / "report" or f.is_relative_to(sweep / "report" / "records") for f in second.files)
     # Its own output folder is not read as runs.
     assert len(second.collection.finished) == 7 and len(second.collection.unfinished) == 1
 
@@ -600,3 +602,60 @@ def test_a_complete_run_that_evaluated_only_the_last_task_counts_as_finished(tmp
     rep = make_report(tmp_path / "continual", tmp_path / "out")
     row = {r.method: r for r in rep.tables[("scenario_adaptation", "metadrive", "paper")]}["owl_long"]
     assert row.success["roundabout"].mean == pytest.approx(100 * R[-1, 2])
+
+
+def test_the_report_archives_every_record_and_a_report_from_the_archive_is_the_same(sweep, tmp_path):
+    first = make_report(sweep, tmp_path / "out")
+    records = tmp_path / "out" / "records"
+    copied = sorted(records.rglob("results.json"))
+    assert len(copied) == len(first.collection.finished) == 7  # er and mope 0-2, pen 0; not the unfinished seed
+    assert (records / "scenario_adaptation" / "metadrive" / "paper" / "mope" / "seed=2" / "results.json").exists()
+    # The run folders are gone: the archive alone gives the same Table 1, and regenerating the report
+    # into the folder it reads from leaves its records as they were.
+    again = make_report(records, tmp_path / "out")
+    rows = lambda rep: {r.method: {s: (v.mean, v.n) for s, v in r.success.items()} for r in rep.tables[
+        ("scenario_adaptation", "metadrive", "paper")]}
+    assert rows(again) == rows(first)
+    assert sorted(records.rglob("results.json")) == copied
+
+
+def test_a_new_seed_joins_the_archived_ones_and_a_run_in_both_counts_once(sweep, tmp_path):
+    make_report(sweep, tmp_path / "old")
+    live = tmp_path / "live"
+    write(live / "er" / "seed=3", results("er", 3, success_matrix("er", 2)))
+    write(live / "er" / "seed=0", results("er", 0, np.zeros((3, 3))))  # rerun of an archived seed: the live one wins
+    rep = make_report([live, tmp_path / "old" / "records"], tmp_path / "new")
+    er = {r.method: r for r in rep.tables[("scenario_adaptation", "metadrive", "paper")]}["er"]
+    assert sorted(er.seeds) == [0, 1, 2, 3]
+    expected = [0.0, 100 * success_matrix("er", 1)[-1, 0], 100 * success_matrix("er", 2)[-1, 0],
+                100 * success_matrix("er", 2)[-1, 0]]
+    assert er.success["intersection"].mean == pytest.approx(np.mean(expected))
+    assert any("same experiment/backend/order/method/seed" in why for _, why in rep.collection.skipped)
+
+
+def test_a_transcribed_final_row_counts_in_the_final_columns_and_pairs_but_not_in_forgetting(tmp_path):
+    root = tmp_path / "runs"
+    for seed in SEEDS:
+        write(root / "mope" / f"seed={seed}", results("mope", seed, success_matrix("mope", seed)))
+    lost = results("er", 0, success_matrix("er", 0), with_metrics=False)
+    lost["matrices"] = {"success": [[None] * 3, [None] * 3, [0.5, 0.6, 0.7]]}
+    lost["archived"] = {"source": "transcribed from a results page", "final_row_only": True}
+    write(root / "er" / "seed=0", lost)
+    write(root / "er" / "seed=1", results("er", 1, success_matrix("er", 1)))
+    rep = make_report(root, tmp_path / "out")
+    er = {r.method: r for r in rep.tables[("scenario_adaptation", "metadrive", "paper")]}["er"]
+    assert er.success["intersection"].n == 2
+    assert er.success["intersection"].mean == pytest.approx(100 * (0.5 + success_matrix("er", 1)[-1, 0]) / 2)
+    assert er.cl["cl/forgetting"].n == 1  # the transcribed run has no earlier rows
+    assert any("archived records" in n and "transcribed from a results page" in n for n in rep.notes)
+    assert any("only the final row" in n for n in rep.notes)
+    paired = (tmp_path / "out" / "report.md").read_text()
+    assert "| mope | er | 2 |" in paired
+
+
+def test_the_command_line_takes_several_folders(sweep, tmp_path, capsys):
+    make_report(sweep, tmp_path / "old")
+    assert main([str(sweep), str(tmp_path / "old" / "records"), "--out", str(tmp_path / "both")]) == 0
+    assert (tmp_path / "both" / "table1.md").exists()
+    assert main([str(sweep), str(tmp_path / "missing"), "--out", str(tmp_path / "x")]) == 2
+    assert "missing is not a folder" in capsys.readouterr().err

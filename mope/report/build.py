@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 from mope.io import atomic_write_text
 from mope.plotting import write_png
@@ -22,6 +23,31 @@ from mope.report.stats import Row, iteration_stats, table_rows
 from mope.report.tables import (PAPER_SCENARIOS, csv_text, forgetting_markdown, is_mope_label, paired_markdown,
                                 setting_title, slug, table_csv_rows, table_markdown)
 from mope.results import RESULTS_FILE
+
+
+#: The folder of a report's output that holds a copy of each run's ``results.json``.
+RECORDS_DIR = "records"
+
+
+def record_path(run: Run) -> Path:
+    """Where ``run``'s record goes inside a report's :data:`RECORDS_DIR`: by setting, method and seed."""
+    experiment, backend, order = run.setting
+    return Path(slug(experiment), slug(backend), slug(order), slug(run.method), f"seed={slug(str(run.seed))}",
+                RESULTS_FILE)
+
+
+def write_records(found: Collection, folder: Path) -> list[Path]:
+    """Copies the record of every finished and every case-generalization run into ``folder`` (each
+    through a temporary file and a rename; a record read from that very place is left as it is)."""
+    written = []
+    runs = {id(r): r for r in [*found.finished, *found.iterations]}.values()
+    for run in runs:
+        dest = folder / record_path(run)
+        if dest.resolve() == Path(run.path).resolve():
+            continue
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        written.append(atomic_write_text(dest, Path(run.path).read_text()))
+    return written
 
 
 @dataclass
@@ -43,23 +69,38 @@ def unfinished_runs(found: Collection) -> list[tuple[Path, str]]:
     return runs + [(p, f"started, 0 tasks done (no {RESULTS_FILE} yet)") for p in found.started]
 
 
-def make_report(folder: str | Path, out: str | Path | None = None, confidence: float = 0.95) -> Report:
+def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | None = None,
+                confidence: float = 0.95) -> Report:
     """Builds Table 1 and the figures of every run under ``folder`` into ``out``.
 
     Args:
-        folder: searched recursively for ``results.json``.
-        out: output folder (default ``<folder>/report``); only this folder is written.
+        folder: searched recursively for ``results.json``; or several folders, read in the order
+            given (a run found twice counts once, from the first folder: see
+            :func:`~mope.report.runs.find_runs`). A committed report's ``records/`` folder is one.
+        out: output folder (default ``<first folder>/report``); only this folder is written.
         confidence: level of the Student-t intervals over seeds.
 
     Returns:
         The written files, the table rows per setting, the runs found and the notes (skipped figures).
+
+    Besides the tables and figures, ``out/records/`` receives a copy of every run's ``results.json``
+    (:data:`RECORDS_DIR`), so a committed report keeps the per-seed records its table was computed
+    from after the run folders are gone, and a later report can add new seeds to them.
     """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise FileNotFoundError(f"{folder} is not a folder; pass a sweep or experiment folder, e.g. "
+    folders = [Path(folder)] if isinstance(folder, (str, Path)) else [Path(f) for f in folder]
+    if not folders:
+        raise FileNotFoundError("no folder given; pass a sweep or experiment folder, e.g. "
                                 "runs/continual/scenario_adaptation")
-    out = Path(out) if out is not None else folder / "report"
-    found = find_runs(folder, exclude=[out])
+    for f in folders:
+        if not f.is_dir():
+            raise FileNotFoundError(f"{f} is not a folder; pass a sweep or experiment folder, e.g. "
+                                    "runs/continual/scenario_adaptation")
+    out = Path(out) if out is not None else folders[0] / "report"
+    # The output folder is left out of the search, except where a folder given is inside it (a
+    # report regenerated from its own records/).
+    inside_out = any(f.resolve().is_relative_to(out.resolve()) for f in folders)
+    found = find_runs(folders, exclude=[] if inside_out else [out])
+    folder = ", ".join(str(f) for f in folders)
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     notes: list[str] = []
@@ -163,6 +204,19 @@ def make_report(folder: str | Path, out: str | Path | None = None, confidence: f
         files.append(atomic_write_text(out / "owl_heads.csv", csv_text(bandit_csv)))
     if cost_csv:
         files.append(atomic_write_text(out / "cost.csv", csv_text(cost_csv)))
+
+    files += write_records(found, out / RECORDS_DIR)
+    archived = [r for r in found.finished if r.archived]
+    if archived:
+        by_source: dict[str, list[str]] = {}
+        for r in archived:
+            by_source.setdefault(str(r.archived.get("source", "?")), []).append(f"{r.method} {r.seed}")
+        notes.append(f"{len(archived)} finished run(s) are archived records, not run folders (their `archived` "
+                     "key says from where): " + "; ".join(f"{', '.join(runs)}: {src}" for src, runs in by_source.items()))
+        partial = [r for r in archived if r.tasks_done < len(r.tasks)]
+        if partial:
+            notes.append(f"{len(partial)} of them hold only the final row of the success matrix: they count in "
+                         "the final-success columns and the paired differences, not in forgetting, BWT or FWT")
 
     md += ["## Unfinished runs", ""]
     md += [f"- `{p}`: {how}" for p, how in unfinished_runs(found)] or ["None."]

@@ -1,4 +1,4 @@
-"""``python -m mope.report <folder> [--out DIR]``: the paper's tables and figures from finished runs.
+"""``python -m mope.report <folder> [<folder> ...] [--out DIR]``: the paper's tables and figures from finished runs.
 
 The command line of :func:`mope.report.build.make_report`: prints Table 1, the unfinished and
 skipped runs, the notes and the files written.
@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from mope.report.build import make_report, unfinished_runs
+from mope.report.build import RECORDS_DIR, make_report, unfinished_runs
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -24,8 +24,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         The exit status: 0, or 2 when the folder does not exist.
     """
     parser = argparse.ArgumentParser(prog="python -m mope.report", description=__doc__.split("\n\n")[0])
-    parser.add_argument("folder", type=Path, help="folder searched recursively for results.json")
-    parser.add_argument("--out", type=Path, default=None, help="output folder (default: <folder>/report)")
+    parser.add_argument("folder", type=Path, nargs="+",
+                        help="folder(s) searched recursively for results.json, in order (a run found twice "
+                             "counts from the first); a committed report's records/ folder is one")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default: <first folder>/report)")
     parser.add_argument("--confidence", type=float, default=0.95, help="level of the intervals over seeds")
     args = parser.parse_args(argv)
     try:
@@ -44,7 +46,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"skipped {p}: {why}")
     for n in rep.notes:
         print(f"note: {n}")
+    records = [f for f in rep.files if f.is_relative_to(rep.out / RECORDS_DIR)]
     print("written:")
     for f in rep.files:
-        print(f"  {f}")
+        if f not in records:
+            print(f"  {f}")
+    if records:
+        print(f"  {rep.out / RECORDS_DIR}/: {len(records)} run record(s)")
     return 0

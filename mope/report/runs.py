@@ -67,6 +67,13 @@ class Run:
         return None if data is None else {s: episode_outcomes(rows) for s, rows in data.items()}
 
     @property
+    def archived(self) -> dict | None:
+        """Where an archived record came from (its ``archived`` key, e.g. a record transcribed from
+        a results page after its run folder was lost); ``None`` for a run's own record."""
+        a = self.data.get("archived")
+        return a if isinstance(a, dict) else None
+
+    @property
     def method(self) -> str:
         """The method's name; OWL's oracle-head reference row is ``owl (oracle)``."""
         name = str(self.data.get("label") or self.data.get("method", "?"))
@@ -157,22 +164,25 @@ def float_matrix(rows, T: int, J: int) -> np.ndarray:
     return out
 
 
-def find_runs(folder: str | Path, exclude: Iterable[str | Path] = ()) -> Collection:
+def find_runs(folder: str | Path | Sequence[str | Path], exclude: Iterable[str | Path] = ()) -> Collection:
     """Reads every ``results.json`` under ``folder``; never raises for a broken or half-written run.
 
     Args:
-        folder: where to search, recursively.
+        folder: where to search, recursively; or several folders, searched in the order given (a
+            live ``runs/`` folder before the ``records/`` archive of a committed report, so a run
+            that is in both counts once, from the live folder).
         exclude: folders to leave out (the report's own output folder).
 
     Returns:
         The runs, sorted by setting, method and seed; duplicates of a (setting, method, seed)
         after the first are skipped.
     """
-    folder = Path(folder)
+    folders = [Path(folder)] if isinstance(folder, (str, Path)) else [Path(f) for f in folder]
     excluded = [Path(e).resolve() for e in exclude]
     found = Collection()
     seen: dict[tuple, Path] = {}
-    for path in sorted(folder.rglob(RESULTS_FILE)):
+    paths = [p for f in folders for p in sorted(f.rglob(RESULTS_FILE))]
+    for path in dict.fromkeys(paths):  # a folder inside another given one is read once
         if any(path.resolve().is_relative_to(e) for e in excluded):
             continue
         try:
@@ -200,7 +210,7 @@ def find_runs(folder: str | Path, exclude: Iterable[str | Path] = ()) -> Collect
             continue
         seen[key] = path
         found.finished.append(run)
-    for ckpt in sorted(folder.rglob("checkpoints")):
+    for ckpt in sorted(c for f in folders for c in f.rglob("checkpoints")):
         if ckpt.is_dir() and not (ckpt.parent / RESULTS_FILE).exists() and not any(
                 ckpt.resolve().is_relative_to(e) for e in excluded):
             found.started.append(ckpt.parent)
