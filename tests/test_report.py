@@ -571,6 +571,14 @@ def test_forgetting_is_also_compared_on_the_same_episodes(tmp_path):
     # intersection: 3 of the 4 first episodes still succeed (-25 points), one outcome changed
     assert "| mope | intersection | 100.0 (n=1) | 60.0 (n=1) | -40.0 (n=1) | -25.0 (n=1) | 1 of 4 |" in text
     assert "| mope | circular | 80.0 (n=1) | 80.0 (n=1) | 0.0 (n=1) | 0.0 (n=1) | 0 of 4 |" in text
+    # The report's records/ keep the episode files, so the same table comes from the archive alone.
+    make_report(tmp_path / "mope", tmp_path / "out")
+    archived = tmp_path / "out" / "records" / "scenario_adaptation" / "metadrive" / "paper" / "mope" / "seed=0"
+    assert sorted(p.name for p in archived.iterdir()) == ["episodes_task_0.json", "episodes_task_1.json",
+                                                           "episodes_task_2.json", "results.json"]
+    again = forgetting_markdown({"mope": [Run(archived / "results.json", json.loads((archived / "results.json").read_text()))]},
+                                TASKS, TASKS)
+    assert again == text
 
 
 def test_a_case_generalization_runs_experts_continue_the_streams():

@@ -27,6 +27,8 @@ from mope.results import RESULTS_FILE
 
 #: The folder of a report's output that holds a copy of each run's ``results.json``.
 RECORDS_DIR = "records"
+#: The per-episode files of a run folder that go into its record's folder beside ``results.json``.
+EPISODES_GLOB = "episodes_task_*.json"
 
 
 def record_path(run: Run) -> Path:
@@ -37,16 +39,21 @@ def record_path(run: Run) -> Path:
 
 
 def write_records(found: Collection, folder: Path) -> list[Path]:
-    """Copies the record of every finished and every case-generalization run into ``folder`` (each
-    through a temporary file and a rename; a record read from that very place is left as it is)."""
+    """Copies the record of every finished and every case-generalization run into ``folder``, with
+    the run's per-episode files (``episodes_task_<t>.json``, which the same-episode forgetting table
+    and OWL's head table read); each through a temporary file and a rename. A record read from that
+    very place is left as it is."""
     written = []
     runs = {id(r): r for r in [*found.finished, *found.iterations]}.values()
     for run in runs:
         dest = folder / record_path(run)
-        if dest.resolve() == Path(run.path).resolve():
+        src = Path(run.path)
+        if dest.resolve() == src.resolve():
             continue
         dest.parent.mkdir(parents=True, exist_ok=True)
-        written.append(atomic_write_text(dest, Path(run.path).read_text()))
+        for episodes in sorted(src.parent.glob(EPISODES_GLOB)):
+            written.append(atomic_write_text(dest.parent / episodes.name, episodes.read_text()))
+        written.append(atomic_write_text(dest, src.read_text()))
     return written
 
 
