@@ -639,6 +639,10 @@ def test_a_new_seed_joins_the_archived_ones_and_a_run_in_both_counts_once(sweep,
                 100 * success_matrix("er", 2)[-1, 0]]
     assert er.success["intersection"].mean == pytest.approx(np.mean(expected))
     assert any("same experiment/backend/order/method/seed" in why for _, why in rep.collection.skipped)
+    # Written into a folder whose records/ holds runs this report did not read: they stay, and a note says so.
+    rep = make_report(live, tmp_path / "old")
+    assert len(list((tmp_path / "old" / "records").rglob("results.json"))) == 8  # 7 old, er seed 3 new
+    assert any("were not read by this report and are left as they were" in n and "mope/seed=1" in n for n in rep.notes)
 
 
 def test_a_transcribed_final_row_counts_in_the_final_columns_and_pairs_but_not_in_forgetting(tmp_path):

@@ -212,7 +212,15 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
     if cost_csv:
         files.append(atomic_write_text(out / "cost.csv", csv_text(cost_csv)))
 
-    files += write_records(found, out / RECORDS_DIR)
+    records = write_records(found, out / RECORDS_DIR)
+    files += records
+    read = {Path(r.path).resolve() for r in [*found.finished, *found.iterations]}
+    kept = {p.resolve() for p in records} | read
+    stale = [p for p in sorted((out / RECORDS_DIR).rglob(RESULTS_FILE)) if p.resolve() not in kept]
+    if stale:
+        notes.append(f"{len(stale)} record(s) already in {out / RECORDS_DIR} were not read by this report and are "
+                     "left as they were (pass that folder as well to count them, or remove them): "
+                     + ", ".join(str(p.parent.relative_to(out / RECORDS_DIR)) for p in stale))
     archived = [r for r in found.finished if r.archived]
     if archived:
         by_source: dict[str, list[str]] = {}
