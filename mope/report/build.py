@@ -18,7 +18,7 @@ from mope.report.cost import cost_csv_rows, cost_markdown, cost_records
 from mope.report.figures import (DPI, plot_final_success, plot_gates, plot_iterations, plot_mope_vs_pen,
                                  plot_success_matrices)
 from mope.report.gates import bandit_head_records, bandit_markdown, gate_records, routing_markdown
-from mope.report.runs import Collection, Run, find_runs, group_by_setting, scenarios_of
+from mope.report.runs import Collection, Run, as_folders, find_runs, group_by_setting, scenarios_of
 from mope.report.stats import Row, iteration_stats, table_rows
 from mope.report.tables import (PAPER_SCENARIOS, csv_text, forgetting_markdown, is_mope_label, paired_markdown,
                                 setting_title, slug, table_csv_rows, table_markdown)
@@ -44,8 +44,7 @@ def write_records(found: Collection, folder: Path) -> list[Path]:
     and OWL's head table read); each through a temporary file and a rename. A record read from that
     very place is left as it is."""
     written = []
-    runs = {id(r): r for r in [*found.finished, *found.iterations]}.values()
-    for run in runs:
+    for run in found.recorded:
         dest = folder / record_path(run)
         src = Path(run.path)
         if dest.resolve() == src.resolve():
@@ -94,7 +93,7 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
     (:data:`RECORDS_DIR`), so a committed report keeps the per-seed records its table was computed
     from after the run folders are gone, and a later report can add new seeds to them.
     """
-    folders = [Path(folder)] if isinstance(folder, (str, Path)) else [Path(f) for f in folder]
+    folders = as_folders(folder)
     if not folders:
         raise FileNotFoundError("no folder given; pass a sweep or experiment folder, e.g. "
                                 "runs/continual/scenario_adaptation")
@@ -214,7 +213,7 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
 
     records = write_records(found, out / RECORDS_DIR)
     files += records
-    read = {Path(r.path).resolve() for r in [*found.finished, *found.iterations]}
+    read = {Path(r.path).resolve() for r in found.recorded}
     kept = {p.resolve() for p in records} | read
     stale = [p for p in sorted((out / RECORDS_DIR).rglob(RESULTS_FILE)) if p.resolve() not in kept]
     if stale:

@@ -143,6 +143,11 @@ class Collection:
     #: Run folders the loop has started (``checkpoints/``) that have no results.json yet.
     started: list[Path] = field(default_factory=list)
 
+    @property
+    def recorded(self) -> list[Run]:
+        """The finished and the case-generalization runs, each once: the runs a report keeps records of."""
+        return list({id(r): r for r in [*self.finished, *self.iterations]}.values())
+
 
 def float_matrix(rows, T: int, J: int) -> np.ndarray:
     """A results matrix as a ``(T, J)`` float array.
@@ -164,6 +169,11 @@ def float_matrix(rows, T: int, J: int) -> np.ndarray:
     return out
 
 
+def as_folders(folder: str | Path | Sequence[str | Path]) -> list[Path]:
+    """One folder or several, as a list of paths in the order given."""
+    return [Path(folder)] if isinstance(folder, (str, Path)) else [Path(f) for f in folder]
+
+
 def find_runs(folder: str | Path | Sequence[str | Path], exclude: Iterable[str | Path] = ()) -> Collection:
     """Reads every ``results.json`` under ``folder``; never raises for a broken or half-written run.
 
@@ -177,7 +187,7 @@ def find_runs(folder: str | Path | Sequence[str | Path], exclude: Iterable[str |
         The runs, sorted by setting, method and seed; duplicates of a (setting, method, seed)
         after the first are skipped.
     """
-    folders = [Path(folder)] if isinstance(folder, (str, Path)) else [Path(f) for f in folder]
+    folders = as_folders(folder)
     excluded = [Path(e).resolve() for e in exclude]
     found = Collection()
     seen: dict[tuple, Path] = {}
