@@ -2,6 +2,7 @@
 their sweeps, the launcher configs, and (slow) every experiment end to end with tiny budgets."""
 
 import csv
+import io
 import json
 from pathlib import Path
 
@@ -663,6 +664,14 @@ def test_a_transcribed_final_row_counts_in_the_final_columns_and_pairs_but_not_i
     assert any("only the final row" in n for n in rep.notes)
     paired = (tmp_path / "out" / "report.md").read_text()
     assert "| mope | er | 2 |" in paired
+    # The table says that er's forgetting covers one of its two seeds; mope's cells cover all of theirs.
+    er_line = next(line for line in paired.splitlines() if line.startswith("| er | 2 |"))
+    assert er_line.count("[1 of 2 seeds]") == 3  # forgetting, BWT, FWT; the average covers both seeds
+    mope_line = next(line for line in paired.splitlines() if line.startswith("| mope | "))
+    assert "seeds]" not in mope_line
+    csv_rows = list(csv.DictReader(io.StringIO((tmp_path / "out" / "table1.csv").read_text())))
+    er_csv = next(r for r in csv_rows if r["method"] == "er")
+    assert (er_csv["forgetting_n_seeds"], er_csv["final_success_n_seeds"]) == ("1", "2")
 
 
 def test_the_command_line_takes_several_folders(sweep, tmp_path, capsys):

@@ -63,16 +63,24 @@ def table_markdown(rows: Sequence[Row], scenarios: Sequence[str], confidence: fl
             if s in PAPER_SCENARIOS:
                 p = paper_value(row.method, s)
                 cells.append(DASH if p is None else f"{p:.2f}")
-        cells += [row.cl[k].text() for k, _ in CL_COLUMNS]
+        cells += [_cell_of_row(row.cl[k], len(row.seeds)) for k, _ in CL_COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
     note = (f"Final success (%) after the last task on each evaluation scenario: mean ± half-width of the "
             f"{confidence:.0%} Student-t interval over seeds ((n=1): one seed, no interval). `paper`: Table 1 of "
             "the paper (MetaDrive, stream intersection → circular → roundabout). `average`: final success averaged "
             "over the task scenarios; forgetting, BWT and FWT in percentage points (FWT: GEM's, against the "
-            "untrained policy).")
+            "untrained policy). A cell over fewer seeds than its row (a record with only a final row has no "
+            "forgetting, BWT or FWT) says how many: `[n of N seeds]`.")
     if not paper_setting:
         note += " This setting (backend or task order) is not the paper's: its numbers are a reference only."
     return "\n".join(lines) + "\n\n" + note + "\n"
+
+
+def _cell_of_row(stat: Stat, n_row: int, digits: int = 2) -> str:
+    """``stat``'s cell in a row of ``n_row`` seeds, saying how many seeds it covers when fewer."""
+    if 0 < stat.n < n_row:
+        return f"{stat.text(digits)} [{stat.n} of {n_row} seeds]"
+    return stat.text(digits)
 
 
 def table_csv_rows(setting: tuple[str, str, str], rows: Sequence[Row], scenarios: Sequence[str],
@@ -93,7 +101,8 @@ def table_csv_rows(setting: tuple[str, str, str], rows: Sequence[Row], scenarios
                         f"{s}_paper": num(paper_value(row.method, s))})
         for k, title in CL_COLUMNS:
             st, name = row.cl[k], k.split("/")[1]
-            rec.update({f"{name}_mean": num(st.mean), f"{name}_ci_low": num(st.low), f"{name}_ci_high": num(st.high)})
+            rec.update({f"{name}_mean": num(st.mean), f"{name}_ci_low": num(st.low), f"{name}_ci_high": num(st.high),
+                        f"{name}_n_seeds": st.n})
         out.append(rec)
     return out
 
