@@ -79,7 +79,8 @@ def table_markdown(rows: Sequence[Row], scenarios: Sequence[str], confidence: fl
 def _cell_of_row(stat: Stat, n_row: int, digits: int = 2) -> str:
     """``stat``'s cell in a row of ``n_row`` seeds, saying how many seeds it covers when fewer."""
     if 0 < stat.n < n_row:
-        return f"{stat.text(digits)} [{stat.n} of {n_row} seeds]"
+        text = f"{stat.mean:.{digits}f}" if stat.n == 1 else stat.text(digits)
+        return f"{text} [{stat.n} of {n_row} seeds]"
     return stat.text(digits)
 
 
