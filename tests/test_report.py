@@ -543,6 +543,83 @@ def test_paired_differences_pair_by_seed_and_say_which_are_resolved(sweep, tmp_p
     assert paired_markdown({"er": other}, TASKS) == ""  # no MoPE row, no table
 
 
+def episode_run(folder: Path, method: str, seed: int, wins: dict, shuffle: bool = False):
+    """A finished run whose final episodes are ``wins`` ({scenario: [bool, ...]}, episode seeds 100000+),
+    its last success row their means; ``shuffle`` writes the episodes in another order."""
+    from mope.report.runs import Run
+
+    R = np.tile(np.array([[np.mean(wins[s]) for s in TASKS]]), (3, 1))
+    write(folder, results(method, seed, R))
+    eps = {s: [{"seed": 100000 + i, "success": bool(w)} for i, w in enumerate(wins[s])] for s in TASKS}
+    if shuffle:
+        eps = {s: rows[::-1] for s, rows in eps.items()}
+    (folder / "episodes_task_2.json").write_text(json.dumps(eps))
+    return Run(folder / "results.json", json.loads((folder / "results.json").read_text()))
+
+
+def test_episode_pairs_split_the_spread_into_episode_noise_and_seeds(tmp_path):
+    from mope.report import paired_episodes
+
+    rng = np.random.default_rng(3)
+    n = 200
+    # One seed, independent coin flips: the bootstrap's spread is the episode noise, and both equal
+    # the hand-computed standard error of the average paired difference.
+    a = {s: rng.random(n) < 0.7 for s in TASKS}
+    b = {s: rng.random(n) < 0.5 for s in TASKS}
+    ref = [episode_run(tmp_path / "a0", "mope", 0, a)]
+    oth = [episode_run(tmp_path / "b0", "pen", 0, b, shuffle=True)]  # pairs by episode seed, not by order
+    p = paired_episodes(ref, oth, TASKS, n_resamples=20_000)
+    d = {s: a[s].astype(float) - b[s].astype(float) for s in TASKS}
+    assert p.seeds == [0] and p.episodes == 3 * n
+    assert p.mean == pytest.approx(100 * np.mean([d[s].mean() for s in TASKS]))
+    se = 100 * np.sqrt(sum(d[s].var(ddof=1) / n for s in TASKS)) / 3
+    assert p.episode_se == pytest.approx(se)
+    assert (p.high - p.low) / (2 * 1.96) == pytest.approx(se, rel=0.08)
+    assert p.seeds_needed is None and np.isnan(p.seed_sd)
+
+    # Four seeds without episode noise: on its first m scenarios mope wins every episode and pen loses
+    # it, on the others both succeed, so every episode of a scenario gives the same difference. The
+    # whole spread is then the seeds' and the bootstrap is the plain bootstrap of the per-seed values.
+    first = {0: 1, 1: 3, 2: 0, 3: 2}
+    ref, oth = [], []
+    for k, m in first.items():
+        ref.append(episode_run(tmp_path / f"c{k}", "mope", k, {s: np.ones(n, bool) for s in TASKS}))
+        oth.append(episode_run(tmp_path / f"d{k}", "pen", k, {s: np.full(n, j >= m) for j, s in enumerate(TASKS)}))
+    p = paired_episodes(ref, oth, TASKS, n_resamples=20_000)
+    per_seed = 100 * np.array(list(first.values())) / 3
+    assert p.mean == pytest.approx(per_seed.mean())
+    assert p.episode_se == 0.0 and p.seed_sd == pytest.approx(per_seed.std(ddof=1))
+    assert (p.high - p.low) / (2 * 1.96) == pytest.approx(per_seed.std(ddof=0) / 2, rel=0.1)
+    # Student t with this mean and spread: the smallest n whose interval excludes 0, by hand.
+    sd = per_seed.std(ddof=1)
+    need = next(m for m in range(2, 100) if stats.t.ppf(0.975, m - 1) * sd / np.sqrt(m) < per_seed.mean())
+    assert p.seeds_needed == need
+    # A seed without its final episodes (a transcribed record) is left out; none left: None.
+    (tmp_path / "d3" / "episodes_task_2.json").unlink()
+    assert paired_episodes(ref, oth, TASKS).seeds == [0, 1, 2]
+    assert paired_episodes(ref[3:], oth[3:], TASKS) is None
+
+
+def test_the_report_writes_the_episode_pairs_and_paired_csv(tmp_path):
+    root = tmp_path / "runs"
+    rng = np.random.default_rng(0)
+    for k in SEEDS:
+        episode_run(root / "mope" / f"seed={k}", "mope", k, {s: rng.random(50) < 0.9 for s in TASKS})
+        episode_run(root / "pen" / f"seed={k}", "pen", k, {s: rng.random(50) < 0.6 for s in TASKS})
+    write(root / "er" / "seed=0", results("er", 0, BASE))  # no episode records: t-pairs only
+    make_report(root, tmp_path / "out")
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "on the same episodes: seeds × episodes" in md
+    line = next(x for x in md.splitlines() if x.startswith("| mope | pen | 3 | 150 |"))
+    assert line.split("|")[7].strip() == "yes"  # 0.9 against 0.6 on 150 episodes a seed
+    section = md.split("on the same episodes: seeds × episodes")[1].split("###")[0]
+    assert "| mope | pen |" in section and "| mope | er |" not in section  # er has no episodes: left out
+    rows = {r["other"]: r for r in csv.DictReader((tmp_path / "out" / "paired.csv").open())}
+    assert rows["pen"]["episode_seeds"] == "3" and rows["pen"]["paired_seeds"] == "3"
+    assert float(rows["pen"]["bootstrap_ci_low"]) > 0
+    assert rows["er"]["paired_seeds"] == "1" and rows["er"]["episode_seeds"] == "0" and rows["er"]["bootstrap_ci_low"] == ""
+
+
 def test_each_protocol_gets_its_own_table(tmp_path):
     root = tmp_path / "runs"
     for seed in SEEDS:

@@ -20,7 +20,8 @@ from mope.report.figures import (DPI, plot_final_success, plot_gates, plot_itera
 from mope.report.gates import bandit_head_records, bandit_markdown, gate_records, routing_markdown
 from mope.report.runs import Collection, Run, as_folders, find_runs, group_by_setting, scenarios_of
 from mope.report.stats import Row, iteration_stats, table_rows
-from mope.report.tables import (PAPER_SCENARIOS, csv_text, forgetting_markdown, is_mope_label, paired_markdown,
+from mope.report.tables import (PAPER_SCENARIOS, csv_text, episode_pairs_markdown, forgetting_markdown, is_mope_label,
+                                paired_csv_rows, paired_markdown,
                                 setting_title, slug, table_csv_rows, table_markdown)
 from mope.results import RESULTS_FILE
 
@@ -29,6 +30,16 @@ from mope.results import RESULTS_FILE
 RECORDS_DIR = "records"
 #: The per-episode files of a run folder that go into its record's folder beside ``results.json``.
 EPISODES_GLOB = "episodes_task_*.json"
+#: What the report says above its seeds × episodes table.
+EPISODE_PAIRS_TEXT = (
+    "Both methods of a seed play the same held-out episodes, so their outcomes pair episode by episode. Seeds "
+    "count where both runs kept their final episodes (`episodes_task_<T-1>.json`; records transcribed from a "
+    "results page did not). The interval is a two-level percentile bootstrap: seeds with replacement, then each "
+    "drawn seed's episodes with replacement, in pairs. With a handful of seeds it only sees the seed-to-seed "
+    "spread that those seeds show, so it is narrower than the Student-t interval above, which decides "
+    "`resolved`. `episode noise`: the standard error of one seed's difference from its finite episodes; "
+    "`seed-to-seed SD beyond it`: what more episodes per seed cannot remove; `seeds needed`: the fewest seeds "
+    "for which a Student-t interval with this mean and spread would exclude 0 (a planning figure, not a result).")
 
 
 def record_path(run: Run) -> Path:
@@ -114,7 +125,7 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
     md = [f"# mope report: `{folder}`", "",
           f"{len(found.finished)} finished runs, {len(found.unfinished) + len(found.started)} unfinished, "
           f"{len(found.skipped)} skipped.", ""]
-    table_md, csv_records, gate_csv, cost_csv, bandit_csv = [], [], [], [], []
+    table_md, csv_records, gate_csv, cost_csv, bandit_csv, paired_csv = [], [], [], [], [], []
 
     for setting, by_method in group_by_setting(found.finished).items():
         scenarios = scenarios_of(by_method)
@@ -132,6 +143,11 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
         table_md.append(f"## {title}\n\n{table}" + (f"\n{paired}" if paired else ""))
         csv_records += table_csv_rows(setting, rows, scenarios, confidence)
         md += [f"## {title}", "", table] + (["### MoPE against each method, paired by seed", "", paired] if paired else [])
+        by_episode = episode_pairs_markdown(by_method, scenarios, confidence)
+        if by_episode:
+            md += ["### MoPE against each method on the same episodes: seeds × episodes", "", EPISODE_PAIRS_TEXT, "",
+                   by_episode]
+        paired_csv += paired_csv_rows(setting, by_method, scenarios, confidence)
 
         figs = [(f"fig3_{name}.png", "Fig. 3: final success", lambda: plot_final_success(rows, scenarios, title)),
                 (f"success_matrices_{name}.png", "Success matrices",
@@ -210,6 +226,8 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
         files.append(atomic_write_text(out / "owl_heads.csv", csv_text(bandit_csv)))
     if cost_csv:
         files.append(atomic_write_text(out / "cost.csv", csv_text(cost_csv)))
+    if paired_csv:
+        files.append(atomic_write_text(out / "paired.csv", csv_text(paired_csv)))
 
     records = write_records(found, out / RECORDS_DIR)
     files += records

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from scipy import stats
 
 from mope.metrics import cl_metrics, t_confidence_interval
 from mope.report.runs import Run, float_matrix, method_rank
@@ -149,3 +150,100 @@ def paired_difference(reference: Sequence[Run], other: Sequence[Run], scenarios:
                   - np.nanmean([final_success(oth[k], s) for s in scenarios])) for k in seeds]
     out["average"] = Stat.of(avg, confidence)
     return seeds, out
+
+
+@dataclass
+class EpisodePairs:
+    """``reference − other`` on the very same held-out episodes, over the seeds where both runs kept
+    their final episodes (``episodes_task_<T-1>.json``); every number in points of final success.
+
+    Attributes:
+        seeds: the seeds used (both runs finished and recorded their final episodes).
+        episodes: paired episodes per seed, summed over the scenarios (the fewest of any seed).
+        mean: mean over those seeds of the per-seed difference in average final success.
+        low, high: percentile interval of a two-level bootstrap: seeds drawn with replacement, then
+            each drawn seed's episodes drawn with replacement, per scenario and in pairs (both
+            methods keep the episode they played on the same map and traffic).
+        episode_se: standard error of one seed's difference that comes from its finite episodes
+            alone (root mean square over the seeds).
+        seed_sd: the seed-to-seed standard deviation of the difference beyond that episode noise
+            (``sqrt(max(0, var over seeds − episode_se²))``): what more episodes cannot remove.
+        seeds_needed: the fewest seeds for which the Student-t interval of a difference of this
+            mean and this spread (episodes per seed as here) would exclude 0; ``None`` when the
+            mean is 0 or there are fewer than two seeds. A planning figure, not a result.
+    """
+
+    seeds: list
+    episodes: int
+    mean: float
+    low: float
+    high: float
+    episode_se: float
+    seed_sd: float
+    seeds_needed: int | None
+
+
+def _final_episodes(run: Run) -> dict[str, dict[int, bool]] | None:
+    return run.episodes(len(run.tasks) - 1)
+
+
+def paired_episodes(reference: Sequence[Run], other: Sequence[Run], scenarios: Sequence[str],
+                    confidence: float = 0.95, n_resamples: int = 10_000, rng_seed: int = 0) -> EpisodePairs | None:
+    """The difference ``reference − other`` paired by seed *and* by episode, with a bootstrap over
+    seeds × episodes and the split of its spread into episode noise and seed-to-seed variation.
+
+    Both methods of one seed play the same held-out episodes (the evaluation seeds do not depend on
+    the method), so an episode's outcome difference is paired. A seed counts where both runs kept
+    their final episodes for every scenario and share at least one episode seed in each; ``None``
+    when no seed does.
+    """
+    ref = {r.seed: r for r in reference}
+    oth = {r.seed: r for r in other}
+    diffs: dict = {}
+    for k in sorted(set(ref) & set(oth), key=str):
+        a, b = _final_episodes(ref[k]), _final_episodes(oth[k])
+        if not a or not b or any(s not in a or s not in b for s in scenarios):
+            continue
+        per = {}
+        for s in scenarios:
+            common = sorted(set(a[s]) & set(b[s]))
+            if not common:
+                break
+            per[s] = np.array([float(a[s][e]) - float(b[s][e]) for e in common])
+        if len(per) == len(scenarios):
+            diffs[k] = per
+    if not diffs:
+        return None
+    seeds = list(diffs)
+    S = len(scenarios)
+    per_seed = np.array([np.mean([d.mean() for d in diffs[k].values()]) for k in seeds])
+    # Episode noise of one seed's average: the scenarios' means are independent, each with var/n.
+    se2 = np.array([sum(d.var(ddof=1) / d.size if d.size > 1 else 0.0 for d in diffs[k].values()) / S ** 2
+                    for k in seeds])
+    K = len(seeds)
+    rng = np.random.default_rng(rng_seed)
+    # Every (resample, slot) gets its own episode draw of the seed in that slot: an episode resample
+    # of a seed is a multinomial draw over its distinct outcome differences (-1, 0, 1).
+    means = np.zeros((K, n_resamples, K))
+    for i, k in enumerate(seeds):
+        for d in diffs[k].values():
+            values, counts = np.unique(d, return_counts=True)
+            draws = rng.multinomial(d.size, counts / d.size, size=(n_resamples, K))
+            means[i] += draws @ values / d.size / S
+    pick = rng.integers(0, K, size=(n_resamples, K))
+    boot = 100 * means[pick, np.arange(n_resamples)[:, None], np.arange(K)[None, :]].mean(axis=1)
+    alpha = (1 - confidence) / 2
+    low, high = np.quantile(boot, [alpha, 1 - alpha])
+    mean = 100 * float(per_seed.mean())
+    episode_se = 100 * float(np.sqrt(se2.mean()))
+    if K > 1:
+        sd = 100 * float(per_seed.std(ddof=1))
+        seed_sd = float(np.sqrt(max(0.0, sd ** 2 - episode_se ** 2)))
+        needed = None
+        if mean != 0:
+            needed = next((n for n in range(2, 10_001)
+                           if stats.t.ppf(0.5 + confidence / 2, df=n - 1) * sd / math.sqrt(n) < abs(mean)), None)
+    else:
+        seed_sd, needed = math.nan, None
+    return EpisodePairs(seeds, int(min(sum(d.size for d in diffs[k].values()) for k in seeds)), mean,
+                        float(low), float(high), episode_se, seed_sd, needed)

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import re
 from typing import Sequence
 
 import numpy as np
 
 from mope.report.runs import Run
-from mope.report.stats import CL_COLUMNS, DASH, Row, Stat, paired_difference
+from mope.report.stats import CL_COLUMNS, DASH, Row, Stat, paired_difference, paired_episodes
 
 #: The paper's Table 1 (final success, %, MetaDrive, stream intersection → circular → roundabout).
 PAPER_TABLE1: dict[str, dict[str, float]] = {
@@ -159,30 +160,88 @@ def is_mope_label(method: str) -> bool:
     return method == "mope" or method.startswith("mope_")
 
 
+def _mope_pairs(runs_by_method: dict[str, list[Run]]):
+    """(MoPE row, other method) for every MoPE row and every other method, in table order."""
+    for ref in [m for m in runs_by_method if is_mope_label(m)]:
+        for other in runs_by_method:
+            if other != ref:
+                yield ref, other
+
+
 def paired_markdown(runs_by_method: dict[str, list[Run]], scenarios: Sequence[str], confidence: float = 0.95) -> str:
     """Every MoPE row against every other method: the paired difference over seeds (points of final
     success) with its interval, and whether the interval excludes 0. Empty without a MoPE row."""
-    refs = [m for m in runs_by_method if is_mope_label(m)]
-    if not refs:
+    if not any(is_mope_label(m) for m in runs_by_method):
         return ""
     lines = [f"| MoPE row | vs | paired seeds | Δ average | " + " | ".join(f"Δ {s}" for s in scenarios) + " | resolved |",
              "|---|---|---:|---:|" + "---:|" * len(scenarios) + "---|"]
-    for ref in refs:
-        for other, runs in runs_by_method.items():
-            if other == ref:
-                continue
-            seeds, d = paired_difference(runs_by_method[ref], runs, scenarios, confidence)
-            if not seeds:
-                continue
-            avg = d["average"]
-            if avg.n < 2:
-                verdict = "one seed"
-            elif avg.low > 0:
-                verdict = f"{ref} better"
-            elif avg.high < 0:
-                verdict = f"{other} better"
-            else:
-                verdict = "no (interval holds 0)"
-            cells = " | ".join(d[s].text(1) for s in scenarios)
-            lines.append(f"| {ref} | {other} | {len(seeds)} | {avg.text(1)} | {cells} | {verdict} |")
+    for ref, other in _mope_pairs(runs_by_method):
+        seeds, d = paired_difference(runs_by_method[ref], runs_by_method[other], scenarios, confidence)
+        if not seeds:
+            continue
+        avg = d["average"]
+        if avg.n < 2:
+            verdict = "one seed"
+        elif avg.low > 0:
+            verdict = f"{ref} better"
+        elif avg.high < 0:
+            verdict = f"{other} better"
+        else:
+            verdict = "no (interval holds 0)"
+        cells = " | ".join(d[s].text(1) for s in scenarios)
+        lines.append(f"| {ref} | {other} | {len(seeds)} | {avg.text(1)} | {cells} | {verdict} |")
     return "\n".join(lines) + "\n"
+
+
+def episode_pairs_markdown(runs_by_method: dict[str, list[Run]], scenarios: Sequence[str],
+                           confidence: float = 0.95, n_resamples: int = 10_000) -> str:
+    """Every MoPE row against every other method on the same episodes (:func:`paired_episodes`):
+    the two-level bootstrap interval and how much of the spread more episodes or more seeds would
+    remove. Empty without a MoPE row or without per-episode records."""
+    lines = []
+    for ref, other in _mope_pairs(runs_by_method):
+        p = paired_episodes(runs_by_method[ref], runs_by_method[other], scenarios, confidence, n_resamples)
+        if p is None:
+            continue
+        excl = "yes" if p.low > 0 or p.high < 0 else "no"
+        if len(p.seeds) < 2:
+            excl = "one seed"
+        sd = DASH if math.isnan(p.seed_sd) else f"{p.seed_sd:.1f}"
+        needed = DASH if p.seeds_needed is None else str(p.seeds_needed)
+        lines.append(f"| {ref} | {other} | {len(p.seeds)} | {p.episodes} | {p.mean:.1f} | "
+                     f"[{p.low:.1f}, {p.high:.1f}] | {excl} | {p.episode_se:.1f} | {sd} | {needed} |")
+    if not lines:
+        return ""
+    head = ["| MoPE row | vs | seeds with episodes | paired episodes a seed | Δ average | "
+            f"{confidence:.0%} bootstrap, seeds × episodes | excludes 0 | episode noise (SE, one seed) | "
+            "seed-to-seed SD beyond it | seeds needed at this Δ |",
+            "|---|---|---:|---:|---:|---:|---|---:|---:|---:|"]
+    return "\n".join(head + lines) + "\n"
+
+
+def paired_csv_rows(setting: tuple[str, str, str], runs_by_method: dict[str, list[Run]], scenarios: Sequence[str],
+                    confidence: float = 0.95, n_resamples: int = 10_000) -> list[dict]:
+    """``paired.csv``: per (MoPE row, other method) the seed-paired Student-t difference of each
+    column and the episode-paired bootstrap (empty fields where a seed lacks episode records)."""
+    def num(x) -> str:
+        return "" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4f}"
+
+    out = []
+    for ref, other in _mope_pairs(runs_by_method):
+        seeds, d = paired_difference(runs_by_method[ref], runs_by_method[other], scenarios, confidence)
+        if not seeds:
+            continue
+        rec = {"experiment": setting[0], "backend": setting[1], "order": setting[2], "mope_row": ref, "other": other,
+               "paired_seeds": len(seeds)}
+        for col in [*scenarios, "average"]:
+            rec[f"delta_{col}_mean"] = num(d[col].mean)
+            rec[f"delta_{col}_ci_low"] = num(d[col].low)
+            rec[f"delta_{col}_ci_high"] = num(d[col].high)
+        p = paired_episodes(runs_by_method[ref], runs_by_method[other], scenarios, confidence, n_resamples)
+        rec.update({"episode_seeds": len(p.seeds) if p else 0, "episodes_per_seed": p.episodes if p else "",
+                    "episode_delta_average": num(p.mean) if p else "",
+                    "bootstrap_ci_low": num(p.low) if p else "", "bootstrap_ci_high": num(p.high) if p else "",
+                    "episode_se": num(p.episode_se) if p else "", "seed_sd": num(p.seed_sd) if p else "",
+                    "seeds_needed": p.seeds_needed if p and p.seeds_needed is not None else ""})
+        out.append(rec)
+    return out
