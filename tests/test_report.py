@@ -541,6 +541,12 @@ def test_paired_differences_pair_by_seed_and_say_which_are_resolved(sweep, tmp_p
     mean, half = t_interval([100 * (np.clip(BASE + shift[k], 0, 1)[-1].mean() - BASE[-1].mean()) for k in SEEDS])
     assert f"| mope_variant | er | 3 | {mean:.1f} ± {half:.1f} |" in text and "no (interval holds 0)" in text
     assert paired_markdown({"er": other}, TASKS) == ""  # no MoPE row, no table
+    # seeds needed: the fewest n whose t interval of this mean and SD excludes 0, by hand
+    from mope.report.stats import seeds_needed
+    d = np.array([100 * (np.clip(BASE + shift[k], 0, 1)[-1].mean() - BASE[-1].mean()) for k in SEEDS])
+    need = next(m for m in range(2, 10_000) if stats.t.ppf(0.975, m - 1) * d.std(ddof=1) / np.sqrt(m) < abs(d.mean()))
+    assert seeds_needed(d.mean(), d.std(ddof=1)) == need and text.splitlines()[2].endswith(f"| {need} |")
+    assert seeds_needed(0.0, 1.0) is None and seeds_needed(5.0, 0.0) == 2
 
 
 def episode_run(folder: Path, method: str, seed: int, wins: dict, shuffle: bool = False):
@@ -616,6 +622,7 @@ def test_the_report_writes_the_episode_pairs_and_paired_csv(tmp_path):
     assert "| mope | pen |" in section and "| mope | er |" not in section  # er has no episodes: left out
     rows = {r["other"]: r for r in csv.DictReader((tmp_path / "out" / "paired.csv").open())}
     assert rows["pen"]["episode_seeds"] == "3" and rows["pen"]["paired_seeds"] == "3"
+    assert rows["pen"]["seeds_needed"] != "" and "episode_seeds_needed" in rows["pen"]
     assert float(rows["pen"]["bootstrap_ci_low"]) > 0
     assert rows["er"]["paired_seeds"] == "1" and rows["er"]["episode_seeds"] == "0" and rows["er"]["bootstrap_ci_low"] == ""
 

@@ -139,7 +139,9 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
         paired = paired_markdown(by_method, scenarios, confidence)
         if paired:
             paired = (f"Paired differences (MoPE row − other method, points of final success; "
-                      f"{confidence:.0%} Student-t interval over the seeds both finished):\n\n{paired}")
+                      f"{confidence:.0%} Student-t interval over the seeds both finished; `seeds needed`: the fewest seeds "
+                      f"for which an interval of this mean and seed-to-seed spread would exclude 0, a planning "
+                      f"figure):\n\n{paired}")
         table_md.append(f"## {title}\n\n{table}" + (f"\n{paired}" if paired else ""))
         csv_records += table_csv_rows(setting, rows, scenarios, confidence)
         md += [f"## {title}", "", table] + (["### MoPE against each method, paired by seed", "", paired] if paired else [])

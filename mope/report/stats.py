@@ -183,6 +183,16 @@ class EpisodePairs:
     seeds_needed: int | None
 
 
+def seeds_needed(mean: float, sd: float, confidence: float = 0.95, most: int = 10_000) -> int | None:
+    """The fewest seeds (≥ 2) for which a Student-t interval of a mean difference ``mean`` with
+    seed-to-seed standard deviation ``sd`` would exclude 0; ``None`` for a zero or undefined mean, or
+    beyond ``most``. A planning figure: it takes today's mean and spread as if they were known."""
+    if not np.isfinite(mean) or mean == 0 or not np.isfinite(sd):
+        return None
+    return next((n for n in range(2, most + 1)
+                 if stats.t.ppf(0.5 + confidence / 2, df=n - 1) * sd / math.sqrt(n) < abs(mean)), None)
+
+
 def _final_episodes(run: Run) -> dict[str, dict[int, bool]] | None:
     return run.episodes(len(run.tasks) - 1)
 
@@ -239,10 +249,7 @@ def paired_episodes(reference: Sequence[Run], other: Sequence[Run], scenarios: S
     if K > 1:
         sd = 100 * float(per_seed.std(ddof=1))
         seed_sd = float(np.sqrt(max(0.0, sd ** 2 - episode_se ** 2)))
-        needed = None
-        if mean != 0:
-            needed = next((n for n in range(2, 10_001)
-                           if stats.t.ppf(0.5 + confidence / 2, df=n - 1) * sd / math.sqrt(n) < abs(mean)), None)
+        needed = seeds_needed(mean, sd, confidence)
     else:
         seed_sd, needed = math.nan, None
     return EpisodePairs(seeds, int(min(sum(d.size for d in diffs[k].values()) for k in seeds)), mean,

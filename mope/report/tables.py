@@ -13,9 +13,10 @@ import re
 from typing import Sequence
 
 import numpy as np
+from scipy import stats
 
 from mope.report.runs import Run
-from mope.report.stats import CL_COLUMNS, DASH, Row, Stat, paired_difference, paired_episodes
+from mope.report.stats import CL_COLUMNS, DASH, Row, Stat, paired_difference, paired_episodes, seeds_needed
 
 #: The paper's Table 1 (final success, %, MetaDrive, stream intersection → circular → roundabout).
 PAPER_TABLE1: dict[str, dict[str, float]] = {
@@ -168,13 +169,22 @@ def _mope_pairs(runs_by_method: dict[str, list[Run]]):
                 yield ref, other
 
 
+def _seeds_needed_of(stat: Stat, confidence: float) -> int | None:
+    """:func:`seeds_needed` for a paired difference's Student-t Stat (its seed-to-seed SD is
+    ``half · √n / t``)."""
+    if stat.n < 2:
+        return None
+    sd = stat.half * math.sqrt(stat.n) / float(stats.t.ppf(0.5 + confidence / 2, df=stat.n - 1))
+    return seeds_needed(stat.mean, sd, confidence)
+
+
 def paired_markdown(runs_by_method: dict[str, list[Run]], scenarios: Sequence[str], confidence: float = 0.95) -> str:
     """Every MoPE row against every other method: the paired difference over seeds (points of final
     success) with its interval, and whether the interval excludes 0. Empty without a MoPE row."""
     if not any(is_mope_label(m) for m in runs_by_method):
         return ""
-    lines = [f"| MoPE row | vs | paired seeds | Δ average | " + " | ".join(f"Δ {s}" for s in scenarios) + " | resolved |",
-             "|---|---|---:|---:|" + "---:|" * len(scenarios) + "---|"]
+    lines = [f"| MoPE row | vs | paired seeds | Δ average | " + " | ".join(f"Δ {s}" for s in scenarios)
+             + " | resolved | seeds needed at this Δ |", "|---|---|---:|---:|" + "---:|" * len(scenarios) + "---|---:|"]
     for ref, other in _mope_pairs(runs_by_method):
         seeds, d = paired_difference(runs_by_method[ref], runs_by_method[other], scenarios, confidence)
         if not seeds:
@@ -189,7 +199,9 @@ def paired_markdown(runs_by_method: dict[str, list[Run]], scenarios: Sequence[st
         else:
             verdict = "no (interval holds 0)"
         cells = " | ".join(d[s].text(1) for s in scenarios)
-        lines.append(f"| {ref} | {other} | {len(seeds)} | {avg.text(1)} | {cells} | {verdict} |")
+        need = _seeds_needed_of(avg, confidence)
+        lines.append(f"| {ref} | {other} | {len(seeds)} | {avg.text(1)} | {cells} | {verdict} | "
+                     f"{DASH if need is None else need} |")
     return "\n".join(lines) + "\n"
 
 
@@ -238,10 +250,12 @@ def paired_csv_rows(setting: tuple[str, str, str], runs_by_method: dict[str, lis
             rec[f"delta_{col}_ci_low"] = num(d[col].low)
             rec[f"delta_{col}_ci_high"] = num(d[col].high)
         p = paired_episodes(runs_by_method[ref], runs_by_method[other], scenarios, confidence, n_resamples)
+        need = _seeds_needed_of(d["average"], confidence)
+        rec["seeds_needed"] = "" if need is None else need
         rec.update({"episode_seeds": len(p.seeds) if p else 0, "episodes_per_seed": p.episodes if p else "",
                     "episode_delta_average": num(p.mean) if p else "",
                     "bootstrap_ci_low": num(p.low) if p else "", "bootstrap_ci_high": num(p.high) if p else "",
                     "episode_se": num(p.episode_se) if p else "", "seed_sd": num(p.seed_sd) if p else "",
-                    "seeds_needed": p.seeds_needed if p and p.seeds_needed is not None else ""})
+                    "episode_seeds_needed": p.seeds_needed if p and p.seeds_needed is not None else ""})
         out.append(rec)
     return out
