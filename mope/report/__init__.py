@@ -48,14 +48,14 @@ from mope.report.gates import gate_phases, gate_records, own_expert_share, routi
 from mope.report.runs import METHOD_ORDER, Collection, Run, find_runs, group_by_setting, method_rank, scenarios_of
 from mope.report.stats import (CL_COLUMNS, DASH, EpisodePairs, Row, Stat, final_success, iteration_stats, mean_matrix,
                                paired_difference, paired_episodes, run_metrics, table_rows)
-from mope.report.tables import (PAPER_SCENARIOS, PAPER_TABLE1, episode_pairs_markdown, forgetting_markdown, is_mope_label,
+from mope.report.tables import (PAPER_SCENARIOS, PAPER_TABLE1, episode_pairs, episode_pairs_markdown, forgetting_markdown, is_mope_label,
                                 paired_csv_rows, paired_markdown,
                                 paper_value, setting_title, slug, table_csv_rows, table_markdown)
 
 __all__ = [
     "CL_COLUMNS", "DASH", "METHOD_ORDER", "PAPER_SCENARIOS", "PAPER_TABLE1", "SHIPPED_EXPERTS", "Collection",
     "Report", "Row", "Run", "Stat", "ceiling_markdown", "expert_eval", "final_success", "find_runs",
-    "EpisodePairs", "episode_pairs_markdown", "forgetting_markdown", "gate_phases", "is_mope_label", "paired_csv_rows",
+    "EpisodePairs", "episode_pairs", "episode_pairs_markdown", "forgetting_markdown", "gate_phases", "is_mope_label", "paired_csv_rows",
     "paired_difference", "paired_episodes", "paired_markdown", "gate_records", "group_by_setting", "iteration_stats", "main",
     "make_report", "mean_matrix", "method_rank", "own_expert_share", "paper_value", "plot_final_success",
     "plot_gates", "plot_iterations", "plot_mope_vs_pen", "plot_success_matrices", "routing_accuracy",

@@ -20,7 +20,8 @@ from mope.report.figures import (DPI, plot_final_success, plot_gates, plot_itera
 from mope.report.gates import bandit_head_records, bandit_markdown, gate_records, routing_markdown
 from mope.report.runs import Collection, Run, as_folders, find_runs, group_by_setting, scenarios_of
 from mope.report.stats import Row, iteration_stats, table_rows
-from mope.report.tables import (PAPER_SCENARIOS, csv_text, episode_pairs_markdown, forgetting_markdown, is_mope_label,
+from mope.report.tables import (PAPER_SCENARIOS, csv_text, episode_pairs, episode_pairs_markdown, forgetting_markdown,
+                                is_mope_label,
                                 paired_csv_rows, paired_markdown,
                                 setting_title, slug, table_csv_rows, table_markdown)
 from mope.results import RESULTS_FILE
@@ -145,11 +146,11 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
         table_md.append(f"## {title}\n\n{table}" + (f"\n{paired}" if paired else ""))
         csv_records += table_csv_rows(setting, rows, scenarios, confidence)
         md += [f"## {title}", "", table] + (["### MoPE against each method, paired by seed", "", paired] if paired else [])
-        by_episode = episode_pairs_markdown(by_method, scenarios, confidence)
-        if by_episode:
+        pairs = episode_pairs(by_method, scenarios, confidence)
+        if pairs:
             md += ["### MoPE against each method on the same episodes: seeds × episodes", "", EPISODE_PAIRS_TEXT, "",
-                   by_episode]
-        paired_csv += paired_csv_rows(setting, by_method, scenarios, confidence)
+                   episode_pairs_markdown(pairs, confidence)]
+        paired_csv += paired_csv_rows(setting, by_method, scenarios, pairs, confidence)
 
         figs = [(f"fig3_{name}.png", "Fig. 3: final success", lambda: plot_final_success(rows, scenarios, title)),
                 (f"success_matrices_{name}.png", "Success matrices",

@@ -16,7 +16,8 @@ import numpy as np
 from scipy import stats
 
 from mope.report.runs import Run
-from mope.report.stats import CL_COLUMNS, DASH, Row, Stat, paired_difference, paired_episodes, seeds_needed
+from mope.report.stats import (CL_COLUMNS, DASH, EpisodePairs, Row, Stat, paired_difference, paired_episodes,
+                               seeds_needed)
 
 #: The paper's Table 1 (final success, %, MetaDrive, stream intersection → circular → roundabout).
 PAPER_TABLE1: dict[str, dict[str, float]] = {
@@ -86,13 +87,15 @@ def _cell_of_row(stat: Stat, n_row: int, digits: int = 2) -> str:
     return stat.text(digits)
 
 
+def _num(x: float | None) -> str:
+    """A CSV number: four decimals, empty where undefined."""
+    return "" if x is None or not np.isfinite(x) else f"{x:.4f}"
+
+
 def table_csv_rows(setting: tuple[str, str, str], rows: Sequence[Row], scenarios: Sequence[str],
                    confidence: float = 0.95) -> list[dict]:
     """Table 1 as flat records (values in %, interval bounds at ``confidence``; empty where undefined)."""
-
-    def num(x: float | None) -> str:
-        return "" if x is None or not np.isfinite(x) else f"{x:.4f}"
-
+    num = _num
     out = []
     for row in rows:
         rec = {"experiment": setting[0], "backend": setting[1], "task_order": setting[2], "method": row.method,
@@ -205,16 +208,22 @@ def paired_markdown(runs_by_method: dict[str, list[Run]], scenarios: Sequence[st
     return "\n".join(lines) + "\n"
 
 
-def episode_pairs_markdown(runs_by_method: dict[str, list[Run]], scenarios: Sequence[str],
-                           confidence: float = 0.95, n_resamples: int = 10_000) -> str:
-    """Every MoPE row against every other method on the same episodes (:func:`paired_episodes`):
-    the two-level bootstrap interval and how much of the spread more episodes or more seeds would
-    remove. Empty without a MoPE row or without per-episode records."""
-    lines = []
+def episode_pairs(runs_by_method: dict[str, list[Run]], scenarios: Sequence[str], confidence: float = 0.95,
+                  n_resamples: int = 10_000) -> dict[tuple[str, str], EpisodePairs]:
+    """:func:`paired_episodes` of every (MoPE row, other method) that has seeds with episode records."""
+    out = {}
     for ref, other in _mope_pairs(runs_by_method):
         p = paired_episodes(runs_by_method[ref], runs_by_method[other], scenarios, confidence, n_resamples)
-        if p is None:
-            continue
+        if p is not None:
+            out[ref, other] = p
+    return out
+
+
+def episode_pairs_markdown(pairs: dict[tuple[str, str], EpisodePairs], confidence: float = 0.95) -> str:
+    """The seeds × episodes table of :func:`episode_pairs`: the two-level bootstrap interval and how
+    much of the spread more episodes or more seeds would remove. Empty when there are no pairs."""
+    lines = []
+    for (ref, other), p in pairs.items():
         excl = "yes" if p.low > 0 or p.high < 0 else "no"
         if len(p.seeds) < 2:
             excl = "one seed"
@@ -232,24 +241,23 @@ def episode_pairs_markdown(runs_by_method: dict[str, list[Run]], scenarios: Sequ
 
 
 def paired_csv_rows(setting: tuple[str, str, str], runs_by_method: dict[str, list[Run]], scenarios: Sequence[str],
-                    confidence: float = 0.95, n_resamples: int = 10_000) -> list[dict]:
+                    pairs: dict[tuple[str, str], EpisodePairs], confidence: float = 0.95) -> list[dict]:
     """``paired.csv``: per (MoPE row, other method) the seed-paired Student-t difference of each
-    column and the episode-paired bootstrap (empty fields where a seed lacks episode records)."""
-    def num(x) -> str:
-        return "" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4f}"
-
+    column and the episode-paired bootstrap of ``pairs`` (:func:`episode_pairs`; empty fields for a
+    pair without episode records)."""
+    num = _num
     out = []
     for ref, other in _mope_pairs(runs_by_method):
         seeds, d = paired_difference(runs_by_method[ref], runs_by_method[other], scenarios, confidence)
         if not seeds:
             continue
-        rec = {"experiment": setting[0], "backend": setting[1], "order": setting[2], "mope_row": ref, "other": other,
+        rec = {"experiment": setting[0], "backend": setting[1], "task_order": setting[2], "mope_row": ref, "other": other,
                "paired_seeds": len(seeds)}
         for col in [*scenarios, "average"]:
             rec[f"delta_{col}_mean"] = num(d[col].mean)
             rec[f"delta_{col}_ci_low"] = num(d[col].low)
             rec[f"delta_{col}_ci_high"] = num(d[col].high)
-        p = paired_episodes(runs_by_method[ref], runs_by_method[other], scenarios, confidence, n_resamples)
+        p = pairs.get((ref, other))
         need = _seeds_needed_of(d["average"], confidence)
         rec["seeds_needed"] = "" if need is None else need
         rec.update({"episode_seeds": len(p.seeds) if p else 0, "episodes_per_seed": p.episodes if p else "",
