@@ -246,7 +246,7 @@ def heldout(*runs: str) -> None:
 
 # ------------------------------------------------------------------------------------------ EWC
 def _ewc_policies(run_dir: Path, n: int):
-    cfg = compose(["env=highway", "method=ewc"])
+    cfg = run_config(run_dir)
     return cfg, [unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{t}.pt")["policy"], run_dir))
                  for t in range(n)]
 
@@ -260,7 +260,7 @@ def ewc_anatomy(run: str) -> None:
     backend = json.loads((run_dir / "results.json").read_text())["backend"]
     _, (net0, net1) = _ewc_policies(run_dir, 2)
     g = torch.Generator().manual_seed(0)
-    d = dataset(backend, SCENARIOS[0])
+    d = dataset(backend, SCENARIOS[0], run=run_dir)
     obs = d[torch.randperm(len(d), generator=g)[:1024]]["observation"]
     p0 = {k: v.detach() for k, v in net0.named_parameters()}
     p1 = {k: v.detach() for k, v in net1.named_parameters()}
@@ -274,6 +274,15 @@ def ewc_anatomy(run: str) -> None:
         diag = sum((fisher[k] * delta[k].pow(2)).sum() for k in fisher)
         print(f"step fraction {frac}: actual E|dmu|^2 {float(actual):.4g}, first order (full Gauss-Newton) "
               f"{float(lin.pow(2).sum(-1).mean()):.4g}, diagonal Fisher {float(diag):.4g}")
+    # what the actions became: imitation MSE, mean action and saturated share on both tasks' states
+    new_data = dataset(backend, SCENARIOS[1], run=run_dir)
+    for name, data in ((SCENARIOS[0], d), (SCENARIOS[1], new_data)):
+        td = data[torch.randperm(len(data), generator=g)[:1024]]
+        for tag, net in (("theta*", net0), ("after task 1", net1)):
+            a = actions(net, td["observation"])
+            print(f"{name} states, {tag}: MSE {mse(net, td):.4f}, mean action "
+                  f"{[round(float(v), 3) for v in a.mean(0)]}, std {[round(float(v), 3) for v in a.std(0)]}, "
+                  f"|a|>0.99 share {float((a.abs() > 0.99).float().mean()):.3f}")
     # ReLU units inactive on every task-0 state, and where the drift went
     linears = [m for m in net0.modules() if isinstance(m, nn.Linear)]
     linears1 = [m for m in net1.modules() if isinstance(m, nn.Linear)]
@@ -287,6 +296,36 @@ def ewc_anatomy(run: str) -> None:
             print(f"hidden layer {i + 1}: {int(off.sum())}/{len(off)} units off on every {SCENARIOS[0]} state at theta*; "
                   f"{int((off & on_now).sum())} of them on after task 1; their incoming weights hold "
                   f"{float(drift[off].sum() / drift.sum()):.2f} of the layer's squared drift")
+        # how much of the forgetting those units carry: the task-1 network with them held off, then with every
+        # hidden unit held off wherever it was off at theta* (state by state)
+        td = d[torch.randperm(len(d), generator=g)[:1024]]
+        x = td["observation"]
+        pattern0, h = [], x
+        for a in linears[:-1]:
+            h = torch.relu(a(h))
+            pattern0.append(h > 0)
+
+        def task1_out(hold):
+            h = x
+            for k, b in enumerate(linears1[:-1]):
+                h = hold(k, torch.relu(b(h)))
+            return linears1[-1](h)
+
+        full, raw = actions(net1, x), task1_out(lambda k, h: h)
+        squash = next((f for f in (lambda o: o, torch.tanh) if torch.allclose(f(raw), full, atol=1e-5)), None)
+        if squash is None:
+            sys.exit("ewc-anatomy: the policy is not Linear/ReLU layers with a tanh or no squash; cannot mask units")
+
+        def task1_mse(hold) -> float:
+            return float((squash(task1_out(hold)) - td["action"]).pow(2).sum(-1).mean())
+
+        def newly_on(k, h):
+            switched = ~pattern0[k].any(0) & (h > 0).any(0)
+            return h * (~switched).float()
+
+        print(f"{SCENARIOS[0]} MSE after task 1: {task1_mse(lambda k, h: h):.4f}; with the units off at theta* that "
+              f"switched on held off: {task1_mse(newly_on):.4f}; with every unit held off where it was off at theta*: "
+              f"{task1_mse(lambda k, h: h * pattern0[k].float()):.4f} (theta*: {mse(net0, td):.4f})")
 
 
 def ewc_floor(run: str, *specs: str) -> None:
