@@ -9,7 +9,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py gate runs/continual/scenario_adaptation/metadrive/paper/mope/seed=0 [override ...]
     # does the imitation MSE predict closed-loop success? every one-task run of an imitation-ceiling folder
     python scripts/diagnose.py offline-vs-closed runs/continual/imitation_ceiling/metadrive
-    # why EWC forgets: first-order vs actual output change, inactive units, drift share (an EWC run folder)
+    # why EWC forgets: first-order vs actual output change, inactive units, drift share, the old task with the
+    # units that switched on held off, dead units (an EWC run folder: its task-0 and task-1 checkpoints)
     python scripts/diagnose.py ewc-anatomy runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000000/seed=0
     # how well a finished run fits its own data: the last checkpoint's held-out MSE on each task's dataset
     python scripts/diagnose.py heldout runs/continual/imitation_ceiling/metadrive/paper/joint_scaled/seed=* [...]
@@ -258,7 +259,7 @@ def ewc_anatomy(run: str) -> None:
 
     run_dir = Path(run)
     backend = json.loads((run_dir / "results.json").read_text())["backend"]
-    _, (net0, net1) = _ewc_policies(run_dir, 2)
+    cfg, (net0, net1) = _ewc_policies(run_dir, 2)
     g = torch.Generator().manual_seed(0)
     d = dataset(backend, SCENARIOS[0], run=run_dir)
     obs = d[torch.randperm(len(d), generator=g)[:1024]]["observation"]
@@ -326,6 +327,17 @@ def ewc_anatomy(run: str) -> None:
         print(f"{SCENARIOS[0]} MSE after task 1: {task1_mse(lambda k, h: h):.4f}; with the units off at theta* that "
               f"switched on held off: {task1_mse(newly_on):.4f}; with every unit held off where it was off at theta*: "
               f"{task1_mse(lambda k, h: h * pattern0[k].float()):.4f} (theta*: {mse(net0, td):.4f})")
+        # dead units: off on every state of every task's dataset, so no task can give them a gradient
+        every = torch.cat([(lambda data: data[torch.randperm(len(data), generator=g)[:4096]]["observation"])(
+            dataset(backend, s, run=run_dir)) for s in SCENARIOS])
+        init = unwrap(make_policy(cfg, every.shape[-1], full.shape[-1]))
+        for tag, net in (("initial weights", init), ("theta*", net0), ("after task 1", net1)):
+            h, dead = every, []
+            for a in [m for m in net.modules() if isinstance(m, nn.Linear)][:-1]:
+                h = torch.relu(a(h))
+                dead.append(f"{int((h <= 0).all(0).sum())}/{h.shape[-1]}")
+            print(f"{tag}: units off on all {len(every)} states of the {len(SCENARIOS)} datasets, per hidden layer: "
+                  f"{', '.join(dead)}")
 
 
 def ewc_floor(run: str, *specs: str) -> None:
