@@ -34,6 +34,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py urban routed 20 +scenarios.urban.metadrive.map=XCO [intersection=<policy.pt>] [override ...]
     # where does a MetaDrive roundabout driver fail, by ring size and exit? optionally a speed cap on the smallest rings (simulator)
     python scripts/diagnose.py roundabout experts/metadrive/roundabout/policy.pt experts/metadrive/roundabout/eval.json 20 50
+    # dead ReLU units (off on every state of the run's datasets) at init and after each task, per run folder
+    python scripts/diagnose.py dead-units runs/continual/scenario_adaptation/metadrive-paper/paper/finetune/seed=1 [...]
     # EWC with a Fisher floor, offline: task 0 -> task 1 from that run's task-0 checkpoint (lambda:floor ...)
     python scripts/diagnose.py ewc-floor runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000/seed=0 1e4:0.01
 
@@ -327,17 +329,52 @@ def ewc_anatomy(run: str) -> None:
         print(f"{SCENARIOS[0]} MSE after task 1: {task1_mse(lambda k, h: h):.4f}; with the units off at theta* that "
               f"switched on held off: {task1_mse(newly_on):.4f}; with every unit held off where it was off at theta*: "
               f"{task1_mse(lambda k, h: h * pattern0[k].float()):.4f} (theta*: {mse(net0, td):.4f})")
-        # dead units: off on every state of every task's dataset, so no task can give them a gradient
-        every = torch.cat([(lambda data: data[torch.randperm(len(data), generator=g)[:4096]]["observation"])(
-            dataset(backend, s, run=run_dir)) for s in SCENARIOS])
-        init = unwrap(make_policy(cfg, every.shape[-1], full.shape[-1]))
-        for tag, net in (("initial weights", init), ("theta*", net0), ("after task 1", net1)):
-            h, dead = every, []
-            for a in [m for m in net.modules() if isinstance(m, nn.Linear)][:-1]:
-                h = torch.relu(a(h))
-                dead.append(f"{int((h <= 0).all(0).sum())}/{h.shape[-1]}")
-            print(f"{tag}: units off on all {len(every)} states of the {len(SCENARIOS)} datasets, per hidden layer: "
-                  f"{', '.join(dead)}")
+    # dead units: off on every state of every task's dataset, so no task can give them a gradient
+    every, action_dim = _states_of_every_task(run_dir, g)
+    init = unwrap(make_policy(cfg, every.shape[-1], action_dim))
+    for tag, net in (("initial weights", init), ("theta*", net0), ("after task 1", net1)):
+        print(f"{tag}: units off on all {len(every)} states of the run's datasets: {_dead_text(net, every)}")
+
+
+def _states_of_every_task(run_dir: Path, g: torch.Generator, n: int = 4096) -> tuple[torch.Tensor, int]:
+    """``n`` random states of each dataset the run trained on, stacked, and the datasets' action size."""
+    res = json.loads((run_dir / "results.json").read_text())
+    parts = []
+    for scenario in res["tasks"]:
+        data = dataset(res["backend"], scenario, run=run_dir)
+        parts.append(data[torch.randperm(len(data), generator=g)[:n]]["observation"])
+    return torch.cat(parts), data["action"].shape[-1]
+
+
+def _dead_text(net: nn.Module, obs: torch.Tensor) -> str:
+    """Per call of each ``nn.ReLU`` module in ``net(obs)``: units whose output is 0 on every state, of the width."""
+    outputs: list[tuple[str, torch.Tensor]] = []
+    hooks = [m.register_forward_hook(lambda mod, args, out, name=name: outputs.append((name, out)))
+             for name, m in net.named_modules() if isinstance(m, nn.ReLU)]
+    try:
+        actions(net, obs)
+    finally:
+        for h in hooks:
+            h.remove()
+    if not hooks:
+        return "no nn.ReLU module (progressive columns apply torch.relu inside their forward; not counted)"
+    return ", ".join(f"{name} {int((out <= 0).reshape(-1, out.shape[-1]).all(0).sum())}/{out.shape[-1]}"
+                     for name, out in outputs)
+
+
+def dead_units(*runs: str) -> None:
+    """Dead ReLU units of each run's policy (initial weights, then every task's checkpoint): off on every one of
+    4096 states of each dataset the run trained on, so no task of the stream can give them a gradient."""
+    g = torch.Generator().manual_seed(0)
+    for run in runs:
+        run_dir = Path(run)
+        cfg = run_config(run_dir)
+        obs, action_dim = _states_of_every_task(run_dir, g)
+        checkpoints = sorted((run_dir / "checkpoints").glob("task_*.pt"), key=lambda f: int(f.stem.split("_")[1]))
+        nets = [("initial weights", unwrap(make_policy(cfg, obs.shape[-1], action_dim)))]
+        nets += [(f.stem, unwrap(restore_policy(cfg, load_checkpoint(f)["policy"], run_dir))) for f in checkpoints]
+        for tag, net in nets:
+            print(f"{run} {tag}: dead units on {len(obs)} states: {_dead_text(net, obs)}", flush=True)
 
 
 def ewc_floor(run: str, *specs: str) -> None:
@@ -774,7 +811,7 @@ def roundabout(driver: str, eval_json: str, cap_kmh: str = "0", smallest: str = 
 
 COMMANDS = {"anchor": anchor, "bias": bias, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
             "heldout": heldout, "urban": urban, "roundabout": roundabout,
-            "ewc-anatomy": ewc_anatomy,
+            "ewc-anatomy": ewc_anatomy, "dead-units": dead_units,
             "ewc-floor": ewc_floor}
 
 if __name__ == "__main__":
