@@ -347,19 +347,39 @@ def _states_of_every_task(run_dir: Path, g: torch.Generator, n: int = 4096) -> t
 
 
 def _dead_text(net: nn.Module, obs: torch.Tensor) -> str:
-    """Per call of each ``nn.ReLU`` module in ``net(obs)``: units whose output is 0 on every state, of the width."""
+    """Per ReLU output in ``net(obs)``: units whose output is 0 on every state, of the width. Every ReLU here goes
+    through ``torch.relu`` (``nn.ReLU`` calls it, progressive columns call it directly), so that call is recorded;
+    an output is named by the ``nn.ReLU`` module it ran in, else by its place among the direct calls."""
     outputs: list[tuple[str, torch.Tensor]] = []
-    hooks = [m.register_forward_hook(lambda mod, args, out, name=name: outputs.append((name, out)))
-             for name, m in net.named_modules() if isinstance(m, nn.ReLU)]
+    inside: list[str] = []
+
+    def leave(mod, args, out) -> None:  # a forward hook that returned a value would replace the output
+        inside.pop()
+
+    hooks = []
+    for name, m in net.named_modules():
+        if isinstance(m, nn.ReLU):
+            hooks.append(m.register_forward_pre_hook(lambda mod, args, name=name: inside.append(name)))
+            hooks.append(m.register_forward_hook(leave))
+    relu = torch.relu
+    direct = [0]
+
+    def recorded_relu(x):
+        out = relu(x)
+        if not inside:
+            direct[0] += 1
+        outputs.append((inside[-1] if inside else f"relu {direct[0]}", out))
+        return out
+
+    torch.relu = recorded_relu
     try:
         actions(net, obs)
     finally:
+        torch.relu = relu
         for h in hooks:
             h.remove()
-    if not hooks:
-        return "no nn.ReLU module (progressive columns apply torch.relu inside their forward; not counted)"
     return ", ".join(f"{name} {int((out <= 0).reshape(-1, out.shape[-1]).all(0).sum())}/{out.shape[-1]}"
-                     for name, out in outputs)
+                     for name, out in outputs) or "no ReLU"
 
 
 def dead_units(*runs: str) -> None:
