@@ -314,10 +314,9 @@ def ewc_anatomy(run: str) -> None:
                 h = hold(k, torch.relu(b(h)))
             return linears1[-1](h)
 
-        full, raw = actions(net1, x), task1_out(lambda k, h: h)
-        squash = next((f for f in (lambda o: o, torch.tanh) if torch.allclose(f(raw), full, atol=1e-5)), None)
-        if squash is None:
-            sys.exit("ewc-anatomy: the policy is not Linear/ReLU layers with a tanh or no squash; cannot mask units")
+        squash = getattr(net1, "_squash", None)  # MLPPolicyNet's own (mope.modules.squash)
+        if squash is None or not torch.allclose(squash(task1_out(lambda k, h: h)), actions(net1, x), atol=1e-5):
+            sys.exit("ewc-anatomy: the policy is not an MLPPolicyNet of Linear/ReLU layers; cannot mask units")
 
         def task1_mse(hold) -> float:
             return float((squash(task1_out(hold)) - td["action"]).pow(2).sum(-1).mean())
