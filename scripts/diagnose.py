@@ -9,9 +9,9 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py gate runs/continual/scenario_adaptation/metadrive/paper/mope/seed=0 [override ...]
     # does the imitation MSE predict closed-loop success? every one-task run of an imitation-ceiling folder
     python scripts/diagnose.py offline-vs-closed runs/continual/imitation_ceiling/metadrive
-    # why EWC forgets: first-order vs actual output change, inactive units, drift share, the old task with the
-    # units that switched on held off, dead units (an EWC run folder: its task-0 and task-1 checkpoints)
-    python scripts/diagnose.py ewc-anatomy runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000000/seed=0
+    # why EWC forgets: first-order vs actual output change, inactive units, drift share, the first task with the
+    # units that switched on held off, dead units (an EWC run folder: the checkpoints before and after task T, default 1)
+    python scripts/diagnose.py ewc-anatomy runs/continual/ewc_lambda_validation/highway/paper/ewc_lambda_1000000/seed=0 [T]
     # how well a finished run fits its own data: the last checkpoint's held-out MSE on each task's dataset
     python scripts/diagnose.py heldout runs/continual/imitation_ceiling/metadrive/paper/joint_scaled/seed=* [...]
     # how smooth are the experts' labels? action spread, saturation, step-to-step change within episodes
@@ -254,16 +254,29 @@ def _ewc_policies(run_dir: Path, n: int):
                  for t in range(n)]
 
 
-def ewc_anatomy(run: str) -> None:
+def ewc_anatomy(run: str, task: str = "1") -> None:
+    """Task ``task``'s training dissected from the checkpoints before and after it, on the first task's states.
+
+    For task 1 the checkpoint before is theta*, the anchor of the first task's penalty, so the diagonal-Fisher line
+    is that penalty's own measure. For a later task it is the Fisher of the first task's states at the checkpoint
+    before (EWC's penalty for the first task is anchored at theta* with theta*'s Fisher), so read it as a local one.
+    """
     from torch.func import functional_call, jvp
 
     from mope.cl_baselines.ewc import diagonal_fisher
 
     run_dir = Path(run)
-    backend = json.loads((run_dir / "results.json").read_text())["backend"]
-    cfg, (net0, net1) = _ewc_policies(run_dir, 2)
+    res = json.loads((run_dir / "results.json").read_text())
+    backend, tasks = res["backend"], res["tasks"]
+    t = int(task)
+    if not 1 <= t < len(tasks):
+        sys.exit(f"ewc-anatomy: task {task} is not one of this run's later tasks 1..{len(tasks) - 1}")
+    cfg, nets = _ewc_policies(run_dir, t + 1)
+    net0, net1 = nets[t - 1], nets[t]
+    before, after = ("at theta*" if t == 1 else f"after task {t - 1}"), f"after task {t}"
+    old = tasks[0]
     g = torch.Generator().manual_seed(0)
-    d = dataset(backend, SCENARIOS[0], run=run_dir)
+    d = dataset(backend, old, run=run_dir)
     obs = d[torch.randperm(len(d), generator=g)[:1024]]["observation"]
     p0 = {k: v.detach() for k, v in net0.named_parameters()}
     p1 = {k: v.detach() for k, v in net1.named_parameters()}
@@ -278,10 +291,10 @@ def ewc_anatomy(run: str) -> None:
         print(f"step fraction {frac}: actual E|dmu|^2 {float(actual):.4g}, first order (full Gauss-Newton) "
               f"{float(lin.pow(2).sum(-1).mean()):.4g}, diagonal Fisher {float(diag):.4g}")
     # what the actions became: imitation MSE, mean action and saturated share on both tasks' states
-    new_data = dataset(backend, SCENARIOS[1], run=run_dir)
-    for name, data in ((SCENARIOS[0], d), (SCENARIOS[1], new_data)):
+    for name in tasks[: t + 1]:
+        data = d if name == old else dataset(backend, name, run=run_dir)
         td = data[torch.randperm(len(data), generator=g)[:1024]]
-        for tag, net in (("theta*", net0), ("after task 1", net1)):
+        for tag, net in ((before, net0), (after, net1)):
             a = actions(net, td["observation"])
             print(f"{name} states, {tag}: MSE {mse(net, td):.4f}, mean action "
                   f"{[round(float(v), 3) for v in a.mean(0)]}, std {[round(float(v), 3) for v in a.std(0)]}, "
@@ -296,8 +309,8 @@ def ewc_anatomy(run: str) -> None:
             off = (h0 > 0).float().mean(0) == 0
             on_now = (h1 > 0).float().mean(0) > 0
             drift = (b.weight - a.weight).pow(2).sum(1) + (b.bias - a.bias).pow(2)
-            print(f"hidden layer {i + 1}: {int(off.sum())}/{len(off)} units off on every {SCENARIOS[0]} state at theta*; "
-                  f"{int((off & on_now).sum())} of them on after task 1; their incoming weights hold "
+            print(f"hidden layer {i + 1}: {int(off.sum())}/{len(off)} units off on every {old} state {before}; "
+                  f"{int((off & on_now).sum())} of them on {after}; their incoming weights hold "
                   f"{float(drift[off].sum() / drift.sum()):.2f} of the layer's squared drift")
         # how much of the forgetting those units carry: the task-1 network with them held off, then with every
         # hidden unit held off wherever it was off at theta* (state by state)
@@ -325,13 +338,13 @@ def ewc_anatomy(run: str) -> None:
             switched = ~pattern0[k].any(0) & (h > 0).any(0)
             return h * (~switched).float()
 
-        print(f"{SCENARIOS[0]} MSE after task 1: {task1_mse(lambda k, h: h):.4f}; with the units off at theta* that "
-              f"switched on held off: {task1_mse(newly_on):.4f}; with every unit held off where it was off at theta*: "
-              f"{task1_mse(lambda k, h: h * pattern0[k].float()):.4f} (theta*: {mse(net0, td):.4f})")
+        print(f"{old} MSE {after}: {task1_mse(lambda k, h: h):.4f}; with the units off {before} that "
+              f"switched on held off: {task1_mse(newly_on):.4f}; with every unit held off where it was off {before}: "
+              f"{task1_mse(lambda k, h: h * pattern0[k].float()):.4f} ({before}: {mse(net0, td):.4f})")
     # dead units: off on every state of every task's dataset, so no task can give them a gradient
     every, action_dim = _states_of_every_task(run_dir, g)
     init = unwrap(make_policy(cfg, every.shape[-1], action_dim))
-    for tag, net in (("initial weights", init), ("theta*", net0), ("after task 1", net1)):
+    for tag, net in (("initial weights", init), (before, net0), (after, net1)):
         print(f"{tag}: units off on all {len(every)} states of the run's datasets: {_dead_text(net, every)}")
 
 
