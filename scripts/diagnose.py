@@ -21,7 +21,9 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     # does a cloned policy fail in the shared first steps? its first K steps driven by an expert instead (simulator)
     python scripts/diagnose.py handover <run folder> <task> <scenario> <K> <expert scenario|clone> <episodes> [override ...]
     # gate or expert? a MoPE run's row replayed on its own episodes with one expert acting (or `gate`; simulator)
-    python scripts/diagnose.py oracle-route <MoPE run folder> <task> <scenario> <expert index|gate|sticky> [override ...]
+    python scripts/diagnose.py oracle-route <MoPE run folder> <task> <scenario> <expert index|gate|sticky|E@K> [override ...]
+    # where in its episodes a MoPE row's gate hands the scenario to another expert, successes against failures (simulator)
+    python scripts/diagnose.py route-trace <MoPE run folder> <task> <scenario> [override ...]
     # a test-time policy option on a finished run: its row's episodes (or the validation block), beside the record
     python scripts/diagnose.py reroute <MoPE run folder> <task> <test|validation> <episodes> policy.route_threshold=0.2
     # how fragile is a driver? a MetaDrive policy.pt on held-out episodes with constant action offsets (steer:accel; simulator)
@@ -543,15 +545,28 @@ def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: st
     net.eval()
     recorded = episode_outcomes(json.loads((run_dir / f"episodes_task_{int(task)}.json").read_text())[scenario])
 
+    first, _, first_steps = expert.partition("@")  # "E@K": expert E acts on the first K steps, then the gate
+    if first_steps and not (first.isdigit() and first_steps.isdigit()):
+        sys.exit(f"oracle-route: {expert!r}: the handover form is <expert index>@<steps>, e.g. 0@25")
+
     class OneExpert:
         """``gate``: the run's routing; ``sticky``: the expert with the largest gate weight averaged
-        over the episode so far (soft weights); an index: that expert alone."""
+        over the episode so far (soft weights); an index: that expert alone; ``E@K``: expert E on the
+        first K steps of each episode, the gate after."""
 
         def __init__(self) -> None:
             self.running: dict[int, np.ndarray] = {}
+            self.steps: dict[int, int] = {}
 
         def act(self, obs: np.ndarray, slots) -> np.ndarray:
             with torch.no_grad():
+                if first_steps:
+                    action, _, expert_actions, _ = net(torch.as_tensor(obs))
+                    out = []
+                    for k, slot in enumerate(slots):
+                        out.append((expert_actions[k, int(first)] if self.steps[slot] < int(first_steps) else action[k]).numpy())
+                        self.steps[slot] += 1
+                    return np.stack(out)
                 if expert != "sticky":
                     action, _, expert_actions, _ = net(torch.as_tensor(obs))
                     return (action if expert == "gate" else expert_actions[:, int(expert)]).numpy()
@@ -566,6 +581,7 @@ def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: st
 
         def begin_episode(self, slot: int) -> None:
             self.running.pop(slot, None)
+            self.steps[slot] = 0
 
         def end_episode(self, slot: int, result) -> None:
             pass
@@ -575,8 +591,73 @@ def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: st
     with EpisodeRunner(res["backend"], env_cfg, 0) as runner:
         results = runner.run(OneExpert(), [(spec, seed) for seed in recorded], progress=False)
     wins = sum(r.success for r in results)
-    print(f"{run_dir} task {task}, {scenario}: acting {expert if expert in ('gate', 'sticky') else f'expert {expert}'}: success "
+    acting = expert if expert in ("gate", "sticky") else (f"expert {first} for {first_steps} steps, then the gate"
+                                                            if first_steps else f"expert {expert}")
+    print(f"{run_dir} task {task}, {scenario}: acting {acting}: success "
           f"{wins}/{len(results)}; the row recorded {sum(recorded.values())}/{len(recorded)} on the same episodes", flush=True)
+
+
+def route_trace(run: str, task: str, scenario: str, *overrides: str) -> None:
+    """Which expert acted at each step of a MoPE row's own episodes (the gate acting, as in the run), by outcome:
+    the share of steps on the scenario's own expert in each stretch of the episode, the first step handed to
+    another expert, and how the failures ended. Replays ``episodes_task_<task>.json``'s episodes of ``scenario``."""
+    import numpy as np
+
+    from mope.envs.scenarios import scenario_from_config
+    from mope.eval import EpisodeRunner
+
+    run_dir = Path(run)
+    res = json.loads((run_dir / "results.json").read_text())
+    own = res["tasks"].index(scenario) if scenario in res["tasks"] else None
+    if own is None or own > int(task):
+        sys.exit(f"route-trace: {scenario} has no expert of its own after task {task} in {run_dir}")
+    cfg = run_config(run_dir, *overrides)
+    net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
+    net.eval()
+    recorded = episode_outcomes(json.loads((run_dir / f"episodes_task_{int(task)}.json").read_text())[scenario])
+
+    class Tracing:
+        def __init__(self) -> None:
+            self.acting: dict[int, list[int]] = {}
+
+        def act(self, obs: np.ndarray, slots) -> np.ndarray:
+            with torch.no_grad():
+                action, weights, _, _ = net(torch.as_tensor(obs))
+            for k, slot in enumerate(slots):
+                self.acting[slot].append(int(weights[k].argmax()))
+            return action.numpy()
+
+        def begin_episode(self, slot: int) -> None:
+            self.acting[slot] = []
+
+        def end_episode(self, slot: int, result) -> None:
+            result.extra["acting"] = self.acting.pop(slot)
+
+    spec = scenario_from_config(cfg, scenario)
+    env_cfg = {k: v for k, v in cfg.env.items() if k != "backend"}
+    with EpisodeRunner(res["backend"], env_cfg, 0) as runner:
+        results = runner.run(Tracing(), [(spec, seed) for seed in recorded], progress=False)
+    stretches = ((0, 25), (25, 50), (50, 100), (100, 200), (200, 10**9))
+    print(f"{run_dir} task {task}, {scenario}: {sum(r.success for r in results)}/{len(results)} successes "
+          f"(recorded {sum(recorded.values())}/{len(recorded)}); own expert {own}", flush=True)
+    for tag, group in (("successes", [r for r in results if r.success]), ("failures", [r for r in results if not r.success])):
+        if not group:
+            continue
+        acting = [np.asarray(r.extra["acting"]) for r in group]
+        shares = []
+        for lo, hi in stretches:
+            part = [a[lo:hi] for a in acting if len(a) > lo]
+            if part:
+                shares.append(f"steps {lo}-{hi if hi < 10**9 else 'end'}: {float(np.mean(np.concatenate(part) == own)):.2f} "
+                              f"(of {len(part)})")
+        first = [int(np.flatnonzero(a != own)[0]) for a in acting if (a != own).any()]
+        experts = np.bincount(np.concatenate(acting), minlength=int(task) + 1) / sum(len(a) for a in acting)
+        ends = {k: sum(getattr(r, k) for r in group) for k in ("crash", "out_of_road", "timeout")}
+        print(f"  {tag} ({len(group)}): length {np.mean([r.length for r in group]):.0f} steps; share acting by expert "
+              f"{[round(float(x), 3) for x in experts]}; own-expert share by stretch: {'; '.join(shares)}; "
+              f"{len(first)} handed a step to another expert, first at step "
+              f"{'/'.join(str(int(q)) for q in np.percentile(first, [10, 50, 90])) if first else '-'} (10/50/90 %)"
+              + (f"; ended: {ends}" if tag == "failures" else ""), flush=True)
 
 
 def reroute(run: str, task: str, block: str, episodes: str, *overrides: str) -> None:
@@ -841,7 +922,7 @@ def roundabout(driver: str, eval_json: str, cap_kmh: str = "0", smallest: str = 
           f"{dict(Counter((free[s], capped[s]) for s in seeds if free[s] != capped[s]))}", flush=True)
 
 
-COMMANDS = {"anchor": anchor, "bias": bias, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
+COMMANDS = {"anchor": anchor, "bias": bias, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "route-trace": route_trace, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
             "heldout": heldout, "urban": urban, "roundabout": roundabout,
             "ewc-anatomy": ewc_anatomy, "dead-units": dead_units,
             "ewc-floor": ewc_floor}
