@@ -600,7 +600,9 @@ def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: st
 def route_trace(run: str, task: str, scenario: str, *overrides: str) -> None:
     """Which expert acted at each step of a MoPE row's own episodes (the gate acting, as in the run), by outcome:
     the share of steps on the scenario's own expert in each stretch of the episode, the first step handed to
-    another expert, and how the failures ended. Replays ``episodes_task_<task>.json``'s episodes of ``scenario``."""
+    another expert, and how the failures ended. Replays ``episodes_task_<task>.json``'s episodes of ``scenario``.
+    With ``policy.routing=top1`` (the default) the expert counted is the one that acted; with soft routing, the one
+    with the largest weight."""
     import numpy as np
 
     from mope.envs.scenarios import scenario_from_config
