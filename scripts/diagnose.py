@@ -18,6 +18,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py smoothness metadrive [runs/datasets/metadrive/<scenario>/<key> ...]
     # are early-episode states shared between scenarios? nearest other-scenario state and label gap per step
     python scripts/diagnose.py shared-start metadrive [runs/datasets/metadrive/<scenario>/<key> ...]
+    # where does each expert take the car on the shared first straight, and has another task's expert seen such states?
+    python scripts/diagnose.py start-lanes metadrive [runs/datasets/metadrive/<scenario>/<key> ...]
     # does a cloned policy fail in the shared first steps? its first K steps driven by an expert instead (simulator)
     python scripts/diagnose.py handover <run folder> <task> <scenario> <K> <expert scenario|clone> <episodes> [override ...]
     # gate or expert? a MoPE run's row replayed on its own episodes with one expert acting (or `gate`; simulator)
@@ -494,6 +496,36 @@ def shared_start(backend: str, *folders: str) -> None:
         print(f"{s} ({paths[list(data).index(s)].name}): " + " | ".join(row), flush=True)
 
 
+#: MetaDrive's (and the highway-env backend's) 259-dim state: ego state and navigation first, lidar after.
+NON_LIDAR_DIMS = 19
+
+
+def start_lanes(backend: str, *folders: str) -> None:
+    """Where each expert takes the car on the first straight. Per scenario: how many distinct step-0 states
+    its episodes start from in the ego-and-navigation dims (0-18; the lidar after them sees the traffic) and
+    whether they equal the other scenarios'; then per step k the mean steer and acceleration label and the
+    distance to the left road edge (state dim 0, x 18 m), mean and standard deviation over the episodes. Two
+    experts whose distances part by many standard deviations leave the car where the other never drove."""
+    paths = [Path(f) for f in folders] or [next(iter(sorted(Path(f"runs/datasets/{backend}/{s}").glob("*/"))))
+                                           for s in SCENARIOS]
+    data = {p.parent.name: load_dataset(p) for p in paths}
+    steps = {s: _step_in_episode(d["episode"]) for s, d in data.items()}
+    starts = {s: torch.unique(d["observation"][steps[s] == 0, :NON_LIDAR_DIMS], dim=0) for s, d in data.items()}
+    for s, rows in starts.items():
+        same = [o for o, other in starts.items() if o != s and any(torch.equal(r, q) for r in rows for q in other)]
+        print(f"{s}: {len(rows)} distinct step-0 ego+navigation state(s) over {int((steps[s] == 0).sum())} episodes; "
+              f"shared with: {', '.join(same) or 'none'}", flush=True)
+    for s, d in data.items():
+        row = []
+        for k in (0, 5, 10, 15, 20, 25, 30, 40):
+            sel = steps[s] == k
+            if sel.sum() < 2:
+                continue
+            a, x = d["action"][sel].float(), d["observation"][sel, 0].float() * 18
+            row.append(f"k{k}: steer {a[:, 0].mean():+.2f} acc {a[:, 1].mean():+.2f} left {x.mean():.2f} ± {x.std():.2f} m")
+        print(f"{s}: " + " | ".join(row), flush=True)
+
+
 def handover(run: str, task: str, scenario: str, steps: str, expert: str, episodes: str, *overrides: str) -> None:
     """A continual run's policy after ``task`` plays ``episodes`` eval episodes of ``scenario`` (the
     seeds of the run's final evaluation: offset ``eval_offset``), its first ``steps`` steps driven by
@@ -924,7 +956,7 @@ def roundabout(driver: str, eval_json: str, cap_kmh: str = "0", smallest: str = 
           f"{dict(Counter((free[s], capped[s]) for s in seeds if free[s] != capped[s]))}", flush=True)
 
 
-COMMANDS = {"anchor": anchor, "bias": bias, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "oracle-route": oracle_route, "route-trace": route_trace, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
+COMMANDS = {"anchor": anchor, "bias": bias, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "start-lanes": start_lanes, "oracle-route": oracle_route, "route-trace": route_trace, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
             "heldout": heldout, "urban": urban, "roundabout": roundabout,
             "ewc-anatomy": ewc_anatomy, "dead-units": dead_units,
             "ewc-floor": ewc_floor}

@@ -49,3 +49,45 @@ def test_dead_units_of_direct_relu_calls():
     _with_dead_units(net.a, [2, 4])
     assert diagnose._dead_text(net, torch.randn(256, 3)) == "relu 1 2/5"
     assert diagnose._dead_text(nn.Linear(3, 1), torch.randn(8, 3)) == "no ReLU"
+
+
+def _straight(tmp_path, scenario: str, drift: float, episodes: int = 4, steps: int = 45, target: float = 0.55):
+    """A dataset whose episodes all start from one state and whose car moves ``drift`` m right per step."""
+    from tensordict import TensorDict
+
+    from mope.experts.datasets import write_dataset
+
+    n = episodes * steps
+    k = torch.arange(steps).repeat(episodes)
+    obs = torch.zeros(n, 259)
+    obs[:, 0] = (1.75 + drift * k) / 18  # distance to the left road edge / 18 m
+    obs[:, 9] = target  # the navigation's next checkpoint
+    obs[:, 19:] = torch.rand(n, 240)  # lidar: traffic differs between episodes from the first step
+    action = torch.stack([torch.full((n,), drift), torch.ones(n)], -1)
+    data = TensorDict({"observation": obs, "action": action, "action_loc": action, "action_scale": torch.ones(n, 2),
+                       "reward": torch.zeros(n, 1), "done": (k == steps - 1).float()[:, None],
+                       "success": torch.ones(n), "episode": torch.arange(episodes).repeat_interleave(steps),
+                       "scenario": torch.zeros(n)}, batch_size=[n])
+    out = tmp_path / scenario / "key"
+    write_dataset(data, {}, out)
+    return out
+
+
+def test_start_lanes_finds_the_shared_start_and_where_the_experts_part(tmp_path, capsys):
+    a = _straight(tmp_path, "intersection", 0.0)
+    b = _straight(tmp_path, "circular", 0.1)
+    diagnose.start_lanes("metadrive", str(a), str(b))
+    out = capsys.readouterr().out.splitlines()
+    # the ego and navigation dims are one state at step 0 in both datasets, whatever the lidar saw
+    assert out[0].startswith("intersection: 1 distinct step-0") and out[0].endswith("shared with: circular")
+    assert out[1].endswith("shared with: intersection")
+    assert "k0: steer +0.00 acc +1.00 left 1.75 ± 0.00 m" in out[2] and "k40: steer +0.00 acc +1.00 left 1.75" in out[2]
+    assert "k25: steer +0.10 acc +1.00 left 4.25 ± 0.00 m" in out[3]  # 1.75 + 25 * 0.1
+
+
+def test_start_lanes_tells_different_starts_apart(tmp_path, capsys):
+    a = _straight(tmp_path, "intersection", 0.0)
+    b = _straight(tmp_path, "roundabout", 0.0, target=0.5)  # another checkpoint: the task shows in the first state
+    diagnose.start_lanes("metadrive", str(a), str(b))
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].endswith("shared with: none") and out[1].endswith("shared with: none")
