@@ -21,7 +21,7 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     # where does each expert take the car on the shared first straight, and has another task's expert seen such states?
     python scripts/diagnose.py start-lanes metadrive [runs/datasets/metadrive/<scenario>/<key> ...]
     # does a cloned policy fail in the shared first steps? its first K steps driven by an expert instead (simulator)
-    python scripts/diagnose.py handover <run folder> <task> <scenario> <K> <expert scenario|clone> <episodes> [override ...]
+    python scripts/diagnose.py handover <run folder|experts/<backend>/<s>/policy.pt> <task> <scenario> <K> <expert scenario|clone> <episodes> [override ...]
     # gate or expert? a MoPE run's row replayed on its own episodes with one expert acting (or `gate`; simulator)
     python scripts/diagnose.py oracle-route <MoPE run folder> <task> <scenario> <expert index|gate|sticky|E@K> [override ...]
     # where in its episodes a MoPE row's gate hands the scenario to another expert, successes against failures (simulator)
@@ -529,8 +529,11 @@ def start_lanes(backend: str, *folders: str) -> None:
 def handover(run: str, task: str, scenario: str, steps: str, expert: str, episodes: str, *overrides: str) -> None:
     """A continual run's policy after ``task`` plays ``episodes`` eval episodes of ``scenario`` (the
     seeds of the run's final evaluation: offset ``eval_offset``), its first ``steps`` steps driven by
-    the shipped ``expert`` of that name (``clone``: none); the run's protocol is read from its
-    results.json. Prints the success count."""
+    the shipped ``expert`` of that name (``clone``: none); the run's backend, method, protocol and policy
+    options are read from its results.json (``run_config``). ``run`` may instead be a shipped expert's
+    ``experts/<backend>/<scenario>/policy.pt`` (``task`` is then ignored and the protocol is an override,
+    e.g. ``protocol=paper``): can that expert itself take the car over from another one? Prints the
+    success count."""
     import numpy as np
 
     from mope.envs.factory import make_gym_env
@@ -538,24 +541,32 @@ def handover(run: str, task: str, scenario: str, steps: str, expert: str, episod
     from mope.experts.labelers import Labeler
 
     run_dir = Path(run)
-    res = json.loads((run_dir / "results.json").read_text())
-    cfg = compose([f"env={res['backend']}", "+experiment=imitation_ceiling", f"protocol={res.get('protocol', 'heldout')}",
-                   *overrides])
-    net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
-    prefix = None if expert == "clone" else Labeler(f"experts/{res['backend']}/{expert}/policy.pt")
+    if run_dir.suffix == ".pt":
+        backend, offset = run_dir.parent.parent.name, 0
+        cfg = compose([f"env={backend}", *overrides])
+        driver = Labeler(run_dir)
+        drive = lambda o: driver.act(o, [0])[0]  # noqa: E731
+    else:
+        res = json.loads((run_dir / "results.json").read_text())
+        backend, offset = res["backend"], int(res.get("eval_offset") or 0)
+        cfg = run_config(run_dir, *overrides)  # the run's own method and policy (a MoPE run's gate and columns)
+        net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
+        net.eval()
+        drive = lambda o: actions(net, torch.as_tensor(o))[0].numpy()  # noqa: E731
+    prefix = None if expert == "clone" else Labeler(f"experts/{backend}/{expert}/policy.pt")
     spec = scenario_from_config(cfg, scenario)
     env_cfg = {k: v for k, v in cfg.env.items() if k != "backend"}
-    wins, start = 0, spec.eval_seeds.start + int(res.get("eval_offset") or 0)
+    wins, start = 0, spec.eval_seeds.start + offset
     for i in range(int(episodes)):
-        env = make_gym_env(spec, backend=res["backend"], split="eval", env_cfg=env_cfg)
+        env = make_gym_env(spec, backend=backend, split="eval", env_cfg=env_cfg)
         obs, info = env.reset(options={"scenario_seed": start + i})
         for k in range(spec.horizon):
             o = np.asarray(obs, dtype=np.float32)[None]
-            a = prefix.act(o, [0])[0] if prefix is not None and k < int(steps) else actions(net, torch.as_tensor(o))[0].numpy()
+            a = prefix.act(o, [0])[0] if prefix is not None and k < int(steps) else drive(o)
             obs, _, terminated, truncated, info = env.step(a)
             if terminated or truncated:
                 break
-        wins += bool(info.get("arrive_dest"))
+        wins += bool(info["success"])  # the wrappers' outcome (mope.envs.layout.OUTCOME_KEYS), not MetaDrive's arrive_dest
         env.close()
     print(f"{run_dir} task {task}, {scenario}: first {steps} steps by {expert}: success {wins}/{episodes}", flush=True)
 
