@@ -91,3 +91,27 @@ def test_start_lanes_tells_different_starts_apart(tmp_path, capsys):
     diagnose.start_lanes("metadrive", str(a), str(b))
     out = capsys.readouterr().out.splitlines()
     assert out[0].endswith("shared with: none") and out[1].endswith("shared with: none")
+
+
+def test_handover_counts_the_episodes_the_wrapper_calls_successes(capsys):
+    """``handover`` once read MetaDrive's ``arrive_dest``, absent from our wrappers' info, and printed 0 whatever
+    happened. Handing the shipped expert over to itself changes nothing, so its count must be the one the
+    evaluation's own runner finds on the same seeds."""
+    import re
+
+    from mope.config import compose
+    from mope.envs.scenarios import scenario_from_config
+    from mope.eval import EpisodeRunner
+    from mope.experts.labelers import Labeler
+
+    expert = "experts/highway/intersection/policy.pt"
+    diagnose.handover(expert, "0", "intersection", "10", "intersection", "3")
+    wins = int(re.search(r"success (\d+)/3", capsys.readouterr().out).group(1))
+
+    cfg = compose(["env=highway"])
+    spec = scenario_from_config(cfg, "intersection")
+    with EpisodeRunner("highway", cfg.env, num_workers=0) as runner:
+        results = runner.run(Labeler(expert), [(spec, spec.eval_seeds.start + i) for i in range(3)], progress=False)
+    expected = sum(r.success for r in results)
+    assert expected > 0  # the shipped expert drives most held-out intersections (experts/highway/intersection/eval.json)
+    assert wins == expected
