@@ -532,8 +532,9 @@ def handover(run: str, task: str, scenario: str, steps: str, expert: str, episod
     the shipped ``expert`` of that name (``clone``: none); the run's backend, method, protocol and policy
     options are read from its results.json (``run_config``). ``run`` may instead be a shipped expert's
     ``experts/<backend>/<scenario>/policy.pt`` (``task`` is then ignored and the protocol is an override,
-    e.g. ``protocol=paper``): can that expert itself take the car over from another one? Prints the
-    success count."""
+    e.g. ``protocol=paper``): can that expert itself take the car over from another one? An override
+    ``continual.eval.offset=K`` plays seeds ``start + K`` on instead of the run's own, so two runs whose final
+    evaluations used different blocks can be compared on the same episodes. Prints the success count."""
     import numpy as np
 
     from mope.envs.factory import make_gym_env
@@ -553,6 +554,8 @@ def handover(run: str, task: str, scenario: str, steps: str, expert: str, episod
         net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
         net.eval()
         drive = lambda o: actions(net, torch.as_tensor(o))[0].numpy()  # noqa: E731
+    asked = [o.partition("=")[2] for o in overrides if o.startswith("continual.eval.offset=")]
+    offset = int(asked[-1]) if asked else offset
     prefix = None if expert == "clone" else Labeler(f"experts/{backend}/{expert}/policy.pt")
     spec = scenario_from_config(cfg, scenario)
     env_cfg = {k: v for k, v in cfg.env.items() if k != "backend"}
@@ -568,7 +571,8 @@ def handover(run: str, task: str, scenario: str, steps: str, expert: str, episod
                 break
         wins += bool(info["success"])  # the wrappers' outcome (mope.envs.layout.OUTCOME_KEYS), not MetaDrive's arrive_dest
         env.close()
-    print(f"{run_dir} task {task}, {scenario}: first {steps} steps by {expert}: success {wins}/{episodes}", flush=True)
+    print(f"{run_dir} task {task}, {scenario} (seeds {start}-{start + int(episodes) - 1}): first {steps} steps by "
+          f"{expert}: success {wins}/{episodes}", flush=True)
 
 
 def oracle_route(run: str, task: str, scenario: str, expert: str, *overrides: str) -> None:

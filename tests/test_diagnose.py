@@ -96,7 +96,7 @@ def test_start_lanes_tells_different_starts_apart(tmp_path, capsys):
 def test_handover_counts_the_episodes_the_wrapper_calls_successes(capsys):
     """``handover`` once read MetaDrive's ``arrive_dest``, absent from our wrappers' info, and printed 0 whatever
     happened. Handing the shipped expert over to itself changes nothing, so its count must be the one the
-    evaluation's own runner finds on the same seeds."""
+    evaluation's own runner finds on the same seeds (here the block ``continual.eval.offset=5`` asks for)."""
     import re
 
     from mope.config import compose
@@ -105,13 +105,15 @@ def test_handover_counts_the_episodes_the_wrapper_calls_successes(capsys):
     from mope.experts.labelers import Labeler
 
     expert = "experts/highway/intersection/policy.pt"
-    diagnose.handover(expert, "0", "intersection", "10", "intersection", "3")
-    wins = int(re.search(r"success (\d+)/3", capsys.readouterr().out).group(1))
+    diagnose.handover(expert, "0", "intersection", "10", "intersection", "3", "continual.eval.offset=5")
+    out = capsys.readouterr().out
+    wins = int(re.search(r"success (\d+)/3", out).group(1))
 
     cfg = compose(["env=highway"])
     spec = scenario_from_config(cfg, "intersection")
     with EpisodeRunner("highway", cfg.env, num_workers=0) as runner:
-        results = runner.run(Labeler(expert), [(spec, spec.eval_seeds.start + i) for i in range(3)], progress=False)
+        results = runner.run(Labeler(expert), [(spec, spec.eval_seeds.start + 5 + i) for i in range(3)], progress=False)
     expected = sum(r.success for r in results)
     assert expected > 0  # the shipped expert drives most held-out intersections (experts/highway/intersection/eval.json)
     assert wins == expected
+    assert f"seeds {spec.eval_seeds.start + 5}-{spec.eval_seeds.start + 7}" in out
