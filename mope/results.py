@@ -194,7 +194,7 @@ def output_dir(cfg: DictConfig, run_dir: Path) -> Path:
 LATER_KEYS: dict[str, dict[str, Any]] = {
     "continual": {"ema_decay": None, "trained_from": None},
     "method": {"scale_steps": False},
-    "policy": {"gate_structure": "softmax", "route_threshold": None},
+    "policy": {"gate_structure": "softmax", "route_threshold": None, "zero_init_output": True},
 }
 
 

@@ -49,6 +49,28 @@ def test_progressive_columns_match_eq10_by_hand():
 
 
 @pytest.mark.parametrize("name", ["mope", "pen"])
+def test_zero_init_output_false_keeps_the_default_init_and_old_identities_keep_resuming(name):
+    """``policy.zero_init_output=false``: every column's output layer is PyTorch's default (as the MLP's), so a
+    column acts at creation; the default (true) stays out of a run's identity, so folders written before the key
+    existed still resume; a non-boolean is refused naming the key."""
+    from mope.results import learner_identity
+
+    torch.manual_seed(0)
+    policy = make_policy(name, OBS, ACT, hidden_sizes=[16, 16], zero_init_output=False)
+    policy.add_expert()
+    raw = policy.module.columns(torch.rand(8, OBS))
+    assert torch.count_nonzero(raw[:, 0]) > 0 and torch.count_nonzero(raw[:, 1]) > 0
+    out = policy.module.columns.columns[0][-1].weight
+    assert 0 < float(out.abs().max()) <= 1 / 16 ** 0.5  # nn.Linear's default: uniform in ±1/√fan_in
+
+    assert "zero_init_output" not in learner_identity(compose([f"method={name}"]))["policy"]
+    off = compose([f"method={name}", "policy.zero_init_output=false"])
+    assert learner_identity(off)["policy"]["zero_init_output"] is False
+    with pytest.raises(ConfigError, match="policy.zero_init_output"):
+        make_policy(name, OBS, ACT, hidden_sizes=[16], zero_init_output="no")
+
+
+@pytest.mark.parametrize("name", ["mope", "pen"])
 def test_new_column_outputs_zero_at_creation(name):
     torch.manual_seed(0)
     policy = make_policy(name, OBS, ACT, hidden_sizes=[16, 16])

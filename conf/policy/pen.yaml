@@ -6,3 +6,5 @@ name: pen
 hidden_sizes: [256, 256]
 num_experts: 1
 squash: tanh
+# Each column's output layer starts at exactly 0 (the paper's θ_0 = 0); false: PyTorch's default init, as the MLP has.
+zero_init_output: true

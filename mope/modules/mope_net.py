@@ -254,6 +254,7 @@ class MoPENet(PENNet):
             state the decisions find ambiguous goes to the newer expert, which with
             ``method.column_data=all`` was trained on every earlier task too. ``None`` (default):
             the largest chain weight acts.
+        zero_init_output: see :class:`~mope.modules.progressive.PENNet`.
     """
 
     out_keys = ("action", "gate_weights", "expert_actions", "expert_outputs")
@@ -272,8 +273,9 @@ class MoPENet(PENNet):
         routing: str = "soft",
         gate_structure: str = "softmax",
         route_threshold: float | None = None,
+        zero_init_output: bool = True,
     ) -> None:
-        super().__init__(obs_dim, action_dim, hidden_sizes, num_experts, squash)
+        super().__init__(obs_dim, action_dim, hidden_sizes, num_experts, squash, zero_init_output)
         self.mix = check_choice(mix, MIXES, "policy.mix")
         self.routing = check_choice(routing, ROUTINGS, "policy.routing")
         self.gate_structure = check_choice(gate_structure, GATE_STRUCTURES, "policy.gate_structure")
@@ -293,7 +295,7 @@ class MoPENet(PENNet):
         self.route_threshold = None if route_threshold is None else float(route_threshold)
 
     def add_expert(self) -> int:
-        """Adds a column (zero output) and a gate output; returns the new expert's index."""
+        """Adds a column (zero output unless ``zero_init_output=False``) and a gate output; returns its index."""
         self.gate.add_expert()
         return super().add_expert()
 

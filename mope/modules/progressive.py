@@ -120,6 +120,8 @@ class PENNet(nn.Module):
         hidden_sizes: hidden widths of every column.
         num_experts: columns to start with.
         squash: ``tanh`` | ``clamp`` | ``none`` (see :mod:`mope.modules.squash`).
+        zero_init_output: every column's output layer starts at exactly 0 (the paper's θ_0 = 0, the
+            default); ``False`` keeps PyTorch's default initialisation there, as the MLP baselines have.
     """
 
     out_keys = ("action",)
@@ -131,9 +133,11 @@ class PENNet(nn.Module):
         hidden_sizes: Sequence[int] = (256, 256),
         num_experts: int = 1,
         squash: str = "tanh",
+        zero_init_output: bool = True,
     ) -> None:
         super().__init__()
-        self.columns = ProgressiveColumns(obs_dim, action_dim, hidden_sizes, num_experts)
+        require(isinstance(zero_init_output, bool), "policy.zero_init_output", f"must be true or false, got {zero_init_output!r}")
+        self.columns = ProgressiveColumns(obs_dim, action_dim, hidden_sizes, num_experts, zero_init_output)
         self.squash_name = squash
         self._squash = get_squash(squash)
 
