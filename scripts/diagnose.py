@@ -21,7 +21,7 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     # where does each expert take the car on the shared first straight, and has another task's expert seen such states?
     python scripts/diagnose.py start-lanes metadrive [runs/datasets/metadrive/<scenario>/<key> ...]
     # does a cloned policy fail in the shared first steps? its first K steps driven by an expert instead (simulator)
-    python scripts/diagnose.py handover <run folder|experts/<backend>/<s>/policy.pt> <task> <scenario> <K> <expert scenario|clone> <episodes> [override ...]
+    python scripts/diagnose.py handover <run folder|experts/<backend>/<s>/policy.pt> <task> <scenario> <K> <expert scenario|clone> <episodes> [--trace] [override ...]
     # gate or expert? a MoPE run's row replayed on its own episodes with one expert acting (or `gate`; simulator)
     python scripts/diagnose.py oracle-route <MoPE run folder> <task> <scenario> <expert index|gate|sticky|E@K> [override ...]
     # where in its episodes a MoPE row's gate hands the scenario to another expert, successes against failures (simulator)
@@ -534,13 +534,17 @@ def handover(run: str, task: str, scenario: str, steps: str, expert: str, episod
     ``experts/<backend>/<scenario>/policy.pt`` (``task`` is then ignored and the protocol is an override,
     e.g. ``protocol=paper``): can that expert itself take the car over from another one? An override
     ``continual.eval.offset=K`` plays seeds ``start + K`` on instead of the run's own, so two runs whose final
-    evaluations used different blocks can be compared on the same episodes. Prints the success count."""
+    evaluations used different blocks can be compared on the same episodes. ``--trace`` also prints, per
+    episode, every 4th step from 20 to 80: the distance to the left road edge (state dim 0 × 18 m; MetaDrive),
+    the action taken and the action the shipped expert of ``scenario`` would take there. Prints the success count."""
     import numpy as np
 
     from mope.envs.factory import make_gym_env
     from mope.envs.scenarios import scenario_from_config
     from mope.experts.labelers import Labeler
 
+    trace = "--trace" in overrides
+    overrides = tuple(o for o in overrides if o != "--trace")
     run_dir = Path(run)
     if run_dir.suffix == ".pt":
         backend, offset = run_dir.parent.parent.name, 0
@@ -559,17 +563,25 @@ def handover(run: str, task: str, scenario: str, steps: str, expert: str, episod
     prefix = None if expert == "clone" else Labeler(f"experts/{backend}/{expert}/policy.pt")
     spec = scenario_from_config(cfg, scenario)
     env_cfg = {k: v for k, v in cfg.env.items() if k != "backend"}
+    own = Labeler(f"experts/{backend}/{scenario}/policy.pt") if trace else None
     wins, start = 0, spec.eval_seeds.start + offset
     for i in range(int(episodes)):
         env = make_gym_env(spec, backend=backend, split="eval", env_cfg=env_cfg)
         obs, info = env.reset(options={"scenario_seed": start + i})
+        line = []
         for k in range(spec.horizon):
             o = np.asarray(obs, dtype=np.float32)[None]
             a = prefix.act(o, [0])[0] if prefix is not None and k < int(steps) else drive(o)
+            if own is not None and 20 <= k <= 80 and k % 4 == 0:
+                e = own.act(o, [0])[0]
+                line.append(f"{k}: {o[0, 0] * 18:.2f} m a ({a[0]:+.2f}, {a[1]:+.2f}) {scenario} expert ({e[0]:+.2f}, {e[1]:+.2f})")
             obs, _, terminated, truncated, info = env.step(a)
             if terminated or truncated:
                 break
         wins += bool(info["success"])  # the wrappers' outcome (mope.envs.layout.OUTCOME_KEYS), not MetaDrive's arrive_dest
+        if own is not None:
+            outcome = next((key for key in ("success", "crash", "out_of_road") if info.get(key)), "timeout")
+            print(f"seed {start + i}: {outcome} at step {k + 1} | " + " | ".join(line), flush=True)
         env.close()
     print(f"{run_dir} task {task}, {scenario} (seeds {start}-{start + int(episodes) - 1}): first {steps} steps by "
           f"{expert}: success {wins}/{episodes}", flush=True)

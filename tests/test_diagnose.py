@@ -105,7 +105,7 @@ def test_handover_counts_the_episodes_the_wrapper_calls_successes(capsys):
     from mope.experts.labelers import Labeler
 
     expert = "experts/highway/intersection/policy.pt"
-    diagnose.handover(expert, "0", "intersection", "10", "intersection", "3", "continual.eval.offset=5")
+    diagnose.handover(expert, "0", "intersection", "10", "intersection", "3", "continual.eval.offset=5", "--trace")
     out = capsys.readouterr().out
     wins = int(re.search(r"success (\d+)/3", out).group(1))
 
@@ -117,3 +117,6 @@ def test_handover_counts_the_episodes_the_wrapper_calls_successes(capsys):
     assert expected > 0  # the shipped expert drives most held-out intersections (experts/highway/intersection/eval.json)
     assert wins == expected
     assert f"seeds {spec.eval_seeds.start + 5}-{spec.eval_seeds.start + 7}" in out
+    traced = [line for line in out.splitlines() if line.startswith("seed ")]  # --trace: one line per episode
+    assert [line.split(":")[0] for line in traced] == [f"seed {spec.eval_seeds.start + 5 + i}" for i in range(3)]
+    assert sum(line.split(": ")[1].startswith("success") for line in traced) == wins
