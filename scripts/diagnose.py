@@ -59,6 +59,7 @@ import torch
 from torch import nn
 
 from mope.config import compose
+from mope.envs.layout import LIDAR, OUTCOME_KEYS
 from mope.experts.datasets import load_dataset
 from mope.modules import unwrap
 from mope.results import LATER_KEYS, episode_outcomes, load_checkpoint
@@ -496,8 +497,9 @@ def shared_start(backend: str, *folders: str) -> None:
         print(f"{s} ({paths[list(data).index(s)].name}): " + " | ".join(row), flush=True)
 
 
-#: MetaDrive's (and the highway-env backend's) 259-dim state: ego state and navigation first, lidar after.
-NON_LIDAR_DIMS = 19
+#: State dim 0 (distance to the left road edge) is divided by the total road width: 18 m on the first straight
+#: of every MetaDrive scenario here, so ``x * ROAD_WIDTH_M`` is that distance in metres.
+ROAD_WIDTH_M = 18
 
 
 def start_lanes(backend: str, *folders: str) -> None:
@@ -510,7 +512,7 @@ def start_lanes(backend: str, *folders: str) -> None:
                                            for s in SCENARIOS]
     data = {p.parent.name: load_dataset(p) for p in paths}
     steps = {s: _step_in_episode(d["episode"]) for s, d in data.items()}
-    starts = {s: torch.unique(d["observation"][steps[s] == 0, :NON_LIDAR_DIMS], dim=0) for s, d in data.items()}
+    starts = {s: torch.unique(d["observation"][steps[s] == 0, :LIDAR.start], dim=0) for s, d in data.items()}
     for s, rows in starts.items():
         same = [o for o, other in starts.items() if o != s and any(torch.equal(r, q) for r in rows for q in other)]
         print(f"{s}: {len(rows)} distinct step-0 ego+navigation state(s) over {int((steps[s] == 0).sum())} episodes; "
@@ -521,7 +523,7 @@ def start_lanes(backend: str, *folders: str) -> None:
             sel = steps[s] == k
             if sel.sum() < 2:
                 continue
-            a, x = d["action"][sel].float(), d["observation"][sel, 0].float() * 18
+            a, x = d["action"][sel].float(), d["observation"][sel, 0].float() * ROAD_WIDTH_M
             row.append(f"k{k}: steer {a[:, 0].mean():+.2f} acc {a[:, 1].mean():+.2f} left {x.mean():.2f} ± {x.std():.2f} m")
         print(f"{s}: " + " | ".join(row), flush=True)
 
@@ -574,13 +576,13 @@ def handover(run: str, task: str, scenario: str, steps: str, expert: str, episod
             a = prefix.act(o, [0])[0] if prefix is not None and k < int(steps) else drive(o)
             if own is not None and 20 <= k <= 80 and k % 4 == 0:
                 e = own.act(o, [0])[0]
-                line.append(f"{k}: {o[0, 0] * 18:.2f} m a ({a[0]:+.2f}, {a[1]:+.2f}) {scenario} expert ({e[0]:+.2f}, {e[1]:+.2f})")
+                line.append(f"{k}: {o[0, 0] * ROAD_WIDTH_M:.2f} m a ({a[0]:+.2f}, {a[1]:+.2f}) {scenario} expert ({e[0]:+.2f}, {e[1]:+.2f})")
             obs, _, terminated, truncated, info = env.step(a)
             if terminated or truncated:
                 break
         wins += bool(info["success"])  # the wrappers' outcome (mope.envs.layout.OUTCOME_KEYS), not MetaDrive's arrive_dest
         if own is not None:
-            outcome = next((key for key in ("success", "crash", "out_of_road") if info.get(key)), "timeout")
+            outcome = next((key for key in OUTCOME_KEYS if info.get(key)), "timeout")
             print(f"seed {start + i}: {outcome} at step {k + 1} | " + " | ".join(line), flush=True)
         env.close()
     print(f"{run_dir} task {task}, {scenario} (seeds {start}-{start + int(episodes) - 1}): first {steps} steps by "
