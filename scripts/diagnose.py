@@ -549,19 +549,19 @@ def handover(run: str, task: str, scenario: str, steps: str, expert: str, episod
     overrides = tuple(o for o in overrides if o != "--trace")
     run_dir = Path(run)
     if run_dir.suffix == ".pt":
-        backend, offset = run_dir.parent.parent.name, 0
+        backend = run_dir.parent.parent.name
         cfg = compose([f"env={backend}", *overrides])
         driver = Labeler(run_dir)
         drive = lambda o: driver.act(o, [0])[0]  # noqa: E731
     else:
         res = json.loads((run_dir / "results.json").read_text())
-        backend, offset = res["backend"], int(res.get("eval_offset") or 0)
-        cfg = run_config(run_dir, *overrides)  # the run's own method and policy (a MoPE run's gate and columns)
+        backend = res["backend"]
+        # the run's own method, policy (a MoPE run's gate and columns) and seed block, unless an override names another
+        cfg = run_config(run_dir, f"continual.eval.offset={int(res.get('eval_offset') or 0)}", *overrides)
         net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
         net.eval()
         drive = lambda o: actions(net, torch.as_tensor(o))[0].numpy()  # noqa: E731
-    asked = [o.partition("=")[2] for o in overrides if o.startswith("continual.eval.offset=")]
-    offset = int(asked[-1]) if asked else offset
+    offset = int(cfg.continual.eval.get("offset", 0))
     prefix = None if expert == "clone" else Labeler(f"experts/{backend}/{expert}/policy.pt")
     spec = scenario_from_config(cfg, scenario)
     env_cfg = {k: v for k, v in cfg.env.items() if k != "backend"}
