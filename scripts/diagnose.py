@@ -24,7 +24,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     python scripts/diagnose.py handover <run folder|experts/<backend>/<s>/policy.pt> <task> <scenario> <K> <expert scenario|clone> <episodes> [--trace] [override ...]
     # gate or expert? a MoPE run's row replayed on its own episodes with one expert acting (or `gate`; simulator)
     python scripts/diagnose.py oracle-route <MoPE run folder> <task> <scenario> <expert index|gate|sticky|E@K> [override ...]
-    # where in its episodes a MoPE row's gate hands the scenario to another expert, successes against failures (simulator)
+    # where in its episodes a MoPE row's gate hands the scenario to another expert, successes against failures; on a
+    # scenario not yet trained after that task (zero-shot), each expert's share of every stretch (simulator)
     python scripts/diagnose.py route-trace <MoPE run folder> <task> <scenario> [override ...]
     # a test-time policy option on a finished run: its row's episodes (or the validation block), beside the record
     python scripts/diagnose.py reroute <MoPE run folder> <task> <test|validation> <episodes> policy.route_threshold=0.2
@@ -663,7 +664,8 @@ def route_trace(run: str, task: str, scenario: str, *overrides: str) -> None:
     the share of steps on the scenario's own expert in each stretch of the episode, the first step handed to
     another expert, and how the failures ended. Replays ``episodes_task_<task>.json``'s episodes of ``scenario``.
     With ``policy.routing=top1`` (the default) the expert counted is the one that acted; with soft routing, the one
-    with the largest weight."""
+    with the largest weight. On a scenario the run has not trained by ``task`` (zero-shot transfer) there is no own
+    expert: each stretch prints every expert's share of the acting steps."""
     import numpy as np
 
     from mope.envs.scenarios import scenario_from_config
@@ -671,9 +673,11 @@ def route_trace(run: str, task: str, scenario: str, *overrides: str) -> None:
 
     run_dir = Path(run)
     res = json.loads((run_dir / "results.json").read_text())
-    own = res["tasks"].index(scenario) if scenario in res["tasks"] else None
-    if own is None or own > int(task):
-        sys.exit(f"route-trace: {scenario} has no expert of its own after task {task} in {run_dir}")
+    if scenario not in res["tasks"]:
+        sys.exit(f"route-trace: {scenario} is not one of the run's tasks {res['tasks']} ({run_dir}/results.json)")
+    # a scenario not yet trained after ``task`` (zero-shot) has no own expert: each stretch then prints every
+    # expert's share of the acting steps instead of the own expert's
+    own = res["tasks"].index(scenario) if res["tasks"].index(scenario) <= int(task) else None
     cfg = run_config(run_dir, *overrides)
     net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
     net.eval()
@@ -702,7 +706,9 @@ def route_trace(run: str, task: str, scenario: str, *overrides: str) -> None:
         results = runner.run(Tracing(), [(spec, seed) for seed in recorded], progress=False)
     stretches = ((0, 25), (25, 50), (50, 100), (100, 200), (200, 10**9))
     print(f"{run_dir} task {task}, {scenario}: {sum(r.success for r in results)}/{len(results)} successes "
-          f"(recorded {sum(recorded.values())}/{len(recorded)}); own expert {own}", flush=True)
+          f"(recorded {sum(recorded.values())}/{len(recorded)}); own expert {own if own is not None else 'none (not yet trained)'}",
+          flush=True)
+    n_experts = int(task) + 1
     for tag, group in (("successes", [r for r in results if r.success]), ("failures", [r for r in results if not r.success])):
         if not group:
             continue
@@ -711,11 +717,18 @@ def route_trace(run: str, task: str, scenario: str, *overrides: str) -> None:
         for lo, hi in stretches:
             part = [a[lo:hi] for a in acting if len(a) > lo]
             if part:
-                shares.append(f"steps {lo}-{hi if hi < 10**9 else 'end'}: {float(np.mean(np.concatenate(part) == own)):.2f} "
-                              f"(of {len(part)})")
-        first = [int(np.flatnonzero(a != own)[0]) for a in acting if (a != own).any()]
-        experts = np.bincount(np.concatenate(acting), minlength=int(task) + 1) / sum(len(a) for a in acting)
+                steps = np.concatenate(part)
+                share = (f"{float(np.mean(steps == own)):.2f}" if own is not None else
+                         str([round(float(x), 2) for x in np.bincount(steps, minlength=n_experts) / len(steps)]))
+                shares.append(f"steps {lo}-{hi if hi < 10**9 else 'end'}: {share} (of {len(part)})")
+        experts = np.bincount(np.concatenate(acting), minlength=n_experts) / sum(len(a) for a in acting)
         ends = {k: sum(getattr(r, k) for r in group) for k in ("crash", "out_of_road", "timeout")}
+        if own is None:
+            print(f"  {tag} ({len(group)}): length {np.mean([r.length for r in group]):.0f} steps; share acting by expert "
+                  f"{[round(float(x), 3) for x in experts]}; by stretch: {'; '.join(shares)}"
+                  + (f"; ended: {ends}" if tag == "failures" else ""), flush=True)
+            continue
+        first = [int(np.flatnonzero(a != own)[0]) for a in acting if (a != own).any()]
         print(f"  {tag} ({len(group)}): length {np.mean([r.length for r in group]):.0f} steps; share acting by expert "
               f"{[round(float(x), 3) for x in experts]}; own-expert share by stretch: {'; '.join(shares)}; "
               f"{len(first)} handed a step to another expert, first at step "
