@@ -27,6 +27,8 @@ offline except `handover`, which plays the simulator). Each prints one line per 
     # where in its episodes a MoPE row's gate hands the scenario to another expert, successes against failures; on a
     # scenario not yet trained after that task (zero-shot), each expert's share of every stretch (simulator)
     python scripts/diagnose.py route-trace <MoPE run folder> <task> <scenario> [override ...]
+    # each column offline after a task: its MSE on every task's held-out states, its output's split own / laterals
+    python scripts/diagnose.py columns runs/continual/scenario_adaptation/metadrive-paper/paper/mope/seed=3 1
     # a test-time policy option on a finished run: its row's episodes (or the validation block), beside the record
     python scripts/diagnose.py reroute <MoPE run folder> <task> <test|validation> <episodes> policy.route_threshold=0.2
     # how fragile is a driver? a MetaDrive policy.pt on held-out episodes with constant action offsets (steer:accel; simulator)
@@ -736,6 +738,43 @@ def route_trace(run: str, task: str, scenario: str, *overrides: str) -> None:
               + (f"; ended: {ends}" if tag == "failures" else ""), flush=True)
 
 
+def columns(run: str, task: str, *overrides: str) -> None:
+    """Each column of a MoPE or PEN run after ``task``, offline, on the held-out 10 % of every task's dataset (trained
+    yet or not): the column's action MSE against that dataset's expert labels, and how its output layer splits its
+    linear output between its own last hidden layer (``V_i h_i``) and the laterals from the earlier columns
+    (``Σ U_ij h_j``): the laterals' share of the two parts' norms, averaged over states. With the weights' norms,
+    this tells whether a column drives an untrained scenario on its own features or on an older column's."""
+    run_dir = Path(run)
+    res = json.loads((run_dir / "results.json").read_text())
+    cfg = run_config(run_dir, *overrides)
+    net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
+    net.eval()
+    stack = getattr(net, "columns", None)
+    if stack is None or not hasattr(stack, "sizes"):
+        sys.exit(f"columns: {run_dir} is not a MoPE or PEN run (its policy has no progressive columns)")
+    width = stack.sizes[-2]
+    for i, col in enumerate(stack.columns):
+        w = col[-1].weight
+        print(f"{run_dir} after task {task}: column {i}: output layer |own| {float(w[:, i * width:].norm()):.3f}, "
+              f"|laterals| {float(w[:, : i * width].norm()):.3f}, |bias| {float(col[-1].bias.norm()):.3f}", flush=True)
+    for scenario in res["tasks"]:
+        held = split_episodes(dataset(res["backend"], scenario, run=run_dir), 0.1)[1]
+        with torch.no_grad():
+            out = net(held["observation"])
+            raw, hidden = stack(held["observation"], return_hidden=True)
+        expert_actions = out[2]
+        parts = []
+        for i, col in enumerate(stack.columns):
+            err = float((expert_actions[:, i] - held["action"]).pow(2).sum(-1).mean())
+            w = col[-1].weight
+            own = (hidden[:, i * width:(i + 1) * width] @ w[:, i * width:].T).norm(dim=-1)
+            lat = (hidden[:, : i * width] @ w[:, : i * width].T).norm(dim=-1) if i else torch.zeros_like(own)
+            share = float((lat / (lat + own).clamp_min(1e-8)).mean())
+            parts.append(f"column {i} MSE {err:.4f}, laterals' share {share:.2f}")
+        trained = "trained" if res["tasks"].index(scenario) <= int(task) else "not yet trained"
+        print(f"  {scenario} ({trained}, {len(held)} held-out states): " + "; ".join(parts), flush=True)
+
+
 def reroute(run: str, task: str, block: str, episodes: str, *overrides: str) -> None:
     """A finished run's policy after ``task``, rebuilt with policy ``overrides`` that act only at test time
     (e.g. ``policy.route_threshold=0.2``), on every evaluation scenario: ``test``, the first ``episodes`` of
@@ -998,7 +1037,7 @@ def roundabout(driver: str, eval_json: str, cap_kmh: str = "0", smallest: str = 
           f"{dict(Counter((free[s], capped[s]) for s in seeds if free[s] != capped[s]))}", flush=True)
 
 
-COMMANDS = {"anchor": anchor, "bias": bias, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "start-lanes": start_lanes, "oracle-route": oracle_route, "route-trace": route_trace, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
+COMMANDS = {"anchor": anchor, "bias": bias, "crashes": crashes, "imitation": imitation, "reroute": reroute, "shared-start": shared_start, "start-lanes": start_lanes, "oracle-route": oracle_route, "route-trace": route_trace, "columns": columns, "handover": handover, "smoothness": smoothness, "recogniser": recogniser, "gate": gate, "offline-vs-closed": offline_vs_closed,
             "heldout": heldout, "urban": urban, "roundabout": roundabout,
             "ewc-anatomy": ewc_anatomy, "dead-units": dead_units,
             "ewc-floor": ewc_floor}

@@ -71,6 +71,36 @@ def test_zero_init_output_false_keeps_the_default_init_and_old_identities_keep_r
 
 
 @pytest.mark.parametrize("name", ["mope", "pen"])
+def test_zero_init_output_later_keeps_column_0_at_the_default_and_zeroes_every_later_column(name):
+    """``policy.zero_init_output=later``: column 0 is the ``false`` column bitwise (same seed), every later column's
+    output layer starts at exactly 0 while its hidden layers are ``false``'s; recorded in the identity."""
+    from mope.results import learner_identity
+
+    nets = {}
+    for mode in (False, "later"):
+        torch.manual_seed(0)
+        nets[mode] = make_policy(name, OBS, ACT, hidden_sizes=[16, 16], zero_init_output=mode).module
+        nets[mode].add_expert()
+        nets[mode].add_expert()
+    off, later = (nets[m].columns.columns for m in (False, "later"))
+    for a, b in zip(off[0].parameters(), later[0].parameters()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert float(later[0][-1].weight.abs().max()) > 0
+    for k in (1, 2):
+        assert torch.count_nonzero(later[k][-1].weight) == 0 and torch.count_nonzero(later[k][-1].bias) == 0
+        for a, b in zip(off[k][:-1].parameters(), later[k][:-1].parameters()):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    raw = nets["later"].columns(torch.rand(8, OBS))
+    assert torch.count_nonzero(raw[:, 0]) > 0 and torch.count_nonzero(raw[:, 1:]) == 0
+
+    cfg = compose([f"method={name}", "policy.zero_init_output=later"])
+    assert learner_identity(cfg)["policy"]["zero_init_output"] == "later"
+    for bad in ("yes", 1):
+        with pytest.raises(ConfigError, match="policy.zero_init_output"):
+            make_policy(name, OBS, ACT, hidden_sizes=[16], zero_init_output=bad)
+
+
+@pytest.mark.parametrize("name", ["mope", "pen"])
 def test_new_column_outputs_zero_at_creation(name):
     torch.manual_seed(0)
     policy = make_policy(name, OBS, ACT, hidden_sizes=[16, 16])

@@ -31,5 +31,6 @@ route_threshold: 0.2
 squash: tanh
 # squashed (each expert squashed, then mixed) | raw (authors' code: linear outputs mixed, then squashed)
 mix: squashed
-# Each column's output layer starts at exactly 0 (the paper's θ_0 = 0); false: PyTorch's default init, as the MLP has.
+# Each column's output layer starts at exactly 0 (the paper's θ_0 = 0); false: PyTorch's default init, as the MLP has;
+# later: column 0 at the default init, every later column at 0.
 zero_init_output: true

@@ -273,7 +273,7 @@ class MoPENet(PENNet):
         routing: str = "soft",
         gate_structure: str = "softmax",
         route_threshold: float | None = None,
-        zero_init_output: bool = True,
+        zero_init_output: bool | str = True,
     ) -> None:
         super().__init__(obs_dim, action_dim, hidden_sizes, num_experts, squash, zero_init_output)
         self.mix = check_choice(mix, MIXES, "policy.mix")

@@ -32,7 +32,8 @@ class ProgressiveColumns(nn.Module):
         hidden_sizes: hidden widths of every column (the authors used ``[1024, 2048, 1024, 1024, 256]``).
         num_experts: columns to build now (more come with :meth:`add_expert`).
         zero_init_output: zero the new column's output layer (own weight, laterals and bias), so a
-            new column outputs exactly 0 at creation (the paper's θ_0 = 0).
+            new column outputs exactly 0 at creation (the paper's θ_0 = 0); ``"later"``: every column but
+            column 0, which keeps PyTorch's default init.
     """
 
     def __init__(
@@ -41,9 +42,11 @@ class ProgressiveColumns(nn.Module):
         out_features: int,
         hidden_sizes: Sequence[int] = (256, 256),
         num_experts: int = 1,
-        zero_init_output: bool = True,
+        zero_init_output: bool | str = True,
     ) -> None:
         super().__init__()
+        require(isinstance(zero_init_output, bool) or zero_init_output == "later", "policy.zero_init_output",
+                f"must be true, false or later (every column but column 0 at 0), got {zero_init_output!r}")
         require(len(hidden_sizes) >= 1, "policy.hidden_sizes", "give at least one hidden width")
         require(num_experts >= 1, "policy.num_experts", "a column stack needs at least 1 expert")
         self.sizes = [int(in_features), *(int(h) for h in hidden_sizes), int(out_features)]
@@ -68,7 +71,7 @@ class ProgressiveColumns(nn.Module):
         for l in range(1, len(self.sizes)):
             fan_in = self.sizes[l - 1] * (1 if l == 1 else i + 1)
             layers.append(nn.Linear(fan_in, self.sizes[l]))
-        if self.zero_init_output:
+        if self.zero_init_output is True or (self.zero_init_output == "later" and i > 0):
             nn.init.zeros_(layers[-1].weight)
             nn.init.zeros_(layers[-1].bias)
         device = next(self.parameters()).device if i else None
@@ -121,7 +124,8 @@ class PENNet(nn.Module):
         num_experts: columns to start with.
         squash: ``tanh`` | ``clamp`` | ``none`` (see :mod:`mope.modules.squash`).
         zero_init_output: every column's output layer starts at exactly 0 (the paper's θ_0 = 0, the
-            default); ``False`` keeps PyTorch's default initialisation there, as the MLP baselines have.
+            default); ``False`` keeps PyTorch's default initialisation there, as the MLP baselines have;
+            ``"later"``: column 0 keeps the default init and every later column starts at 0.
     """
 
     out_keys = ("action",)
@@ -133,10 +137,9 @@ class PENNet(nn.Module):
         hidden_sizes: Sequence[int] = (256, 256),
         num_experts: int = 1,
         squash: str = "tanh",
-        zero_init_output: bool = True,
+        zero_init_output: bool | str = True,
     ) -> None:
         super().__init__()
-        require(isinstance(zero_init_output, bool), "policy.zero_init_output", f"must be true or false, got {zero_init_output!r}")
         self.columns = ProgressiveColumns(obs_dim, action_dim, hidden_sizes, num_experts, zero_init_output)
         self.squash_name = squash
         self._squash = get_squash(squash)
