@@ -679,7 +679,8 @@ def route_trace(run: str, task: str, scenario: str, *overrides: str) -> None:
         sys.exit(f"route-trace: {scenario} is not one of the run's tasks {res['tasks']} ({run_dir}/results.json)")
     # a scenario not yet trained after ``task`` (zero-shot) has no own expert: each stretch then prints every
     # expert's share of the acting steps instead of the own expert's
-    own = res["tasks"].index(scenario) if res["tasks"].index(scenario) <= int(task) else None
+    own = res["tasks"].index(scenario)
+    own = own if own <= int(task) else None
     cfg = run_config(run_dir, *overrides)
     net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
     net.eval()
@@ -725,17 +726,16 @@ def route_trace(run: str, task: str, scenario: str, *overrides: str) -> None:
                 shares.append(f"steps {lo}-{hi if hi < 10**9 else 'end'}: {share} (of {len(part)})")
         experts = np.bincount(np.concatenate(acting), minlength=n_experts) / sum(len(a) for a in acting)
         ends = {k: sum(getattr(r, k) for r in group) for k in ("crash", "out_of_road", "timeout")}
+        line = (f"  {tag} ({len(group)}): length {np.mean([r.length for r in group]):.0f} steps; share acting by expert "
+                f"{[round(float(x), 3) for x in experts]}; ")
         if own is None:
-            print(f"  {tag} ({len(group)}): length {np.mean([r.length for r in group]):.0f} steps; share acting by expert "
-                  f"{[round(float(x), 3) for x in experts]}; by stretch: {'; '.join(shares)}"
-                  + (f"; ended: {ends}" if tag == "failures" else ""), flush=True)
-            continue
-        first = [int(np.flatnonzero(a != own)[0]) for a in acting if (a != own).any()]
-        print(f"  {tag} ({len(group)}): length {np.mean([r.length for r in group]):.0f} steps; share acting by expert "
-              f"{[round(float(x), 3) for x in experts]}; own-expert share by stretch: {'; '.join(shares)}; "
-              f"{len(first)} handed a step to another expert, first at step "
-              f"{'/'.join(str(int(q)) for q in np.percentile(first, [10, 50, 90])) if first else '-'} (10/50/90 %)"
-              + (f"; ended: {ends}" if tag == "failures" else ""), flush=True)
+            line += f"by stretch: {'; '.join(shares)}"
+        else:
+            first = [int(np.flatnonzero(a != own)[0]) for a in acting if (a != own).any()]
+            line += (f"own-expert share by stretch: {'; '.join(shares)}; {len(first)} handed a step to another expert, "
+                     f"first at step {'/'.join(str(int(q)) for q in np.percentile(first, [10, 50, 90])) if first else '-'}"
+                     " (10/50/90 %)")
+        print(line + (f"; ended: {ends}" if tag == "failures" else ""), flush=True)
 
 
 def columns(run: str, task: str, *overrides: str) -> None:
@@ -749,8 +749,10 @@ def columns(run: str, task: str, *overrides: str) -> None:
     cfg = run_config(run_dir, *overrides)
     net = unwrap(restore_policy(cfg, load_checkpoint(run_dir / "checkpoints" / f"task_{int(task)}.pt")["policy"], run_dir))
     net.eval()
+    from mope.modules.progressive import ProgressiveColumns
+
     stack = getattr(net, "columns", None)
-    if stack is None or not hasattr(stack, "sizes"):
+    if not isinstance(stack, ProgressiveColumns):
         sys.exit(f"columns: {run_dir} is not a MoPE or PEN run (its policy has no progressive columns)")
     width = stack.sizes[-2]
     for i, col in enumerate(stack.columns):
@@ -759,10 +761,9 @@ def columns(run: str, task: str, *overrides: str) -> None:
               f"|laterals| {float(w[:, : i * width].norm()):.3f}, |bias| {float(col[-1].bias.norm()):.3f}", flush=True)
     for scenario in res["tasks"]:
         held = split_episodes(dataset(res["backend"], scenario, run=run_dir), 0.1)[1]
-        with torch.no_grad():
-            out = net(held["observation"])
+        with torch.no_grad():  # one pass: each column's squashed output is its action (PENNet/MoPENet)
             raw, hidden = stack(held["observation"], return_hidden=True)
-        expert_actions = out[2]
+            expert_actions = net._squash(raw)
         parts = []
         for i, col in enumerate(stack.columns):
             err = float((expert_actions[:, i] - held["action"]).pow(2).sum(-1).mean())
