@@ -764,3 +764,65 @@ def test_the_command_line_takes_several_folders(sweep, tmp_path, capsys):
     assert (tmp_path / "both" / "table1.md").exists()
     assert main([str(sweep), str(tmp_path / "missing"), "--out", str(tmp_path / "x")]) == 2
     assert "missing is not a folder" in capsys.readouterr().err
+
+
+def test_a_rerun_beside_its_record_says_whether_it_reproduced_cell_by_cell_and_episode_by_episode(tmp_path, capsys):
+    """A live sweep read before the records it reran: each run found twice is compared exactly, not averaged."""
+    def run(folder: Path, seed: int, R: np.ndarray, wins: list[bool], lr: float = 1e-3, loss: float = 0.0123,
+            done: int | None = None, ret: float = 39.642959977595915) -> None:
+        data = results("mope", seed, R, complete=done is None, done=done)
+        data["identity"] = {"method": {"name": "mope", "lr": lr}, "seed": seed}
+        data["matrices"]["return_"] = [[ret] * 3 if t < (done if done is not None else 3) else [None] * 3 for t in range(3)]
+        data["task_stats"] = [{"task": TASKS[t], "loss_bc": loss + t} for t in range(done if done is not None else 3)]
+        write(folder, data)
+        eps = {s: [{"seed": 100000 + i, "success": w} for i, w in enumerate(wins)] for s in TASKS}
+        for t in range(done if done is not None else 3):
+            (folder / f"episodes_task_{t}.json").write_text(json.dumps(eps))
+
+    old, live = tmp_path / "old", tmp_path / "live"
+    R = success_matrix("mope", 1)
+    wins = [True, False, True, True]
+    for seed in range(4):
+        run(old / f"seed={seed}", seed, R, wins)
+    make_report(old, tmp_path / "published")
+    run(live / "seed=0", 0, R, wins, ret=39.64295997759591)   # the same job again, returns summed in another order
+    R1 = R.copy()
+    R1[2, 1] -= 0.25
+    run(live / "seed=1", 1, R1, [True, True, True, True], loss=0.0124)  # one cell, one episode, the losses differ
+    run(live / "seed=2", 2, R, wins, lr=3e-4, ret=39.6)       # another config under the same seed
+    run(live / "seed=3", 3, R, wins, done=1)                  # still running: compared on its first row
+    rep = make_report([live, tmp_path / "published" / "records"], tmp_path / "check")
+    by_seed = {r.counted.seed: r for r in rep.reproductions}
+    assert sorted(by_seed) == [0, 1, 2, 3]
+    assert by_seed[0].verdict == "reproduced" and by_seed[0].rows == 3
+    assert by_seed[0].cells == 18  # success and return_: the crash cells are None in both
+    assert by_seed[0].rounding == 9 and "9 of them equal up to float rounding only" in by_seed[0].summary()
+    assert by_seed[0].episodes == 3 * 3 * 4 and by_seed[0].losses == 3
+    r1 = by_seed[1]
+    assert r1.verdict == "differs"
+    assert r1.cell_diff == [("success", 2, "circular", pytest.approx(R1[2, 1]), pytest.approx(R[2, 1]))]
+    assert [(t, s, e) for t, s, e in r1.episode_diff if s == "intersection"] == [(0, "intersection", 100001),
+                                                                                 (1, "intersection", 100001),
+                                                                                 (2, "intersection", 100001)]
+    assert len(r1.loss_diff) == 3
+    assert "1 cells differ: success[2, circular]" in r1.summary()
+    assert by_seed[2].verdict == "different config" and by_seed[2].identity_diff == ["method"]
+    # The unfinished rerun counts nowhere in the tables, and its one row is compared with the record.
+    assert by_seed[3].verdict == "reproduced" and by_seed[3].rows == 1 and by_seed[3].counted.finished
+    assert not by_seed[3].other.finished
+    mope = {r.method: r for r in rep.tables[("scenario_adaptation", "metadrive", "paper")]}["mope"]
+    assert mope.success["circular"].n == 4  # seeds 0-2 from the live folder, seed 3 from the records
+    text = (tmp_path / "check" / "report.md").read_text()
+    assert "2 reproduced, 1 differ, 1 with another config." in text
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "check" / "reproductions.csv").read_text())))
+    assert {(r["seed"], r["verdict"], r["differing_cells"], r["differing_episodes"]) for r in rows} == {
+        ("0", "reproduced", "0", "0"), ("1", "differs", "1", "9"), ("2", "different config", "9", "0"),
+        ("3", "reproduced", "0", "0")}
+    capsys.readouterr()
+    assert main([str(live), str(tmp_path / "published" / "records"), "--out", str(tmp_path / "cli")]) == 0
+    out = capsys.readouterr().out
+    assert "runs found twice (4)" in out and "mope, seed 2 (scenario_adaptation · metadrive · paper): different config" in out
+    assert "same experiment/backend/order/method/seed" not in out  # listed with their comparison, not as skipped
+    # A report of one folder finds nothing twice and writes no reproductions file.
+    assert not make_report(old, tmp_path / "alone").reproductions
+    assert not (tmp_path / "alone" / "reproductions.csv").exists()

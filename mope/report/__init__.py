@@ -19,6 +19,9 @@ Finds every ``results.json`` under ``folder`` (any depth: a sweep folder, an exp
 - ``imitation_ceiling.md``: for ``+experiment=imitation_ceiling`` runs, each shipped expert's
   held-out success beside one-task and joint behaviour cloning
   (:func:`~mope.report.ceiling.ceiling_markdown`);
+- ``reproductions.csv``: every run found twice (a rerun beside the record it reran, e.g. a live
+  ``runs/`` folder before a committed report's ``records/``), compared cell by cell, episode by
+  episode and loss by loss (:mod:`~mope.report.reproduce`); ``report.md`` says which reproduced;
 - ``report.md``: all of it in one page, with the runs that are not finished.
 
 Unfinished runs (``complete: false`` or missing matrix rows) are listed, never averaged in. The
@@ -31,6 +34,7 @@ The package, from the ground up (each module imports only modules listed before 
 - :mod:`~mope.report.stats`: means and Student-t intervals over seeds (Table 1's rows, Fig. 4's data);
 - :mod:`~mope.report.tables`: Table 1 (Markdown, CSV records), R[j, j] against R[T−1, j];
 - :mod:`~mope.report.gates`: gate weights, routing accuracy and the routing table;
+- :mod:`~mope.report.reproduce`: a run found twice, compared with the one counted;
 - :mod:`~mope.report.ceiling`: the imitation-ceiling table;
 - :mod:`~mope.report.figures`: the figures (primitives from :mod:`mope.plotting`);
 - :mod:`~mope.report.build`: :func:`make_report`, which writes every file;
@@ -45,6 +49,7 @@ from mope.report.cli import main
 from mope.report.figures import (plot_final_success, plot_gates, plot_iterations, plot_mope_vs_pen,
                                  plot_success_matrices)
 from mope.report.gates import gate_phases, gate_records, own_expert_share, routing_accuracy, routing_markdown
+from mope.report.reproduce import Reproduction, compare
 from mope.report.runs import METHOD_ORDER, Collection, Run, find_runs, group_by_setting, method_rank, scenarios_of
 from mope.report.stats import (CL_COLUMNS, DASH, EpisodePairs, Row, Stat, final_success, iteration_stats, mean_matrix,
                                paired_difference, paired_episodes, run_metrics, table_rows)
@@ -54,7 +59,7 @@ from mope.report.tables import (PAPER_SCENARIOS, PAPER_TABLE1, episode_pairs, ep
 
 __all__ = [
     "CL_COLUMNS", "DASH", "METHOD_ORDER", "PAPER_SCENARIOS", "PAPER_TABLE1", "SHIPPED_EXPERTS", "Collection",
-    "Report", "Row", "Run", "Stat", "ceiling_markdown", "expert_eval", "final_success", "find_runs",
+    "Report", "Reproduction", "Row", "Run", "compare", "Stat", "ceiling_markdown", "expert_eval", "final_success", "find_runs",
     "EpisodePairs", "episode_pairs", "episode_pairs_markdown", "forgetting_markdown", "gate_phases", "is_mope_label", "paired_csv_rows",
     "paired_difference", "paired_episodes", "paired_markdown", "gate_records", "group_by_setting", "iteration_stats", "main",
     "make_report", "mean_matrix", "method_rank", "own_expert_share", "paper_value", "plot_final_success",

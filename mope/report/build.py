@@ -7,7 +7,7 @@ through a temporary sibling and a rename. It is the only module of the package t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -17,6 +17,7 @@ from mope.report.ceiling import ceiling_markdown
 from mope.report.cost import cost_csv_rows, cost_markdown, cost_records
 from mope.report.figures import (DPI, plot_final_success, plot_gates, plot_iterations, plot_mope_vs_pen,
                                  plot_success_matrices)
+from mope.report.reproduce import Reproduction, compare, reproductions_csv_rows, reproductions_markdown
 from mope.report.gates import bandit_head_records, bandit_markdown, gate_records, routing_markdown
 from mope.report.runs import Collection, Run, as_folders, find_runs, group_by_setting, scenarios_of
 from mope.report.stats import Row, iteration_stats, table_rows
@@ -79,6 +80,8 @@ class Report:
     notes: list[str]
     #: Table 1 of every setting, as Markdown.
     table: str
+    #: Every run found twice, set beside the one counted (:mod:`mope.report.reproduce`).
+    reproductions: list[Reproduction] = field(default_factory=list)
 
 
 def unfinished_runs(found: Collection) -> list[tuple[Path, str]]:
@@ -253,6 +256,10 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
             notes.append(f"{len(partial)} of them hold only the final row of the success matrix: they count in "
                          "the final-success columns and the paired differences, not in forgetting, BWT or FWT")
 
+    reproductions = [compare(a, b) for a, b in found.repeats]
+    if reproductions:
+        files.append(atomic_write_text(out / "reproductions.csv", csv_text(reproductions_csv_rows(reproductions))))
+    md += reproductions_markdown(reproductions)
     md += ["## Unfinished runs", ""]
     md += [f"- `{p}`: {how}" for p, how in unfinished_runs(found)] or ["None."]
     md += ["", "## Skipped results files", ""]
@@ -260,4 +267,4 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
     md += ["", "## Notes", ""] + [f"- {n}" for n in notes] + [""]
     markdown = "\n".join(md)
     files.append(atomic_write_text(out / "report.md", markdown))
-    return Report(out, files, tables, found, notes, table_text)
+    return Report(out, files, tables, found, notes, table_text, reproductions)

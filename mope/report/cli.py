@@ -42,8 +42,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"unfinished runs ({len(unfinished)}):")
         for p, how in unfinished:
             print(f"  {p}: {how}")
+    again = {str(b.path) for _, b in c.repeats}  # listed with their comparison below
     for p, why in c.skipped:
-        print(f"skipped {p}: {why}")
+        if str(p) not in again:
+            print(f"skipped {p}: {why}")
+    if rep.reproductions:
+        print(f"runs found twice ({len(rep.reproductions)}), the second compared with the first "
+              f"(report.md, reproductions.csv):")
+        for r in rep.reproductions:
+            print(f"  {r.summary()}")
     for n in rep.notes:
         print(f"note: {n}")
     records = [f for f in rep.files if f.is_relative_to(rep.out / RECORDS_DIR)]

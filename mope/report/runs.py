@@ -142,6 +142,10 @@ class Collection:
     skipped: list[tuple[Path, str]] = field(default_factory=list)
     #: Run folders the loop has started (``checkpoints/``) that have no results.json yet.
     started: list[Path] = field(default_factory=list)
+    #: (counted, found again): a finished run of the same setting, method and seed found a second time
+    #: (skipped from the tables; :mod:`mope.report.reproduce` compares the two), or an unfinished run
+    #: beside the finished one of its setting, method and seed.
+    repeats: list[tuple[Run, Run]] = field(default_factory=list)
 
     @property
     def recorded(self) -> list[Run]:
@@ -190,7 +194,7 @@ def find_runs(folder: str | Path | Sequence[str | Path], exclude: Iterable[str |
     folders = as_folders(folder)
     excluded = [Path(e).resolve() for e in exclude]
     found = Collection()
-    seen: dict[tuple, Path] = {}
+    seen: dict[tuple, Run] = {}
     paths = [p for f in folders for p in sorted(f.rglob(RESULTS_FILE))]
     for path in dict.fromkeys(paths):  # a folder inside another given one is read once
         if any(path.resolve().is_relative_to(e) for e in excluded):
@@ -216,10 +220,15 @@ def find_runs(folder: str | Path | Sequence[str | Path], exclude: Iterable[str |
             continue
         key = (*run.setting, run.method, run.seed)
         if key in seen:
-            found.skipped.append((path, f"same experiment/backend/order/method/seed as {seen[key]}"))
+            found.skipped.append((path, f"same experiment/backend/order/method/seed as {seen[key].path}"))
+            found.repeats.append((seen[key], run))
             continue
-        seen[key] = path
+        seen[key] = run
         found.finished.append(run)
+    for run in found.unfinished:
+        key = (*run.setting, run.method, run.seed)
+        if key in seen:
+            found.repeats.append((seen[key], run))
     for ckpt in sorted(c for f in folders for c in f.rglob("checkpoints")):
         if ckpt.is_dir() and not (ckpt.parent / RESULTS_FILE).exists() and not any(
                 ckpt.resolve().is_relative_to(e) for e in excluded):
