@@ -782,7 +782,7 @@ def test_a_rerun_beside_its_record_says_whether_it_reproduced_cell_by_cell_and_e
     old, live = tmp_path / "old", tmp_path / "live"
     R = success_matrix("mope", 1)
     wins = [True, False, True, True]
-    for seed in range(4):
+    for seed in range(5):
         run(old / f"seed={seed}", seed, R, wins)
     make_report(old, tmp_path / "published")
     run(live / "seed=0", 0, R, wins, ret=39.64295997759591)   # the same job again, returns summed in another order
@@ -791,9 +791,14 @@ def test_a_rerun_beside_its_record_says_whether_it_reproduced_cell_by_cell_and_e
     run(live / "seed=1", 1, R1, [True, True, True, True], loss=0.0124)  # one cell, one episode, the losses differ
     run(live / "seed=2", 2, R, wins, lr=3e-4, ret=39.6)       # another config under the same seed
     run(live / "seed=3", 3, R, wins, done=1)                  # still running: compared on its first row
+    run(live / "seed=4", 4, R, wins)                          # the same outcomes, but one episode's return moved
+    eps = json.loads((live / "seed=4" / "episodes_task_2.json").read_text())
+    eps["roundabout"][2]["return_"] = 12.345
+    (live / "seed=4" / "episodes_task_2.json").write_text(json.dumps(eps))
     rep = make_report([live, tmp_path / "published" / "records"], tmp_path / "check")
     by_seed = {r.counted.seed: r for r in rep.reproductions}
-    assert sorted(by_seed) == [0, 1, 2, 3]
+    assert sorted(by_seed) == [0, 1, 2, 3, 4]
+    assert by_seed[4].verdict == "differs" and by_seed[4].episode_diff == [(2, "roundabout", 100002)]
     assert by_seed[0].verdict == "reproduced" and by_seed[0].rows == 3
     assert by_seed[0].cells == 18  # success and return_: the crash cells are None in both
     assert by_seed[0].rounding == 9 and "9 of them equal up to float rounding only" in by_seed[0].summary()
@@ -811,17 +816,17 @@ def test_a_rerun_beside_its_record_says_whether_it_reproduced_cell_by_cell_and_e
     assert by_seed[3].verdict == "reproduced" and by_seed[3].rows == 1 and by_seed[3].counted.finished
     assert not by_seed[3].other.finished
     mope = {r.method: r for r in rep.tables[("scenario_adaptation", "metadrive", "paper")]}["mope"]
-    assert mope.success["circular"].n == 4  # seeds 0-2 from the live folder, seed 3 from the records
+    assert mope.success["circular"].n == 5  # seeds 0-2 and 4 from the live folder, seed 3 from the records
     text = (tmp_path / "check" / "report.md").read_text()
-    assert "2 reproduced, 1 differ, 1 with another config." in text
+    assert "2 reproduced, 2 differ, 1 with another config." in text
     rows = list(csv.DictReader(io.StringIO((tmp_path / "check" / "reproductions.csv").read_text())))
     assert {(r["seed"], r["verdict"], r["differing_cells"], r["differing_episodes"]) for r in rows} == {
         ("0", "reproduced", "0", "0"), ("1", "differs", "1", "9"), ("2", "different config", "9", "0"),
-        ("3", "reproduced", "0", "0")}
+        ("3", "reproduced", "0", "0"), ("4", "differs", "0", "1")}
     capsys.readouterr()
     assert main([str(live), str(tmp_path / "published" / "records"), "--out", str(tmp_path / "cli")]) == 0
     out = capsys.readouterr().out
-    assert "runs found twice (4)" in out and "mope, seed 2 (scenario_adaptation · metadrive · paper): different config" in out
+    assert "runs found twice (5)" in out and "mope, seed 2 (scenario_adaptation · metadrive · paper): different config" in out
     assert "same experiment/backend/order/method/seed" not in out  # listed with their comparison, not as skipped
     # A report of one folder finds nothing twice and writes no reproductions file.
     assert not make_report(old, tmp_path / "alone").reproductions

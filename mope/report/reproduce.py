@@ -4,8 +4,8 @@ A report reads several folders (a live ``runs/`` sweep before a committed report
 the same setting, method and seed found in two of them counts once, from the first
 (:func:`mope.report.runs.find_runs`). The second is not thrown away: :func:`compare` sets the two side by
 side, so a rerun of a published sweep says whether it reproduced it: the same identity (the config that
-decides the result), the same evaluation matrices cell by cell, the same outcome on each held-out episode,
-and the same final BC loss of each task. An unfinished rerun is compared on the rows it has, so a long
+decides the result), the same evaluation matrices cell by cell, the same record of each held-out episode
+(its outcome, return and length), and the same final BC loss of each task. An unfinished rerun is compared on the rows it has, so a long
 sweep can be checked while it runs.
 
 Episodes are compared exactly. A number (a matrix cell such as a mean return, a loss) counts as the same
@@ -52,7 +52,7 @@ class Reproduction:
     rounding: int = 0
     #: Held-out episodes present in both runs' ``episodes_task_<t>.json`` (all tasks, all scenarios).
     episodes: int = 0
-    #: (task index, scenario, episode seed) of every episode whose success differs.
+    #: (task index, scenario, episode seed) of every episode whose record (outcome, return, length) differs.
     episode_diff: list[tuple[int, str, int]] = field(default_factory=list)
     #: Tasks whose final BC loss both runs recorded.
     losses: int = 0
@@ -112,8 +112,15 @@ def _losses(run: Run) -> dict[int, float]:
     return out
 
 
+def _episodes(run: Run, task: int) -> dict[str, dict[int, dict]]:
+    """Per scenario, each held-out episode's whole record (outcome flags, return to 3 decimals, length; OWL's
+    head) by its seed, from ``episodes_task_<task>.json`` (empty when the file is not there)."""
+    data = run.episode_records(task) or {}
+    return {s: {int(e["seed"]): e for e in rows if isinstance(e, dict) and "seed" in e} for s, rows in data.items()}
+
+
 def compare(counted: Run, other: Run) -> Reproduction:
-    """Sets ``other`` beside ``counted``: identity, every matrix cell both have, each episode, each task loss.
+    """Sets ``other`` beside ``counted``: identity, every matrix cell both have, each episode's record, each task loss.
 
     Args:
         counted: the run the report's tables use.
@@ -139,9 +146,7 @@ def compare(counted: Run, other: Run) -> Reproduction:
             else:
                 rep.cell_diff.append((metric, int(t), scen[j], a, b))
     for t in range(T):
-        ea, eb = counted.episodes(t), other.episodes(t)
-        if ea is None or eb is None:
-            continue
+        ea, eb = _episodes(counted, t), _episodes(other, t)
         for s in [s for s in ea if s in eb]:
             for seed in sorted(set(ea[s]) & set(eb[s])):
                 rep.episodes += 1
@@ -165,7 +170,8 @@ def reproductions_markdown(reps: list[Reproduction]) -> list[str]:
     md = ["## Runs found twice: reproductions", "",
           "A run of the same setting, method and seed was found in two of the folders read. The tables count the "
           "first; here the second is compared with it: identity (the config that decides the result), every "
-          "evaluation matrix cell both have, each held-out episode's success and each task's final BC loss. Episodes "
+          "evaluation matrix cell both have, each held-out episode's record (outcome, return, length) and each task's "
+          "final BC loss. Episodes "
           "must be equal; a cell (a mean return, say) or a loss may differ by float rounding (relative "
           f"{ROUNDING:g}; column `rounding`). An unfinished rerun is compared on the rows it has done.", "",
           f"{counts[REPRODUCED]} reproduced, {counts[DIFFERS]} differ, {counts[OTHER_CONFIG]} with another config.", "",
