@@ -831,3 +831,17 @@ def test_a_rerun_beside_its_record_says_whether_it_reproduced_cell_by_cell_and_e
     # A report of one folder finds nothing twice and writes no reproductions file.
     assert not make_report(old, tmp_path / "alone").reproductions
     assert not (tmp_path / "alone" / "reproductions.csv").exists()
+
+
+def test_a_rerun_of_a_record_without_identity_says_the_identity_was_not_checked(tmp_path):
+    from mope.report import Run, compare
+
+    R = success_matrix("er", 0)
+    a, b = results("er", 0, R), results("er", 0, R)
+    a["identity"] = {"seed": 0}
+    rep = compare(Run(tmp_path / "a.json", a), Run(tmp_path / "b.json", b))  # b: a record with an empty identity
+    assert rep.verdict == "reproduced" and rep.identity_diff is None
+    assert rep.summary().endswith("identity not checked (a record without one)")
+    b["matrices"]["success"][2][0] = 0.123456789
+    assert f"success[2, intersection] {R[2, 0]:.10g} vs 0.123456789" in compare(Run(tmp_path / "a.json", a),
+                                                                   Run(tmp_path / "b.json", b)).summary()

@@ -72,23 +72,22 @@ class Reproduction:
 
     def summary(self) -> str:
         """One line: what was compared and what differs."""
-        c, o = self.counted, self.other
+        c = self.counted
         head = f"{c.method}, seed {c.seed} ({' · '.join(c.setting)}): {self.verdict}"
         if self.verdict == OTHER_CONFIG:
             return f"{head} (identity keys {', '.join(self.identity_diff)} differ; not a rerun of the same job)"
         what = (f"{self.rows} of {len(c.tasks)} rows, {self.cells} matrix cells, {self.episodes} episodes, "
                 f"{self.losses} task losses")
-        if self.identity_diff is None:
-            what += "; one record has no identity"
+        unchecked = "; identity not checked (a record without one)" if self.identity_diff is None else ""
         if self.verdict == REPRODUCED:
             exact = f", {self.rounding} of them equal up to float rounding only" if self.rounding else ""
-            return f"{head}: {what} identical{exact}"
-        diffs = [f"{m}[{t}, {s}] {a:g} vs {b:g}" for m, t, s, a, b in self.cell_diff[:4]]
+            return f"{head}: {what} identical{exact}{unchecked}"
+        diffs = [f"{m}[{t}, {s}] {a:.10g} vs {b:.10g}" for m, t, s, a, b in self.cell_diff[:4]]
         diffs += [f"{len(self.episode_diff)} of {self.episodes} episodes"] if self.episode_diff else []
         diffs += [f"loss of task {t} {a:.6g} vs {b:.6g}" for t, a, b in self.loss_diff[:2]]
         more = len(self.cell_diff) - 4
         return (f"{head}: of {what}, {len(self.cell_diff)} cells differ: " + "; ".join(diffs)
-                + (f"; and {more} more cells" if more > 0 else ""))
+                + (f"; and {more} more cells" if more > 0 else "") + unchecked)
 
 
 def _canonical(x: Any) -> str:
