@@ -17,8 +17,8 @@ from mope.report.ceiling import ceiling_markdown
 from mope.report.cost import cost_csv_rows, cost_markdown, cost_records
 from mope.report.figures import (DPI, plot_final_success, plot_gates, plot_iterations, plot_mope_vs_pen,
                                  plot_success_matrices)
-from mope.report.reproduce import Reproduction, compare, reproductions_csv_rows, reproductions_markdown
 from mope.report.gates import bandit_head_records, bandit_markdown, gate_records, routing_markdown
+from mope.report.reproduce import Reproduction, compare, reproductions_csv_rows, reproductions_markdown
 from mope.report.runs import Collection, Run, as_folders, find_runs, group_by_setting, scenarios_of
 from mope.report.stats import Row, iteration_stats, table_rows
 from mope.report.tables import (PAPER_SCENARIOS, csv_text, episode_pairs, episode_pairs_markdown, forgetting_markdown,

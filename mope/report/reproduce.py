@@ -5,8 +5,8 @@ the same setting, method and seed found in two of them counts once, from the fir
 (:func:`mope.report.runs.find_runs`). The second is not thrown away: :func:`compare` sets the two side by
 side, so a rerun of a published sweep says whether it reproduced it: the same identity (the config that
 decides the result), the same evaluation matrices cell by cell, the same record of each held-out episode
-(its outcome, return and length), and the same final BC loss of each task. An unfinished rerun is compared on the rows it has, so a long
-sweep can be checked while it runs.
+(its outcome, return and length), and the same final BC loss of each task. An unfinished rerun is compared
+on the rows it has, so a long sweep can be checked while it runs.
 
 Episodes are compared exactly. A number (a matrix cell such as a mean return, a loss) counts as the same
 when it differs by no more than :data:`ROUNDING` relative: a rerun on another machine can sum the same
@@ -154,9 +154,11 @@ def compare(counted: Run, other: Run) -> Reproduction:
     la, lb = _losses(counted), _losses(other)
     for t in sorted(set(la) & set(lb)):
         rep.losses += 1
-        if la[t] != lb[t] and same(la[t], lb[t]):
+        if la[t] == lb[t]:
+            continue
+        if same(la[t], lb[t]):
             rep.rounding += 1
-        elif la[t] != lb[t]:
+        else:
             rep.loss_diff.append((t, la[t], lb[t]))
     return rep
 
@@ -170,8 +172,8 @@ def reproductions_markdown(reps: list[Reproduction]) -> list[str]:
           "A run of the same setting, method and seed was found in two of the folders read. The tables count the "
           "first; here the second is compared with it: identity (the config that decides the result), every "
           "evaluation matrix cell both have, each held-out episode's record (outcome, return, length) and each task's "
-          "final BC loss. Episodes "
-          "must be equal; a cell (a mean return, say) or a loss may differ by float rounding (relative "
+          "final BC loss. Episodes must be equal; a cell (a mean return, say) or a loss may differ by float rounding "
+          "(relative "
           f"{ROUNDING:g}; column `rounding`). An unfinished rerun is compared on the rows it has done.", "",
           f"{counts[REPRODUCED]} reproduced, {counts[DIFFERS]} differ, {counts[OTHER_CONFIG]} with another config.", "",
           "| method | seed | setting | verdict | rows | cells | episodes | differing cells | differing episodes | "
