@@ -801,7 +801,7 @@ def test_a_rerun_beside_its_record_says_whether_it_reproduced_cell_by_cell_and_e
     assert by_seed[4].verdict == "differs" and by_seed[4].episode_diff == [(2, "roundabout", 100002)]
     assert by_seed[0].verdict == "reproduced" and by_seed[0].rows == 3
     assert by_seed[0].cells == 18  # success and return_: the crash cells are None in both
-    assert by_seed[0].rounding == 9 and "9 of them equal up to float rounding only" in by_seed[0].summary()
+    assert by_seed[0].rounding == 9 and "(9 of these cells and losses equal up to float rounding only)" in by_seed[0].summary()
     assert by_seed[0].episodes == 3 * 3 * 4 and by_seed[0].losses == 3
     r1 = by_seed[1]
     assert r1.verdict == "differs"

@@ -80,7 +80,8 @@ class Reproduction:
                 f"{self.losses} task losses")
         unchecked = "; identity not checked (a record without one)" if self.identity_diff is None else ""
         if self.verdict == REPRODUCED:
-            exact = f", {self.rounding} of them equal up to float rounding only" if self.rounding else ""
+            exact = (f" ({self.rounding} of these cells and losses equal up to float rounding only)"
+                     if self.rounding else "")
             return f"{head}: {what} identical{exact}{unchecked}"
         diffs = [f"{m}[{t}, {s}] {a:.10g} vs {b:.10g}" for m, t, s, a, b in self.cell_diff[:4]]
         diffs += [f"{len(self.episode_diff)} of {self.episodes} episodes"] if self.episode_diff else []
