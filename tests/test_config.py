@@ -160,6 +160,10 @@ def test_protocols_name_their_folders_and_the_paper_protocol_sets_the_authors_en
         spec = scenario_from_config(paper, name)
         assert (spec.map_seed, spec.traffic_density, spec.horizon, spec.reward.lateral) == (5, 0.2, 1000, True)
         assert scenario_from_config(heldout, name).map_seed is None
+    # urban (case generalization) too, on MetaDrive in the paper's block form; held-out urban keeps its random maps
+    urban = scenario_from_config(paper, "urban")
+    assert (urban.map_seed, urban.traffic_density, urban.horizon, urban.reward.lateral) == (5, 0.2, 1000, True)
+    assert urban.metadrive["map"] == "XCO" and "map" not in scenario_from_config(heldout, "urban").metadrive
     # the shipped experts are the held-out protocol's: selection under the paper protocol does not ship
     # over them (its expert_eval writes eval-paper.json: tests/test_expert_eval.py)
     assert not paper.expert_select.ship

@@ -12,6 +12,11 @@ scenarios:
   intersection: {map_seed: 5, traffic_density: 0.2, horizon: 1000, reward: {lateral: true}}
   circular: {map_seed: 5, traffic_density: 0.2, horizon: 1000, reward: {lateral: true}}
   roundabout: {map_seed: 5, traffic_density: 0.2, horizon: 1000, reward: {lateral: true}}
+  # Case generalization's urban (paper §IV-C: "the experimental environment simulates urban traffic";
+  # Fig. 4a shows the three typical scenarios on one road): on MetaDrive the paper's block form,
+  # intersection -> curve -> roundabout (map XCO), on the one map of seed 5, with the others' traffic
+  # and horizon. On highway-env the analogue is the layout of seed 5 (one of urban's three layouts).
+  urban: {map_seed: 5, traffic_density: 0.2, horizon: 1000, reward: {lateral: true}, metadrive: {map: XCO}}
 # The shipped experts' eval.json files quote the held-out protocol: an evaluation under this one
 # writes eval-paper.json beside the policy (what the imitation ceiling under this protocol sets its
 # clones against), and expert_select does not ship over the held-out experts.
