@@ -94,6 +94,9 @@ def test_gap_acceptance_turns_a_left_turn_crash_into_an_arrival_on_metadrive():
     md = ["env=metadrive", "scenario=intersection"]
     plain = _score(md, "scripted", 100)
     assert plain["crash"] == 1.0 and plain["failed_seeds"] == [100100]
+    (ep,) = plain["per_episode"]  # where it ended: in the junction, before the route's end
+    assert (ep["seed"], ep["outcome"], ep["segment"]) == (100100, "crash", "intersection")
+    assert 0 < ep["steps"] < 1000 and 0.0 < ep["route_completion"] < 1.0
     assert _score(md, "gap_acceptance", 100)["success"] == 1.0
 
 

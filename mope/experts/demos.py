@@ -116,11 +116,14 @@ def score_scripted_driver(cfg: DictConfig, driver: str, episodes: int, offset: i
     pure pursuit) or ``gap_acceptance`` (that driver with ``rule``, by default
     :class:`mope.envs.yielding.GapAcceptance`'s defaults).
 
-    Returns ``{"episodes", "success", "crash", "out_of_road", "timeout", "failed_seeds"}`` (rates,
-    and the scenario seeds of the episodes that did not arrive).
+    Returns ``{"episodes", "success", "crash", "out_of_road", "timeout", "failed_seeds", "per_episode"}``:
+    rates, the scenario seeds of the episodes that did not arrive, and for every episode ``{"seed",
+    "outcome"`` (the outcomes that ended it, e.g. ``"crash"`` or ``"crash+out_of_road"``; ``"none"`` when
+    none did), ``"steps", "segment"`` (the scenario kind of the block it ended on or towards, the
+    labeler's routing key) ``and "route_completion"}``.
     """
     from mope.envs.factory import make_gym_env
-    from mope.envs.layout import OUTCOME_KEYS
+    from mope.envs.layout import OUTCOME_KEYS, SEGMENT_KEY
     from mope.envs.scenarios import scenario_from_config
 
     drivers = ("scripted", "gap_acceptance")
@@ -135,22 +138,28 @@ def score_scripted_driver(cfg: DictConfig, driver: str, episodes: int, offset: i
         env.close()
         raise ConfigError(f"config key `env`: the {backend} backend has no scripted driver")
     counts = dict.fromkeys(OUTCOME_KEYS, 0)
-    failed = []
+    failed, per_episode = [], []
     try:
         for k in range(episodes):
             seed = spec.eval_seeds.start + offset + k
             env.reset(seed=seed, options={"scenario_seed": seed})
+            steps = 0
             while True:
                 _, _, terminated, truncated, info = env.step(env.unwrapped.scripted_action(gap_acceptance=rule))
+                steps += 1
                 if terminated or truncated:
                     break
             for key in OUTCOME_KEYS:
                 counts[key] += int(bool(info[key]))
             if not info["success"]:
                 failed.append(seed)
+            per_episode.append({"seed": seed, "outcome": "+".join(k for k in OUTCOME_KEYS if info[k]) or "none",
+                                "steps": steps, "segment": str(info.get(SEGMENT_KEY)),
+                                "route_completion": float(info.get("route_completion", float("nan")))})
     finally:
         env.close()
-    return {"episodes": episodes, **{k: v / episodes for k, v in counts.items()}, "failed_seeds": failed}
+    return {"episodes": episodes, **{k: v / episodes for k, v in counts.items()}, "failed_seeds": failed,
+            "per_episode": per_episode}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -164,6 +173,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--driver", default="scripted", help="scripted | gap_acceptance")
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--offset", type=int, default=0, help="skip the first OFFSET held-out seeds")
+    parser.add_argument("--per-episode", action="store_true",
+                        help="also print each episode: seed, outcome, steps, the segment it ended on, route completion")
     parser.add_argument("--rule", action="append", default=[], metavar="FIELD=VALUE",
                         help="a GapAcceptance field, e.g. --rule brake=-0.5 (repeatable)")
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. env=metadrive scenario=intersection")
@@ -193,6 +204,10 @@ def main(argv: list[str] | None = None) -> None:
           f"{cfg.scenarios[cfg.scenario].eval_seeds.start + args.offset}: success {out['success']:.3f}, crash "
           f"{out['crash']:.3f}, out of road {out['out_of_road']:.3f}, timeout {out['timeout']:.3f}; "
           f"failed seeds {out['failed_seeds']}")
+    if args.per_episode:
+        for ep in out["per_episode"]:
+            print(f"  seed {ep['seed']}: {ep['outcome']} after {ep['steps']} steps, on {ep['segment']}, "
+                  f"route completion {ep['route_completion']:.2f}")
 
 
 if __name__ == "__main__":
