@@ -100,6 +100,21 @@ def test_gap_acceptance_turns_a_left_turn_crash_into_an_arrival_on_metadrive():
     assert _score(md, "gap_acceptance", 100)["success"] == 1.0
 
 
+def test_pure_pursuit_keeps_the_scripted_driver_on_the_road_through_urbans_roundabout():
+    """Urban under protocol=paper (the XCO map of seed 5), held-out episode 100000: with MetaDrive's heading +
+    lateral PID the yielding driver gets through the junction and the curve and leaves the road in the roundabout;
+    steering by pure pursuit, at 5.5 m/s on the roundabout's roads, it arrives."""
+    from mope.config import compose
+    from mope.experts.demos import score_scripted_driver
+
+    cfg = compose(["env=metadrive", "scenario=urban", "protocol=paper"])
+    pid = score_scripted_driver(cfg, "gap_acceptance", episodes=1, rule=GapAcceptance(stop_margin=5.0))
+    (ep,) = pid["per_episode"]
+    assert (ep["outcome"], ep["segment"]) == ("out_of_road", "roundabout") and ep["route_completion"] > 0.5
+    pursuit = GapAcceptance(stop_margin=5.0, pursuit=0.9, roundabout_speed=5.5)
+    assert score_scripted_driver(cfg, "gap_acceptance", episodes=1, rule=pursuit)["success"] == 1.0
+
+
 def test_gap_acceptance_turns_a_left_turn_crash_into_an_arrival_on_highway_env():
     """highway-env's pure-pursuit driver crashes on held-out intersection episode 100101; with gap
     acceptance it arrives."""
@@ -153,6 +168,10 @@ def test_the_turn_speed_limit_cuts_the_throttle_above_it_and_brakes_above_it_plu
         GapAcceptance.from_config({"turn_speed": -1})
     with pytest.raises(ConfigError, match=r"gap_acceptance`.*turn_approach must be > 0"):
         GapAcceptance.from_config({"turn_approach": 0})
+    for bad, match in (({"pursuit": -0.5}, "pursuit must be >= 0"), ({"roundabout_speed": -1}, "roundabout_speed must be >= 0"),
+                       ({"pursuit_min": 0}, "pursuit_min must be > 0")):
+        with pytest.raises(ConfigError, match=rf"gap_acceptance`.*{match}"):
+            GapAcceptance.from_config(bad)
 
 
 def _right_turn_speeds(rule: GapAcceptance, seed: int = 100100):
@@ -190,10 +209,14 @@ def test_the_turn_speed_limit_slows_metadrives_driver_on_a_right_turn_and_it_sti
     assert max(fast) > 7.5 and max(slow) < 6.5
 
 
-def test_the_turn_speed_limit_is_refused_on_highway_env():
+def test_the_metadrive_only_driver_options_are_refused_on_highway_env():
     from mope.config import ConfigError, compose
     from mope.experts.demos import score_scripted_driver
 
     with pytest.raises(ConfigError, match=r"gap_acceptance\.turn_speed`.*MetaDrive"):
         score_scripted_driver(compose(["env=highway", "scenario=intersection"]), "gap_acceptance", episodes=1,
                               rule=GapAcceptance(turn_speed=5.0))
+    for name in ("pursuit", "roundabout_speed"):
+        with pytest.raises(ConfigError, match=rf"gap_acceptance\.{name}`.*MetaDrive"):
+            score_scripted_driver(compose(["env=highway", "scenario=intersection"]), "gap_acceptance", episodes=1,
+                                  rule=GapAcceptance(**{name: 1.0}))

@@ -347,6 +347,10 @@ class HighwayDrivingEnv(gym.Env):
             raise ConfigError("config key `expert.demonstrations.gap_acceptance.turn_speed`: the turn speed limit is "
                               "MetaDrive's (its IDM driver takes turns at lane speed); highway-env's driver already "
                               f"drives at {target_speed} m/s. Leave it at 0 here")
+        for name in ("pursuit", "roundabout_speed"):
+            if gap_acceptance is not None and getattr(gap_acceptance, name) > 0:
+                raise ConfigError(f"config key `expert.demonstrations.gap_acceptance.{name}`: MetaDrive's driver only "
+                                  f"(highway-env's already steers by pure pursuit at {target_speed} m/s). Leave it at 0 here")
         if self._route_path is None:
             self._route_path = self.route_polyline()
         path, ego = self._route_path, self.ego

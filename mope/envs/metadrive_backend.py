@@ -467,9 +467,7 @@ class MetaDriveDrivingEnv(gym.Env):
         demonstrator.
         """
         if self._driver is None:
-            from metadrive.policy.idm_policy import IDMPolicy
-
-            self._driver = IDMPolicy(self._env.agent, random_seed=self.scenario_seed)
+            self._driver = _scripted_driver(self._env.agent, self.scenario_seed, gap_acceptance)
         action = np.clip(np.asarray(self._driver.act(), dtype=np.float32), -1.0, 1.0)
         if gap_acceptance is not None and gap_acceptance.turn_speed > 0 and self.near_turn(gap_acceptance.turn_approach):
             action[1] = gap_acceptance.turn_throttle(float(action[1]), float(self._env.agent.speed))
@@ -511,6 +509,66 @@ class MetaDriveDrivingEnv(gym.Env):
         if getattr(self, "_env", None) is not None:
             self._env.close()
             self._env = None
+
+
+def _scripted_driver(vehicle, seed: int, rule: GapAcceptance | None):
+    """MetaDrive's IDM + PID driver for ``vehicle``; with ``rule.pursuit`` it steers by pure pursuit instead of the
+    PID, and with ``rule.roundabout_speed`` it keeps that speed on a roundabout's roads (see
+    :class:`~mope.envs.yielding.GapAcceptance`)."""
+    import math
+
+    from metadrive.policy.idm_policy import IDMPolicy
+    from metadrive.utils.math import wrap_to_pi
+
+    if rule is None or (rule.pursuit <= 0 and rule.roundabout_speed <= 0):
+        return IDMPolicy(vehicle, random_seed=seed)
+
+    class Driver(IDMPolicy):
+        def steering_control(self, target_lane) -> float:
+            if rule.pursuit <= 0:
+                return super().steering_control(target_lane)
+            ego = self.control_object
+            pos = np.asarray(ego.position, dtype=float)[:2]
+            long, _ = target_lane.local_coordinates(ego.position)
+            aim = _point_ahead(ego, target_lane, long + max(rule.pursuit_min, rule.pursuit * float(ego.speed)))
+            d = aim - pos
+            alpha = wrap_to_pi(math.atan2(d[1], d[0]) - ego.heading_theta)
+            wheelbase = float(ego.FRONT_WHEELBASE + ego.REAR_WHEELBASE)
+            delta = math.atan2(2.0 * wheelbase * math.sin(alpha), max(float(np.linalg.norm(d)), 1e-3))
+            return float(np.clip(delta / math.radians(ego.max_steering), -1.0, 1.0))
+
+        def acceleration(self, front_obj, dist_to_front) -> float:
+            index = self.control_object.lane_index
+            on_ring = rule.roundabout_speed > 0 and index is not None and any(
+                _BLOCK_KINDS.get(_route_block_of_node(n)[-1:]) == "roundabout" for n in index[:2])
+            if not on_ring:
+                return super().acceleration(front_obj, dist_to_front)
+            # lane_change_policy resets target_speed on every step, so the limit is applied here
+            saved, self.target_speed = self.target_speed, min(self.target_speed, rule.roundabout_speed * 3.6)
+            try:
+                return super().acceleration(front_obj, dist_to_front)
+            finally:
+                self.target_speed = saved
+
+    return Driver(vehicle, random_seed=seed)
+
+
+def _route_block_of_node(node: str) -> str:
+    """``<index><ID>`` of the block a road node belongs to (e.g. ``3O``); ``>`` for the start block's nodes."""
+    match = re.match(r"-?(\d+[A-Za-z$])", str(node))
+    return match.group(1) if match else ">"
+
+
+def _point_ahead(vehicle, lane, s: float) -> np.ndarray:
+    """The centre-line point ``s`` m along ``lane``; past its end, on the lane of the vehicle's route that continues it
+    (the lane's end when none does)."""
+    if s <= lane.length:
+        return np.asarray(lane.position(s, 0.0), dtype=float)[:2]
+    nav = vehicle.navigation
+    nxt = [x for x in list(nav.next_ref_lanes or []) + list(nav.current_ref_lanes or []) if lane.is_previous_lane_of(x)]
+    if not nxt:
+        return np.asarray(lane.position(lane.length, 0.0), dtype=float)[:2]
+    return np.asarray(nxt[0].position(min(s - lane.length, nxt[0].length), 0.0), dtype=float)[:2]
 
 
 def _vehicle_route_points(vehicle, road_network, length: float) -> np.ndarray:

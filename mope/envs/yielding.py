@@ -57,6 +57,14 @@ class GapAcceptance:
     # (experts/README.md, "Session 28").
     turn_speed: float = 0.0
     turn_approach: float = 15.0
+    # MetaDrive only: steer by pure pursuit of a point this many seconds of travel ahead on the target lane (at
+    # least ``pursuit_min`` m; the point follows the route into the next lane), instead of MetaDrive's IDM heading
+    # + lateral PID. 0: off (the PID). Session 40: the PID leaves the road at roundabout entries and in the ring
+    # (on a solid white line); see experts/README.md, "Session 40".
+    pursuit: float = 0.0
+    pursuit_min: float = 5.0
+    # MetaDrive only: the IDM's desired speed (m/s) on a roundabout's roads (its own is 30 km/h). 0: off.
+    roundabout_speed: float = 0.0
 
     def __post_init__(self):
         for name in ("path_width", "time_gap", "go_speed", "go_accel", "look_ahead", "horizon", "radius", "stop_decel",
@@ -65,8 +73,11 @@ class GapAcceptance:
                 raise ValueError(f"GapAcceptance.{name} must be > 0, got {getattr(self, name)}")
         if not self.stop_margin >= 0:
             raise ValueError(f"GapAcceptance.stop_margin must be >= 0 (0: off), got {self.stop_margin}")
-        if not self.turn_speed >= 0:
-            raise ValueError(f"GapAcceptance.turn_speed must be >= 0 (0: off), got {self.turn_speed}")
+        for name in ("turn_speed", "pursuit", "roundabout_speed"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"GapAcceptance.{name} must be >= 0 (0: off), got {getattr(self, name)}")
+        if not self.pursuit_min > 0:
+            raise ValueError(f"GapAcceptance.pursuit_min must be > 0, got {self.pursuit_min}")
 
     def turn_throttle(self, throttle: float, speed: float) -> float:
         """``throttle`` limited by ``turn_speed`` at ``speed`` (m/s), for a driver on or just before a turn."""
