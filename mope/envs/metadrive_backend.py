@@ -151,9 +151,7 @@ def _route_block(road) -> str:
     """The block a route road belongs to, as ``<index><ID>`` (e.g. ``1X``; ``>`` for the start block):
     the block of its end node, or of its start node on a negative road (MetaDrive's ``Road.block_ID``,
     with the block's index so that two blocks of one kind stay apart)."""
-    node = road.start_node if road.is_negative_road() else road.end_node
-    match = re.match(r"-?(\d+[A-Za-z$])", node)
-    return match.group(1) if match else ">"
+    return _route_block_of_node(road.start_node if road.is_negative_road() else road.end_node)
 
 
 def metadrive_config(spec: ScenarioSpec, split: str, env_cfg: dict[str, Any]) -> dict[str, Any]:
