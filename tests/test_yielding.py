@@ -115,6 +115,45 @@ def test_pure_pursuit_keeps_the_scripted_driver_on_the_road_through_urbans_round
     assert score_scripted_driver(cfg, "gap_acceptance", episodes=1, rule=pursuit)["success"] == 1.0
 
 
+#: Session 41's rule for urban (experts/README.md, "Session 41").
+_S41 = dict(stop_margin=5.0, pursuit=0.6, pursuit_min=3.0, roundabout_speed=5.5, lane_change_lookahead=3.0,
+            curve_compensation=1.0, roundabout_decel=1.5, alongside_guard=2.0, roundabout_path_width=5.0)
+
+
+@pytest.mark.parametrize("offset, old_outcome, old_segment", [(14, "out_of_road", "roundabout"), (16, "crash", "circular")])
+def test_session_41s_driver_arrives_where_session_40s_leaves_the_road_or_crashes_at_the_roundabout(
+        offset, old_outcome, old_segment):
+    """Urban under protocol=paper, held-out episodes 100014 and 100016: session 40's pure-pursuit driver (look-ahead
+    0.9 s) leaves the road at the roundabout's entry, or is hit on the road before it; with session 41's options (a
+    shorter look-ahead with curve compensation, slowing down towards the roundabout, dropping back from a vehicle
+    alongside, wider conflict paths while entering) it arrives."""
+    from mope.config import compose
+    from mope.experts.demos import score_scripted_driver
+
+    cfg = compose(["env=metadrive", "scenario=urban", "protocol=paper"])
+    old = score_scripted_driver(cfg, "gap_acceptance", episodes=1, offset=offset,
+                                rule=GapAcceptance(stop_margin=5.0, pursuit=0.9, roundabout_speed=5.5))
+    (ep,) = old["per_episode"]
+    assert (ep["seed"], ep["outcome"], ep["segment"]) == (100000 + offset, old_outcome, old_segment)
+    assert 0.5 < ep["route_completion"] < 0.7  # it got through the junction and the curve
+    new = score_scripted_driver(cfg, "gap_acceptance", episodes=1, offset=offset, rule=GapAcceptance(**_S41))
+    assert new["success"] == 1.0
+
+
+def test_session_41s_options_are_checked():
+    from mope.config import ConfigError
+
+    for name in ("lane_change_lookahead", "curve_compensation", "roundabout_decel", "alongside_guard",
+                 "roundabout_path_width"):
+        with pytest.raises(ConfigError, match=rf"gap_acceptance`.*{name} must be >= 0"):
+            GapAcceptance.from_config({name: -1})
+    for name, needs in (("lane_change_lookahead", "pursuit"), ("curve_compensation", "pursuit"),
+                        ("roundabout_decel", "roundabout_speed")):
+        with pytest.raises(ConfigError, match=rf"{name} acts only with {needs} > 0"):
+            GapAcceptance.from_config({name: 1.0})
+    assert GapAcceptance(**_S41).roundabout_path_width == 5.0
+
+
 def test_gap_acceptance_turns_a_left_turn_crash_into_an_arrival_on_highway_env():
     """highway-env's pure-pursuit driver crashes on held-out intersection episode 100101; with gap
     acceptance it arrives."""
@@ -216,7 +255,13 @@ def test_the_metadrive_only_driver_options_are_refused_on_highway_env():
     with pytest.raises(ConfigError, match=r"gap_acceptance\.turn_speed`.*MetaDrive"):
         score_scripted_driver(compose(["env=highway", "scenario=intersection"]), "gap_acceptance", episodes=1,
                               rule=GapAcceptance(turn_speed=5.0))
-    for name in ("pursuit", "roundabout_speed"):
-        with pytest.raises(ConfigError, match=rf"gap_acceptance\.{name}`.*MetaDrive"):
+    from mope.envs.yielding import METADRIVE_ONLY
+
+    for name in METADRIVE_ONLY:
+        # the options that refine pursuit or roundabout_speed come with it, and the first one set is named
+        needs = {"lane_change_lookahead": "pursuit", "curve_compensation": "pursuit", "roundabout_decel": "roundabout_speed"}
+        values = {name: 1.0, **({needs[name]: 1.0} if name in needs else {})}
+        named = next(n for n in METADRIVE_ONLY if n in values)
+        with pytest.raises(ConfigError, match=rf"gap_acceptance\.{named}`.*MetaDrive"):
             score_scripted_driver(compose(["env=highway", "scenario=intersection"]), "gap_acceptance", episodes=1,
-                                  rule=GapAcceptance(**{name: 1.0}))
+                                  rule=GapAcceptance(**values))

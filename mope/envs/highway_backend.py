@@ -97,7 +97,7 @@ import numpy as np
 from mope.config import ConfigError
 from mope.envs.layout import ACTION_DIM, LIDAR_BEAMS, LIDAR_RANGE_M, OBS_DIM, SEGMENT_KEY, make_info, terminal_reward
 from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
-from mope.envs.yielding import GapAcceptance, lane_points
+from mope.envs.yielding import METADRIVE_ONLY, GapAcceptance, lane_points
 
 _ENV_KEYS = {"simulation_frequency", "policy_frequency"}
 #: MetaDrive's lateral normaliser: (MAX_LANE_NUM + 1) * MAX_LANE_WIDTH.
@@ -347,7 +347,7 @@ class HighwayDrivingEnv(gym.Env):
             raise ConfigError("config key `expert.demonstrations.gap_acceptance.turn_speed`: the turn speed limit is "
                               "MetaDrive's (its IDM driver takes turns at lane speed); highway-env's driver already "
                               f"drives at {target_speed} m/s. Leave it at 0 here")
-        for name in ("pursuit", "roundabout_speed"):
+        for name in METADRIVE_ONLY:
             if gap_acceptance is not None and getattr(gap_acceptance, name) > 0:
                 raise ConfigError(f"config key `expert.demonstrations.gap_acceptance.{name}`: MetaDrive's driver only "
                                   f"(highway-env's already steers by pure pursuit at {target_speed} m/s). Leave it at 0 here")

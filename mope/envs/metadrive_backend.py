@@ -11,6 +11,7 @@ MetaDrive allows one engine per process: build one env per worker process (the T
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
 from collections.abc import Mapping, Sequence
@@ -497,6 +498,8 @@ class MetaDriveDrivingEnv(gym.Env):
         others = [(_vehicle_route_points(v, network, rule.look_ahead), float(v.speed))
                   for v in self._env.engine.traffic_manager.vehicles
                   if v is not ego and np.linalg.norm(np.asarray(v.position, dtype=float)[:2] - ego_pos) <= rule.radius]
+        if rule.roundabout_path_width > 0 and _entering_roundabout(ego):
+            rule = dataclasses.replace(rule, path_width=rule.roundabout_path_width)
         return rule.conflict(_vehicle_route_points(ego, network, rule.look_ahead), float(ego.speed), ego_pos, others)
 
     def render(self):
@@ -512,13 +515,14 @@ class MetaDriveDrivingEnv(gym.Env):
 def _scripted_driver(vehicle, seed: int, rule: GapAcceptance | None):
     """MetaDrive's IDM + PID driver for ``vehicle``; with ``rule.pursuit`` it steers by pure pursuit instead of the
     PID, and with ``rule.roundabout_speed`` it keeps that speed on a roundabout's roads (see
-    :class:`~mope.envs.yielding.GapAcceptance`)."""
+    :class:`~mope.envs.yielding.GapAcceptance` for these and the session-41 options that refine them)."""
     import math
 
+    from metadrive.component.lane.circular_lane import CircularLane
     from metadrive.policy.idm_policy import IDMPolicy
     from metadrive.utils.math import wrap_to_pi
 
-    if rule is None or (rule.pursuit <= 0 and rule.roundabout_speed <= 0):
+    if rule is None or (rule.pursuit <= 0 and rule.roundabout_speed <= 0 and rule.alongside_guard <= 0):
         return IDMPolicy(vehicle, random_seed=seed)
 
     class Driver(IDMPolicy):
@@ -527,22 +531,37 @@ def _scripted_driver(vehicle, seed: int, rule: GapAcceptance | None):
                 return super().steering_control(target_lane)
             ego = self.control_object
             pos = np.asarray(ego.position, dtype=float)[:2]
-            long, _ = target_lane.local_coordinates(ego.position)
-            aim = _point_ahead(ego, target_lane, long + max(rule.pursuit_min, rule.pursuit * float(ego.speed)))
-            d = aim - pos
+            long, lat = target_lane.local_coordinates(ego.position)
+            ahead = max(rule.pursuit_min, rule.pursuit * float(ego.speed), rule.lane_change_lookahead * abs(lat))
+            lane, s = _lane_ahead(ego, target_lane, long + ahead)
+            outside = 0.0
+            if rule.curve_compensation > 0 and isinstance(lane, CircularLane):
+                # pure pursuit's steady cut of an arc of radius R at look-ahead L is about L^2 / 2R; a positive
+                # lateral coordinate is to the right, the outside of a clockwise (right-hand) arc is to the left
+                outside = rule.curve_compensation * lane.direction * ahead ** 2 / (2.0 * lane.radius)
+            d = np.asarray(lane.position(s, outside), dtype=float)[:2] - pos
             alpha = wrap_to_pi(math.atan2(d[1], d[0]) - ego.heading_theta)
             wheelbase = float(ego.FRONT_WHEELBASE + ego.REAR_WHEELBASE)
             delta = math.atan2(2.0 * wheelbase * math.sin(alpha), max(float(np.linalg.norm(d)), 1e-3))
             return float(np.clip(delta / math.radians(ego.max_steering), -1.0, 1.0))
 
         def acceleration(self, front_obj, dist_to_front) -> float:
-            index = self.control_object.lane_index
-            on_ring = rule.roundabout_speed > 0 and index is not None and any(
-                _BLOCK_KINDS.get(_route_block_of_node(n)[-1:]) == "roundabout" for n in index[:2])
-            if not on_ring:
+            ego = self.control_object
+            on_ring = _roundabout_road(ego.lane_index)
+            before = not on_ring and any(_roundabout_road(x.index) for x in ego.navigation.next_ref_lanes or [])
+            if rule.alongside_guard > 0 and (on_ring or before):
+                front_obj, dist_to_front = _alongside(ego, self.engine.traffic_manager.vehicles, rule.alongside_guard,
+                                                      front_obj, dist_to_front)
+            limit = None
+            if rule.roundabout_speed > 0 and on_ring:
+                limit = rule.roundabout_speed
+            elif rule.roundabout_speed > 0 and rule.roundabout_decel > 0 and before:
+                long, _ = ego.lane.local_coordinates(ego.position)
+                limit = math.sqrt(rule.roundabout_speed ** 2 + 2.0 * rule.roundabout_decel * max(ego.lane.length - long, 0.0))
+            if limit is None:
                 return super().acceleration(front_obj, dist_to_front)
             # lane_change_policy resets target_speed on every step, so the limit is applied here
-            saved, self.target_speed = self.target_speed, min(self.target_speed, rule.roundabout_speed * 3.6)
+            saved, self.target_speed = self.target_speed, min(self.target_speed, limit * 3.6)
             try:
                 return super().acceleration(front_obj, dist_to_front)
             finally:
@@ -551,22 +570,53 @@ def _scripted_driver(vehicle, seed: int, rule: GapAcceptance | None):
     return Driver(vehicle, random_seed=seed)
 
 
+def _roundabout_road(index) -> bool:
+    """Whether a lane index's road touches a roundabout block (its ring, or the entry / exit roads that end or start
+    there)."""
+    return index is not None and any(_BLOCK_KINDS.get(_route_block_of_node(n)[-1:]) == "roundabout" for n in index[:2])
+
+
+def _entering_roundabout(vehicle) -> bool:
+    """Whether ``vehicle`` is on the road before a roundabout on its route or on an entry road, not yet on the ring."""
+    index = vehicle.lane_index
+    if _roundabout_road(index):
+        return not all(_BLOCK_KINDS.get(_route_block_of_node(n)[-1:]) == "roundabout" for n in index[:2])
+    return any(_roundabout_road(x.index) for x in vehicle.navigation.next_ref_lanes or [])
+
+
+def _alongside(ego, vehicles, behind: float, front_obj, dist_to_front):
+    """The IDM's car ahead and its distance, with any vehicle in a neighbouring lane (1.5-5 m to the side) from
+    ``behind`` m behind the ego to 8 m ahead of it taken as the car ahead when nearer."""
+    import math
+
+    h = np.array([math.cos(ego.heading_theta), math.sin(ego.heading_theta)])
+    pos = np.asarray(ego.position, dtype=float)[:2]
+    for v in vehicles:
+        if v is ego:
+            continue
+        d = np.asarray(v.position, dtype=float)[:2] - pos
+        forward, side = float(d @ h), float(h[0] * d[1] - h[1] * d[0])
+        if -behind < forward < 8.0 and 1.5 < abs(side) < 5.0 and (front_obj is None or max(forward, 1.0) < dist_to_front):
+            front_obj, dist_to_front = v, max(forward, 1.0)
+    return front_obj, dist_to_front
+
+
 def _route_block_of_node(node: str) -> str:
     """``<index><ID>`` of the block a road node belongs to (e.g. ``3O``); ``>`` for the start block's nodes."""
     match = re.match(r"-?(\d+[A-Za-z$])", str(node))
     return match.group(1) if match else ">"
 
 
-def _point_ahead(vehicle, lane, s: float) -> np.ndarray:
-    """The centre-line point ``s`` m along ``lane``; past its end, on the lane of the vehicle's route that continues it
-    (the lane's end when none does)."""
+def _lane_ahead(vehicle, lane, s: float):
+    """``(lane, s')``: the lane and position on it ``s`` m along ``lane``; past its end, on the lane of the vehicle's
+    route that continues it (the lane's end when none does)."""
     if s <= lane.length:
-        return np.asarray(lane.position(s, 0.0), dtype=float)[:2]
+        return lane, s
     nav = vehicle.navigation
     nxt = [x for x in list(nav.next_ref_lanes or []) + list(nav.current_ref_lanes or []) if lane.is_previous_lane_of(x)]
     if not nxt:
-        return np.asarray(lane.position(lane.length, 0.0), dtype=float)[:2]
-    return np.asarray(nxt[0].position(min(s - lane.length, nxt[0].length), 0.0), dtype=float)[:2]
+        return lane, lane.length
+    return nxt[0], min(s - lane.length, nxt[0].length)
 
 
 def _vehicle_route_points(vehicle, road_network, length: float) -> np.ndarray:

@@ -24,6 +24,14 @@ import numpy as np
 from mope.config import ConfigError
 
 
+#: The MetaDrive-only driving options added in session 41 (see :class:`GapAcceptance`).
+_SESSION_41 = ("lane_change_lookahead", "curve_compensation", "roundabout_decel", "alongside_guard",
+               "roundabout_path_width")
+
+#: Options only MetaDrive's scripted driver has; highway-env's driver refuses them.
+METADRIVE_ONLY = ("pursuit", "roundabout_speed", *_SESSION_41)
+
+
 @dataclass(frozen=True)
 class GapAcceptance:
     """Conflict prediction on the routes ahead (lengths in m, times in s, speeds in m/s)."""
@@ -65,6 +73,24 @@ class GapAcceptance:
     pursuit_min: float = 5.0
     # MetaDrive only: the IDM's desired speed (m/s) on a roundabout's roads (its own is 30 km/h). 0: off.
     roundabout_speed: float = 0.0
+    # Session 41 (experts/README.md, "Session 41"), MetaDrive only. With ``pursuit``: the look-ahead is at least this
+    # many metres per metre of lateral offset to the target lane, so that a lane change is a gentle S, not a swerve
+    # (the ego crossed the curve's solid line changing lanes at its start). 0: off.
+    lane_change_lookahead: float = 0.0
+    # With ``pursuit``: the aim point on a curved lane moves to the curve's outside by this fraction of the corner pure
+    # pursuit cuts (look-ahead^2 / 2R), so that the ego keeps to its lane's centre, not its inside edge. 0: off.
+    curve_compensation: float = 0.0
+    # With ``roundabout_speed``: before a roundabout the desired speed is sqrt(roundabout_speed^2 + 2 *
+    # roundabout_decel * the distance to its first road), so that the ego arrives at that speed instead of braking
+    # hard at the entry. 0: off.
+    roundabout_decel: float = 0.0
+    # On and just before a roundabout's roads, a vehicle in a neighbouring lane from this many metres behind the ego to
+    # 8 m ahead of it counts as the car ahead for the IDM, so that the ego drops back instead of entering beside it.
+    # 0: off.
+    alongside_guard: float = 0.0
+    # ``path_width`` (m) for conflicts while the ego enters a roundabout (on the road before it or its entry road);
+    # traffic leaving and circling the ring passes wider of its lanes' centre lines than ``path_width``. 0: path_width.
+    roundabout_path_width: float = 0.0
 
     def __post_init__(self):
         for name in ("path_width", "time_gap", "go_speed", "go_accel", "look_ahead", "horizon", "radius", "stop_decel",
@@ -73,9 +99,13 @@ class GapAcceptance:
                 raise ValueError(f"GapAcceptance.{name} must be > 0, got {getattr(self, name)}")
         if not self.stop_margin >= 0:
             raise ValueError(f"GapAcceptance.stop_margin must be >= 0 (0: off), got {self.stop_margin}")
-        for name in ("turn_speed", "pursuit", "roundabout_speed"):
+        for name in ("turn_speed", "pursuit", "roundabout_speed", *_SESSION_41):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"GapAcceptance.{name} must be >= 0 (0: off), got {getattr(self, name)}")
+        for name, needs in (("lane_change_lookahead", "pursuit"), ("curve_compensation", "pursuit"),
+                            ("roundabout_decel", "roundabout_speed")):
+            if getattr(self, name) > 0 and not getattr(self, needs) > 0:
+                raise ValueError(f"GapAcceptance.{name} acts only with {needs} > 0; set {needs} too (or {name}=0)")
         if not self.pursuit_min > 0:
             raise ValueError(f"GapAcceptance.pursuit_min must be > 0, got {self.pursuit_min}")
 
