@@ -265,3 +265,19 @@ def test_the_metadrive_only_driver_options_are_refused_on_highway_env():
         with pytest.raises(ConfigError, match=rf"gap_acceptance\.{named}`.*MetaDrive"):
             score_scripted_driver(compose(["env=highway", "scenario=intersection"]), "gap_acceptance", episodes=1,
                                   rule=GapAcceptance(**values))
+
+
+def test_the_scorer_rebuilds_the_simulator_for_every_episode_so_an_episode_depends_only_on_its_seed():
+    """Urban under protocol=paper, held-out seed 100022 played alone and second after seed 100021: with a fresh
+    simulator per episode (the default, as the evaluation runner does) the two are the same episode; in one reused
+    simulator MetaDrive's carried-over physics state moves its route completion (here by ~1e-7)."""
+    from mope.config import compose
+    from mope.experts.demos import score_scripted_driver
+
+    cfg = compose(["env=metadrive", "scenario=urban", "protocol=paper"])
+    rule = GapAcceptance(stop_margin=5.0, pursuit=0.6, pursuit_min=3.0, roundabout_speed=5.5)
+    (alone,) = score_scripted_driver(cfg, "gap_acceptance", episodes=1, offset=22, rule=rule)["per_episode"]
+    second = score_scripted_driver(cfg, "gap_acceptance", episodes=2, offset=21, rule=rule)["per_episode"][1]
+    assert second == alone and alone["seed"] == 100022
+    reused = score_scripted_driver(cfg, "gap_acceptance", episodes=2, offset=21, rule=rule, fresh_env=False)["per_episode"][1]
+    assert reused["seed"] == 100022 and reused["route_completion"] != alone["route_completion"]

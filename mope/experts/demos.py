@@ -108,9 +108,14 @@ def scripted_demonstrations(cfg: DictConfig, episodes: int, seed: int, policy_pa
 
 
 def score_scripted_driver(cfg: DictConfig, driver: str, episodes: int, offset: int = 0,
-                          rule: GapAcceptance | None = None) -> dict:
+                          rule: GapAcceptance | None = None, fresh_env: bool = True) -> dict:
     """The scripted driver's outcomes on held-out episodes: scenario seeds
     ``eval_seeds.start + offset`` onwards, the seeds ``stage=expert_eval`` quotes experts on.
+
+    With ``fresh_env`` (the default since session 41) the simulator is rebuilt for every episode, as the evaluation
+    runner does (:class:`mope.eval.EpisodeRunner`), so that an episode's outcome depends only on its seed and the rule:
+    MetaDrive carries physics state from one episode into the next. ``fresh_env=False`` reuses one simulator (the CLI's
+    ``--reuse-env``), which is how every rate before session 41 was measured.
 
     ``driver``: ``scripted`` (the backend's scripted driver: MetaDrive's IDM + PID, highway-env's
     pure pursuit) or ``gap_acceptance`` (that driver with ``rule``, by default
@@ -142,6 +147,9 @@ def score_scripted_driver(cfg: DictConfig, driver: str, episodes: int, offset: i
     try:
         for k in range(episodes):
             seed = spec.eval_seeds.start + offset + k
+            if fresh_env and k > 0:  # one simulator at a time: close the last episode's first
+                env.close()
+                env = make_gym_env(spec, backend=backend, split="eval", env_cfg=env_cfg)
             env.reset(seed=seed, options={"scenario_seed": seed})
             steps = 0
             while True:
@@ -175,6 +183,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--offset", type=int, default=0, help="skip the first OFFSET held-out seeds")
     parser.add_argument("--per-episode", action="store_true",
                         help="also print each episode: seed, outcome, steps, the segment it ended on, route completion")
+    parser.add_argument("--reuse-env", action="store_true",
+                        help="play every episode in one simulator (order-dependent on MetaDrive; the rates before "
+                             "session 41 were measured so) instead of a fresh one per episode")
     parser.add_argument("--rule", action="append", default=[], metavar="FIELD=VALUE",
                         help="a GapAcceptance field, e.g. --rule brake=-0.5 (repeatable)")
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. env=metadrive scenario=intersection")
@@ -197,7 +208,8 @@ def main(argv: list[str] | None = None) -> None:
         # The rule of the config (+expert.demonstrations.gap_acceptance.FIELD=VALUE, as an expert run
         # takes it), then --rule on top.
         rule = {**to_container(cfg.expert.demonstrations.get("gap_acceptance") or {}), **rule}
-        out = score_scripted_driver(cfg, args.driver, args.episodes, args.offset, GapAcceptance.from_config(rule))
+        out = score_scripted_driver(cfg, args.driver, args.episodes, args.offset, GapAcceptance.from_config(rule),
+                                    fresh_env=not args.reuse_env)
     except MopeError as err:  # a wrong input: say which, no traceback (as train.py does)
         parser.exit(2, f"mope: {' '.join(str(err).split())}\n")
     print(f"{args.driver}{' ' + str(rule) if rule else ''} on {cfg.scenario} / {cfg.env.backend}, {out['episodes']} held-out episodes from seed "
