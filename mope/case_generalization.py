@@ -29,6 +29,10 @@ it is on (the env's ``segment`` info: highway-env's urban seed is one layout, Me
 is three blocks and the segment is the block the ego drives on or towards). A single policy.pt path
 instead labels every state with one expert, e.g. one trained on urban itself
 (``python train.py stage=expert scenario=urban``); a mapping ``{kind: policy.pt}`` routes to other experts.
+``scripted`` (MetaDrive) is the privileged scripted driver with the gap-acceptance rule of
+``case_generalization.gap_acceptance`` (:class:`~mope.experts.labelers.ScriptedLabeler`): it needs the
+live simulator, so its labels are taken online, in every state of the probe episodes (the runner's
+``privileged_label``), and it drives the failure seeds with the same labels.
 
 Files in the run folder (``continual.out_dir``, ``experiment_name: case_generalization``):
 ``results.json`` (``mope-continual-v1``: the tasks are the urban iterations, the evaluation scenario
@@ -41,6 +45,7 @@ Fig. 7, ``fig7/`` with top-down renders of iteration-0 failure cases under π_0 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,9 +60,11 @@ from mope.config import ConfigError, protocol_name, require, to_container
 from mope.continual import run_continual
 from mope.envs.scenarios import ScenarioSpec, scenario_from_config
 from mope.errors import CheckpointError
+from mope.envs.yielding import GapAcceptance
 from mope.eval import EpisodeResult, EpisodeRunner
 from mope.experts.checkpoint import file_sha256
-from mope.experts.labelers import LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, aggregate, shipped_paths
+from mope.experts.labelers import (LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, ScriptedLabeler, aggregate,
+                                   shipped_paths)
 from mope.io import atomic_write, atomic_write_text
 from mope.results import (CHECKPOINTS_DIR, OUTCOMES, RESULTS_FILE, Checkpoints, Results, check_same_run,
                           dataset_keys, learner_identity, load_checkpoint, output_dir)
@@ -117,7 +124,31 @@ def check_config(cfg: DictConfig) -> None:
             f"{cg.probe_episodes} probes asked but scenarios.{spec.name}.train_seeds holds {spec.train_seeds.num}")
     require(cg.eval_episodes <= spec.eval_seeds.num, "case_generalization.eval_episodes",
             f"{cg.eval_episodes} episodes asked but scenarios.{spec.name}.eval_seeds holds {spec.eval_seeds.num}")
-    labeler_paths(cfg)
+    make_labeler(cfg, load=False)
+
+
+#: ``case_generalization.labeler`` for the privileged scripted driver.
+SCRIPTED = "scripted"
+#: The backends whose scripted driver takes a gap-acceptance rule (``env.unwrapped.scripted_action(gap_acceptance=...)``).
+SCRIPTED_BACKENDS = ("metadrive",)
+
+
+def is_scripted(cfg: DictConfig) -> bool:
+    """Whether ``case_generalization.labeler`` is the privileged scripted driver."""
+    value = cfg.case_generalization.labeler
+    return isinstance(value, str) and value == SCRIPTED
+
+
+def scripted_rule(cfg: DictConfig) -> GapAcceptance:
+    """The scripted labeler's rule, ``case_generalization.gap_acceptance`` (fields of
+    :class:`~mope.envs.yielding.GapAcceptance`); raises :class:`ConfigError` naming the key on a bad
+    field, or on a backend whose scripted driver takes no rule."""
+    backend = cfg.env.backend
+    if backend not in SCRIPTED_BACKENDS:
+        raise ConfigError(f"config key `case_generalization.labeler`: `{SCRIPTED}` is the privileged scripted driver with a "
+                          f"gap-acceptance rule, which the {backend} backend does not have (only {list(SCRIPTED_BACKENDS)}); "
+                          "use `shipped`, a policy.pt path or a mapping {segment kind: policy.pt}")
+    return GapAcceptance.from_config(cfg.case_generalization.get("gap_acceptance"), "case_generalization.gap_acceptance")
 
 
 def probe_seeds(spec: ScenarioSpec, n: int, seed: int, iteration: int) -> list[int]:
@@ -138,10 +169,12 @@ def labeler_paths(cfg: DictConfig) -> dict[str, str]:
 
     ``shipped`` (the default): the shipped expert ``experts/<backend>/<kind>/policy.pt`` of every
     scenario kind in ``tasks.order``; a mapping ``{kind: path}``: those experts; a path: one SAC
-    policy for every state (``"*"``).
+    policy for every state (``"*"``); ``scripted``: none (``{}``, the driver is no file).
     """
     value = cfg.case_generalization.labeler
     key = "case_generalization.labeler"
+    if isinstance(value, str) and value == SCRIPTED:
+        return {}
     if OmegaConf.is_dict(value) or isinstance(value, dict):
         paths = {str(k): str(v) for k, v in dict(value).items()}
     elif isinstance(value, str) and value == "shipped":
@@ -161,9 +194,16 @@ def labeler_paths(cfg: DictConfig) -> dict[str, str]:
     return paths
 
 
-def make_labeler(cfg: DictConfig) -> Labeler | RoutedLabeler:
-    """The labeler ``case_generalization.labeler`` names (see :func:`labeler_paths`)."""
+def make_labeler(cfg: DictConfig, load: bool = True) -> Labeler | RoutedLabeler | ScriptedLabeler | None:
+    """The labeler ``case_generalization.labeler`` names (see :func:`labeler_paths`; ``scripted``:
+    :class:`~mope.experts.labelers.ScriptedLabeler` with :func:`scripted_rule`). With ``load=False``
+    only the config is checked (no policy is read) and None is returned."""
+    if is_scripted(cfg):
+        rule = scripted_rule(cfg)
+        return ScriptedLabeler(rule) if load else None
     paths = labeler_paths(cfg)
+    if not load:
+        return None
     return Labeler(paths["*"]) if set(paths) == {"*"} else RoutedLabeler(paths)
 
 
@@ -229,14 +269,19 @@ _TRAIN_KEYS = ("observation", "action", "action_loc", "action_scale")
 
 def case_identity(cfg: DictConfig, spec: ScenarioSpec) -> dict[str, Any]:
     """What decides a case-generalization run's results: the stream, the case scenario, the learner
-    (:func:`mope.results.learner_identity`), the stream's dataset keys, ``case_generalization`` (but ``renders``), the labeler's
-    files (by sha256), the env and the seed."""
+    (:func:`mope.results.learner_identity`), the stream's dataset keys, ``case_generalization`` (but ``renders``, and
+    ``gap_acceptance`` unless the labeler is ``scripted``), the labeler's files (by sha256; the scripted labeler's
+    whole rule instead), the env and the seed."""
     cg = cfg.case_generalization
-    return {"stream": list(cfg.tasks.order), "scenario": spec.to_dict(), **learner_identity(cfg),
-            "datasets": dataset_keys(cfg, cfg.tasks.order),
-            "case_generalization": {k: v for k, v in to_container(cg).items() if k not in ("renders",)},
-            "labeler_sha256": {k: file_sha256(v) for k, v in labeler_paths(cfg).items()},
-            "env": to_container(cfg.env), "seed": int(cfg.seed)}
+    skip = ("renders",) if is_scripted(cfg) else ("renders", "gap_acceptance")
+    ident = {"stream": list(cfg.tasks.order), "scenario": spec.to_dict(), **learner_identity(cfg),
+             "datasets": dataset_keys(cfg, cfg.tasks.order),
+             "case_generalization": {k: v for k, v in to_container(cg).items() if k not in skip},
+             "labeler_sha256": {k: file_sha256(v) for k, v in labeler_paths(cfg).items()},
+             "env": to_container(cfg.env), "seed": int(cfg.seed)}
+    if is_scripted(cfg):
+        ident["labeler_rule"] = dataclasses.asdict(scripted_rule(cfg))
+    return ident
 
 
 @dataclass
@@ -258,7 +303,7 @@ class CaseRun:
     tasks: list[str]
     #: Where the aggregated datasets ``W_<k>.pt`` go.
     data_dir: Path
-    labeler: Labeler | RoutedLabeler
+    labeler: Labeler | RoutedLabeler | ScriptedLabeler
     start: int
     policy: Any
     method: Any
@@ -373,15 +418,17 @@ def improve(run: CaseRun, runner: EpisodeRunner, k: int) -> dict:
     cfg, cg, spec, c = run.cfg, run.cfg.case_generalization, run.spec, run.cfg.continual
     T = len(run.stream_tasks)
     seeds = probe_seeds(spec, int(cg.probe_episodes), int(cfg.seed), k)
+    # The scripted labeler labels online: its action in every state, computed in the simulator.
+    privileged = getattr(run.labeler, "privileged", None)
     run.method.begin_eval(run.policy)
     run.policy.eval()
     with seeded(cfg.seed, "eval", "probe", k):
         probes = runner.run(PolicyActor(run.policy, run.method), [(spec, s) for s in seeds], record_observations=True,
-                            split="train", progress=c.progress, desc=f"probe {spec.name} {k}")
+                            split="train", progress=c.progress, desc=f"probe {spec.name} {k}", privileged_label=privileged)
     run.policy.train()
     failures = [r for r in probes if is_failure(r)]
     driven = runner.run(run.labeler, [(spec, r.scenario_seed) for r in failures], record_observations=True,
-                        split="train", progress=c.progress, desc=f"labeler {spec.name} {k}")
+                        split="train", progress=c.progress, desc=f"labeler {spec.name} {k}", privileged_label=privileged)
     w = aggregate(failures, driven, run.labeler, cg.failure_window)
     data_info = {"trained": len(w) > 0, "probe_seeds": seeds, "probe_success": float(np.mean([r.success for r in probes])),
                  "failure_cases": len(failures),

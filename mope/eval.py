@@ -40,6 +40,7 @@ class EpisodeResult:
     route_completion: float
     observations: np.ndarray | None = None  # (length, obs_dim), when requested
     segments: list[str] | None = None  # the env's ``segment`` at each recorded observation, when requested
+    labels: np.ndarray | None = None  # (length, action_dim): the ``privileged_label`` at each step, when requested
     extra: dict = field(default_factory=dict)  # what the actor adds at end_episode (e.g. gate weights)
 
 
@@ -58,6 +59,9 @@ class Actor(Protocol):
     # Optional: ``observe_segment(slot, segment)``. An actor that defines it is told, before every
     # ``act``, the env's ``segment`` info (mope.envs.layout.SEGMENT_KEY) of the episode in ``slot``,
     # e.g. to route the state to the expert of that part of the route.
+    # Optional: ``observe_label(slot, label)``. With ``EpisodeRunner.run(privileged_label=...)`` an
+    # actor that defines it is told, before every ``act``, that label of the episode's current state
+    # (e.g. :class:`mope.experts.labelers.ScriptedLabeler` drives with it).
 
 
 class _EnvHolder:
@@ -74,9 +78,9 @@ class _EnvHolder:
 
     def __init__(self, backend: str, env_cfg: dict, fresh_env: bool = True):
         self.backend, self.env_cfg, self.fresh_env = backend, env_cfg, bool(fresh_env)
-        self.key, self.env = None, None
+        self.key, self.env, self.label_fn = None, None, None
 
-    def reset(self, spec: dict, scenario_seed: int, split: str = "eval"):
+    def reset(self, spec: dict, scenario_seed: int, split: str = "eval", label_fn=None):
         from mope.envs.factory import make_gym_env
 
         key = repr((split, sorted(spec.items())))
@@ -84,15 +88,23 @@ class _EnvHolder:
             self.close()
             self.env = make_gym_env(spec, backend=self.backend, split=split, env_cfg=self.env_cfg)
             self.key = key
+        self.label_fn = label_fn
         obs, info = self.env.reset(options={"scenario_seed": int(scenario_seed)})
-        return obs, _segment(info)
+        return obs, _segment(info), self._label()
+
+    def _label(self):
+        """``label_fn`` of the env's current state (None without one)."""
+        return None if self.label_fn is None else np.asarray(self.label_fn(self.env), dtype=np.float32)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         outcome = {k: bool(info[k]) for k in OUTCOME_KEYS}
         outcome["route_completion"] = float(info["route_completion"])
         outcome[SEGMENT_KEY] = _segment(info)
-        return obs, float(reward), bool(terminated or truncated), outcome
+        done = bool(terminated or truncated)
+        # The label of the next state; none after the last step (there is no next state to label).
+        outcome["label"] = None if done else self._label()
+        return obs, float(reward), done, outcome
 
     def close(self):
         if self.env is not None:
@@ -183,6 +195,10 @@ class EpisodeRunner:
         batch_actions: ask the actor for all running episodes' actions in one batch. Off by
             default: a batched forward pass rounds differently with the batch size (~1e-5 in the
             return), so results would depend on ``num_workers``; one call per episode does not.
+
+    A privileged label (``run(privileged_label=...)``) is computed in the worker, from the live
+    simulator, before every step: e.g. what MetaDrive's scripted driver would do in the state the actor
+    is in (:class:`mope.experts.labelers.ScriptedAction`), the online labels of DAgger.
     """
 
     def __init__(self, backend: str, env_cfg: dict | None = None, num_workers: int = 2, fresh_env: bool = True,
@@ -213,6 +229,7 @@ class EpisodeRunner:
         progress: bool = True,
         desc: str = "eval episodes",
         split: str = "eval",
+        privileged_label: Any = None,
     ) -> list[EpisodeResult]:
         """Plays one episode per ``(spec, scenario_seed)`` job and returns their results in job order.
 
@@ -225,6 +242,11 @@ class EpisodeRunner:
             desc: the bar's label.
             split: the seed range the episodes come from: ``eval`` (held-out, the default) or
                 ``train`` (data aggregation probes its failure cases on training seeds).
+            privileged_label: a picklable callable ``f(gym_env) -> action`` the worker applies to its
+                simulator in every state before the actor acts (None: no labels). Its values are kept as
+                each result's ``labels`` (one per step, whatever ``record_observations`` says) and told
+                to the actor's ``observe_label(slot, label)`` when it has one. It must not change the
+                simulator: the episodes are the same with it and without it.
         """
         from tqdm.auto import tqdm
 
@@ -243,24 +265,28 @@ class EpisodeRunner:
             held = getattr(workers[slot], "scenario", None)
             pick = next((k for k, job in enumerate(pending) if job[2] == held), 0)
             index, spec, name, seed = pending.pop(pick)
-            workers[slot].send(("reset", (spec, seed, split)))
+            workers[slot].send(("reset", (spec, seed, split, privileged_label)))
             workers[slot].scenario = name
-            state[slot] = dict(index=index, name=name, seed=seed, obs=None, segment=None, ret=0.0, steps=0,
-                               seen=[], segments=[])
+            state[slot] = dict(index=index, name=name, seed=seed, obs=None, segment=None, label=None, ret=0.0,
+                               steps=0, seen=[], segments=[], labels=[])
             actor.begin_episode(slot)
 
         try:
             for slot in range(len(workers)):
                 start(slot)
             for slot in list(state):
-                state[slot]["obs"], state[slot]["segment"] = workers[slot].recv()
+                state[slot]["obs"], state[slot]["segment"], state[slot]["label"] = workers[slot].recv()
             observe_segment = getattr(actor, "observe_segment", None)
+            observe_label = getattr(actor, "observe_label", None) if privileged_label is not None else None
             while state:
                 slots = sorted(state)
                 obs = np.stack([state[s]["obs"] for s in slots]).astype(np.float32)
                 if observe_segment is not None:
                     for s in slots:
                         observe_segment(s, state[s]["segment"])
+                if observe_label is not None:
+                    for s in slots:
+                        observe_label(s, state[s]["label"])
                 if self.batch_actions:
                     actions = np.asarray(actor.act(obs, slots), dtype=np.float32)
                 else:  # one row per call: a batched matmul rounds differently with the batch size
@@ -270,19 +296,22 @@ class EpisodeRunner:
                     if record_observations:
                         state[slot]["seen"].append(state[slot]["obs"])
                         state[slot]["segments"].append(state[slot]["segment"])
+                    if privileged_label is not None:
+                        state[slot]["labels"].append(state[slot]["label"])
                     workers[slot].send(("step", actions[k]))
                 restarted = []
                 for slot in slots:
                     ob, reward, done, outcome = workers[slot].recv()
                     ep = state[slot]
                     ep["obs"], ep["ret"], ep["steps"] = ob, ep["ret"] + reward, ep["steps"] + 1
-                    ep["segment"] = outcome[SEGMENT_KEY]
+                    ep["segment"], ep["label"] = outcome[SEGMENT_KEY], outcome["label"]
                     if done or (max_steps is not None and ep["steps"] >= max_steps):
                         result = EpisodeResult(
                             scenario=ep["name"], scenario_seed=ep["seed"], return_=ep["ret"], length=ep["steps"],
                             route_completion=outcome["route_completion"],
                             observations=np.stack(ep["seen"]) if record_observations else None,
                             segments=list(ep["segments"]) if record_observations else None,
+                            labels=np.stack(ep["labels"]) if privileged_label is not None else None,
                             **{k: outcome[k] for k in OUTCOME_KEYS},
                         )
                         if not done:
@@ -295,7 +324,7 @@ class EpisodeRunner:
                         if slot in state:
                             restarted.append(slot)
                 for slot in restarted:
-                    state[slot]["obs"], state[slot]["segment"] = workers[slot].recv()
+                    state[slot]["obs"], state[slot]["segment"], state[slot]["label"] = workers[slot].recv()
         except BaseException:
             self.close()  # workers may be mid-episode: never reuse them
             raise

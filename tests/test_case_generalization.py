@@ -9,10 +9,12 @@ import torch
 
 from mope.case_generalization import (check_config, is_failure, labeler_paths, load_aggregated, make_labeler,
                                       probe_seeds, run_case_generalization)
-from mope.config import ConfigError, compose
+from mope.config import ConfigError, compose, to_container
+from mope.envs.yielding import GapAcceptance
 from mope.envs.scenarios import scenario_from_config
 from mope.eval import EpisodeResult, EpisodeRunner
-from mope.experts.labelers import LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, aggregate
+from mope.experts.labelers import (LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, ScriptedAction,
+                                   ScriptedLabeler, aggregate)
 
 
 def _random_policy(path, seed):
@@ -279,6 +281,110 @@ def test_bad_segment_handover_names_the_key(handover, match):
     assert match in str(err.value)
 
 
+# ------------------------------------------------------------------- the scripted labeler (online labels)
+class _Steady:
+    """Drives straight on at a constant throttle (no traffic sense): an actor whose states the driver labels."""
+
+    def act(self, obs, slots):
+        return np.tile(np.array([0.05, 0.4], np.float32), (len(slots), 1))
+
+    def begin_episode(self, slot):
+        pass
+
+    def end_episode(self, slot, result):
+        pass
+
+
+@pytest.mark.parametrize("rule, outcome", [(None, "crash"), (GapAcceptance(), "success")])
+def test_the_scripted_labeler_drives_the_runners_episode_as_the_scorer_drives_it(rule, outcome):
+    """Held-out intersection episode 100100 (tests/test_yielding.py): the bare IDM driver crashes in the left turn, the
+    yielding one arrives. Driven through the runner with its online labels, the scripted labeler plays the very
+    episode the demos scorer plays, to the step."""
+    from mope.experts.demos import score_scripted_driver
+
+    cfg = compose(["env=metadrive", "scenario=intersection"])
+    spec = scenario_from_config(cfg)
+    (ref,) = score_scripted_driver(cfg, "scripted" if rule is None else "gap_acceptance", episodes=1, offset=100,
+                                   rule=rule)["per_episode"]
+    labeler = ScriptedLabeler(rule)
+    with EpisodeRunner("metadrive", num_workers=0) as runner:
+        (res,) = runner.run(labeler, [(spec, 100100)], record_observations=True, progress=False,
+                            privileged_label=labeler.privileged)
+    assert ref["outcome"] == outcome and (res.success, res.crash) == (outcome == "success", outcome == "crash")
+    assert res.length == ref["steps"] and res.labels.shape == (res.length, 2) == res.observations.shape[:1] + (2,)
+    with pytest.raises(RuntimeError, match="privileged_label"):  # without the labels it cannot drive
+        with EpisodeRunner("metadrive", num_workers=0) as runner:
+            runner.run(labeler, [(spec, 100100)], progress=False, max_steps=2)
+
+
+def test_online_labels_leave_the_episode_as_it_was_and_label_every_state_it_visits():
+    """The driver is asked in every state of another actor's episode: that episode stays the same to the bit, and the
+    first label is what the driver does in a fresh simulator at that seed's start."""
+    from mope.envs.factory import make_gym_env
+
+    spec = scenario_from_config(compose(["env=metadrive", "scenario=intersection"]))
+    label = ScriptedAction(GapAcceptance())
+    with EpisodeRunner("metadrive", num_workers=0) as runner:
+        (plain,) = runner.run(_Steady(), [(spec, 100003)], record_observations=True, progress=False, max_steps=50)
+        (labelled,) = runner.run(_Steady(), [(spec, 100003)], record_observations=True, progress=False, max_steps=50,
+                                 privileged_label=label)
+    assert plain.labels is None and labelled.labels.shape == (labelled.length, 2)
+    assert (plain.length, plain.return_) == (labelled.length, labelled.return_)
+    assert np.array_equal(plain.observations, labelled.observations)
+    assert np.all(np.abs(labelled.labels) <= 1) and np.ptp(labelled.labels[:, 0]) > 0  # it steers, not constant
+    env = make_gym_env(spec, backend="metadrive", split="eval")
+    try:
+        env.reset(options={"scenario_seed": 100003})
+        assert np.array_equal(label(env), labelled.labels[0])
+    finally:
+        env.close()
+
+
+def test_scripted_labels_are_the_recorded_actions_with_a_narrow_gaussian():
+    labeler = ScriptedLabeler(GapAcceptance())
+    rng = np.random.default_rng(2)
+    acts = np.array([[0.0, 1.0], [-0.3, 0.5], [1.0, -1.0]], np.float32)
+    fail = EpisodeResult("urban", 5, False, True, False, False, -1.0, 3, 0.2,
+                         observations=rng.random((3, 259), dtype=np.float32), labels=acts)
+    drive = EpisodeResult("urban", 5, True, False, False, False, 3.0, 2, 1.0,
+                          observations=rng.random((2, 259), dtype=np.float32), labels=acts[:2] * 0.5)
+    w = aggregate([fail], [drive], labeler)
+    assert torch.equal(w["action"], torch.as_tensor(np.concatenate([acts, acts[:2] * 0.5])))
+    assert torch.allclose(torch.tanh(w["action_loc"]), w["action"], atol=1e-4)
+    assert torch.all(w["action_scale"] == ScriptedLabeler.SCALE)
+    assert w["source"].tolist() == [POLICY_STATE] * 3 + [LABELER_STATE] * 2
+    assert torch.equal(aggregate([fail], [], labeler, window=2)["action"], torch.as_tensor(acts[-2:]))
+    with pytest.raises(ValueError, match="privileged_label"):
+        aggregate([EpisodeResult("urban", 5, False, True, False, False, 0.0, 3, 0.0, observations=fail.observations)],
+                  [], labeler)
+
+
+def test_the_scripted_labeler_config_its_rule_in_the_identity_and_bad_input_named(urban_labeler):
+    from mope.case_generalization import case_identity
+
+    base = ["+experiment=case_generalization", "env=metadrive", "case_generalization.labeler=scripted"]
+    cfg = compose(base)
+    check_config(cfg)
+    labeler = make_labeler(cfg)
+    assert isinstance(labeler, ScriptedLabeler) and labeler_paths(cfg) == {}
+    assert labeler.rule == GapAcceptance(**to_container(cfg.case_generalization.gap_acceptance))
+    assert labeler.rule.pursuit == 0.6 and labeler.rule.roundabout_path_width == 5.0  # session 41's rule
+    urban = scenario_from_config(cfg, "urban")
+    other = compose([*base, "++case_generalization.gap_acceptance.time_gap=2.5"])
+    assert case_identity(cfg, urban)["labeler_rule"]["time_gap"] == 2.0
+    assert case_identity(other, urban)["labeler_rule"]["time_gap"] == 2.5
+    # A SAC labeler's run does not depend on the (unused) rule.
+    sac = ["+experiment=case_generalization", f"case_generalization.labeler={urban_labeler}"]
+    assert case_identity(compose(sac), urban) == case_identity(
+        compose([*sac, "++case_generalization.gap_acceptance.time_gap=2.5"]), urban)
+    with pytest.raises(ConfigError, match="`case_generalization.labeler`.*highway"):
+        check_config(compose(["+experiment=case_generalization", "env=highway", "case_generalization.labeler=scripted"]))
+    with pytest.raises(ConfigError, match="`case_generalization.gap_acceptance.tme_gap`"):
+        check_config(compose([*base, "+case_generalization.gap_acceptance.tme_gap=2"]))
+    with pytest.raises(ConfigError, match="`case_generalization.gap_acceptance`.*time_gap"):
+        check_config(compose([*base, "++case_generalization.gap_acceptance.time_gap=0"]))
+
+
 def test_probe_seeds_come_from_urbans_train_range_never_its_eval_range():
     cfg = compose(["+experiment=case_generalization"])
     spec = scenario_from_config(cfg, "urban")
@@ -370,3 +476,38 @@ def untimed(iterations):
     timed = lambda k: k.endswith("seconds") or k == "samples_per_s"  # noqa: E731
     return [{**{k: v for k, v in it.items() if not timed(k)},
              "train_stats": {k: v for k, v in it.get("train_stats", {}).items() if not timed(k)}} for it in iterations]
+
+
+@pytest.mark.slow
+def test_the_scripted_labeler_labels_the_probes_failure_states_online_and_drives_their_seeds(tmp_path, random_experts):
+    """labeler=scripted end to end: W_1's policy rows are π_0's states on its failure seeds with the driver's action
+    in each (replayed here with the runner's online labels), its labeler rows the driver's own episodes there."""
+    from mope.results import load_checkpoint
+    from mope.stream_state import make_method, restore_policy
+    from mope.stream_steps import PolicyActor
+
+    cfg = tiny(tmp_path, random_experts, "scripted", "case_generalization.iterations=1")
+    res = run_case_generalization(cfg, tmp_path / "hydra")
+    it = res["iterations"][1]
+    assert res["complete"] and it["trained"] and it["failure_cases"] > 0
+    w = load_aggregated(tmp_path / "run" / "datasets" / "W_1.pt")
+    spec = scenario_from_config(cfg, "urban")
+    path = tmp_path / "run" / "checkpoints" / "iter_0.pt"
+    prev = load_checkpoint(path)
+    method = make_method(cfg)
+    method.load_state_dict(prev["method"])
+    policy = restore_policy(cfg, prev["policy"], path)
+    policy.eval()
+    labeler = make_labeler(cfg)
+    jobs = [(spec, s) for s in it["failure_seeds"]]
+    with EpisodeRunner("metadrive", num_workers=0) as runner:
+        seen = runner.run(PolicyActor(policy, method), jobs, record_observations=True, split="train", progress=False,
+                          privileged_label=labeler.privileged)
+        driven = runner.run(labeler, jobs, record_observations=True, split="train", progress=False,
+                            privileged_label=labeler.privileged)
+    for source, runs in ((POLICY_STATE, seen), (LABELER_STATE, driven)):
+        rows = w["source"] == source
+        assert torch.equal(w["observation"][rows], torch.as_tensor(np.concatenate([r.observations for r in runs])))
+        assert torch.equal(w["action"][rows], torch.as_tensor(np.concatenate([r.labels for r in runs])))
+    assert it["labeler_success"] == float(np.mean([r.success for r in driven]))
+    assert res["identity"]["labeler_rule"]["pursuit"] == 0.6

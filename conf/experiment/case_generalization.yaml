@@ -26,8 +26,15 @@ case_generalization:
   # experts/<backend>/<kind>/policy.pt of the stream's scenario kinds, each state routed to the expert of
   # its route segment (the env's `segment` info). A policy.pt path: one expert for every state (e.g.
   # runs/experts/${env.backend}/urban/policy.pt from `stage=expert scenario=urban`). A mapping
-  # {intersection: path, circular: path, roundabout: path}: route to those experts.
+  # {intersection: path, circular: path, roundabout: path}: route to those experts. `scripted` (MetaDrive only):
+  # the privileged scripted driver (IDM + pure pursuit) with the yielding rule below; it labels every state of the
+  # probe episodes online, from the live simulator (DAgger's labels), and drives the failure seeds itself.
   labeler: shipped
+  # labeler=scripted only: fields of the gap-acceptance rule (mope.envs.yielding.GapAcceptance). The default is
+  # session 41's rule "S41" (experts/README.md, "Session 41"): 0.76 of 100 on the paper protocol's urban, 0.68 of
+  # 50 on held-out urban (one reused simulator; the fresh-simulator rates are in the same section).
+  gap_acceptance: {stop_margin: 5, pursuit: 0.6, pursuit_min: 3, roundabout_speed: 5.5, lane_change_lookahead: 3,
+                   curve_compensation: 1, roundabout_decel: 1.5, alongside_guard: 2, roundabout_path_width: 5}
   # Fig. 7: iteration-0 failure cases rendered top-down before (π_0) and after (π_N); 0 disables.
   renders: 2
   # Simulator worker processes for evaluation, probes and the labeler's rollouts (0: in this process).

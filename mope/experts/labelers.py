@@ -4,8 +4,11 @@
 the benchmarks). A labeler gives dataset rows for states: :class:`Labeler` with one expert,
 :class:`RoutedLabeler` with the expert of each state's route segment (the case-generalization
 labeler, which ``stage=expert_eval expert_eval.policy=routed`` also evaluates); both also drive as
-an :class:`~mope.eval.Actor`. :func:`shipped_paths` finds the shipped experts of the scenario kinds.
-:func:`aggregate` labels the states of episodes into a dataset (case generalization's W_k).
+an :class:`~mope.eval.Actor`. :class:`ScriptedLabeler` is the backend's privileged scripted driver
+with a gap-acceptance rule (MetaDrive): its labels are computed online, in the simulator, at every
+state the policy visits (:class:`ScriptedAction`, DAgger's labels), not from the observation
+afterwards. :func:`shipped_paths` finds the shipped experts of the scenario kinds. :func:`aggregate`
+labels the states of episodes into a dataset (case generalization's W_k).
 
 A library module: the stages that use it (:mod:`mope.case_generalization`,
 :mod:`mope.experts.evaluate`) import it, never the other way round.
@@ -23,6 +26,7 @@ from torch import nn
 
 from mope.config import ConfigError
 from mope.envs.scenarios import KINDS
+from mope.envs.yielding import GapAcceptance
 from mope.eval import EpisodeResult
 from mope.experts.checkpoint import load_policy
 
@@ -133,6 +137,84 @@ class RoutedLabeler:
         """Nothing to record."""
 
 
+class ScriptedAction:
+    """What the backend's scripted driver would do in the simulator's current state, with ``rule``:
+    ``env.unwrapped.scripted_action(gap_acceptance=rule)``. Picklable, so that an evaluation worker
+    computes it where the simulator lives (``EpisodeRunner.run(privileged_label=...)``).
+
+    The driver reads the live simulator (every vehicle's route, the ego's navigation) and keeps a
+    little state of its own per episode (MetaDrive's IDM lane-change timer and PID integrators), built
+    at its first call of the episode; it does not move the simulator, so asking it in every state of
+    another actor's episode leaves that episode as it was (``tests/test_case_generalization.py``).
+    """
+
+    def __init__(self, rule: GapAcceptance | None):
+        self.rule = rule
+
+    def __call__(self, env) -> np.ndarray:
+        return np.asarray(env.unwrapped.scripted_action(gap_acceptance=self.rule), dtype=np.float32)
+
+
+class ScriptedLabeler:
+    """The privileged scripted driver as case generalization's labeler
+    (``case_generalization.labeler=scripted``, its rule in ``case_generalization.gap_acceptance``).
+
+    Unlike the SAC labelers it cannot label an observation after the fact: it needs the simulator. So
+    the runner computes its action online (:attr:`privileged`) at every state of the policy's probe
+    episodes (the labels of the failure states, as DAgger takes them) and of its own drives on the
+    failure seeds, where, as an :class:`~mope.eval.Actor`, it drives with exactly those labels.
+
+    A deterministic driver has no Gaussian: :meth:`label` stores ``action_loc = atanh(action)``
+    (the action clipped to ±(1 − 1e-4)) and a constant ``action_scale`` of :attr:`SCALE`, so the
+    ``kl`` imitation loss sees a narrow Gaussian around the label (``mse``, the default, reads
+    ``action`` only).
+
+    Args:
+        rule: the gap-acceptance rule the driver yields by (None: the bare IDM + PID driver).
+    """
+
+    #: ``action_scale`` of every scripted label.
+    SCALE = 0.05
+
+    def __init__(self, rule: GapAcceptance | None):
+        self.rule = rule
+        self.privileged = ScriptedAction(rule)
+        self._label: dict[int, np.ndarray | None] = {}
+
+    @torch.no_grad()
+    def label(self, observations: torch.Tensor, segments: Sequence[str | None] | None = None,
+              actions: np.ndarray | torch.Tensor | None = None) -> TensorDict:
+        """The dataset rows of ``observations`` with the driver's ``actions`` recorded in those states
+        (``EpisodeResult.labels``); ``segments`` is ignored."""
+        obs = torch.as_tensor(observations, dtype=torch.float32)
+        if actions is None or len(actions) != len(obs):
+            raise ValueError(f"the scripted labeler labels states online: give the {len(obs)} actions the runner "
+                             f"recorded (got {None if actions is None else len(actions)})")
+        act = torch.as_tensor(np.asarray(actions), dtype=torch.float32).clamp(-1.0, 1.0)
+        loc = torch.atanh(act.clamp(-1.0 + 1e-4, 1.0 - 1e-4))
+        return TensorDict(observation=obs, action=act, action_loc=loc, action_scale=torch.full_like(act, self.SCALE),
+                          batch_size=[len(obs)])
+
+    def observe_label(self, slot: int, label: np.ndarray | None) -> None:
+        """The driver's action in ``slot``'s current state (the runner computes it in the worker)."""
+        self._label[slot] = label
+
+    def act(self, obs: np.ndarray, slots: Sequence[int]) -> np.ndarray:
+        """Each slot's driver action, as :meth:`observe_label` was told it for this state."""
+        missing = [s for s in slots if self._label.get(s) is None]
+        if missing:
+            raise RuntimeError("ScriptedLabeler drives with the runner's privileged labels: pass "
+                               "privileged_label=labeler.privileged to EpisodeRunner.run")
+        return np.stack([self._label[s] for s in slots]).astype(np.float32)
+
+    def begin_episode(self, slot: int) -> None:
+        """Forgets ``slot``'s last label."""
+        self._label.pop(slot, None)
+
+    def end_episode(self, slot: int, result: EpisodeResult) -> None:
+        """Nothing to record."""
+
+
 def shipped_paths(backend: str, kinds: Iterable[str], key: str) -> dict[str, str]:
     """The shipped experts of ``kinds``.
 
@@ -164,8 +246,8 @@ def segment_code(segment: str | None) -> int:
     return KINDS.index(segment) if segment in KINDS else -1
 
 
-def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeResult], labeler: Labeler | RoutedLabeler,
-              window: int | None = None) -> TensorDict:
+def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeResult],
+              labeler: Labeler | RoutedLabeler | ScriptedLabeler, window: int | None = None) -> TensorDict:
     """W_k of case generalization: the labelled states of the policy's failure episodes and of the labeler's own episodes on
     the same seeds, with each row's ``seed``, ``source`` (:data:`POLICY_STATE` / :data:`LABELER_STATE`)
     and ``segment`` (:func:`segment_code`: which kind's expert a routed labeler used).
@@ -174,7 +256,8 @@ def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeR
         failures: the policy's failure episodes (``record_observations=True``; a routed labeler
             also reads their ``segments``).
         labeler_runs: the labeler's episodes on the failure seeds (``record_observations=True``).
-        labeler: labels every state.
+        labeler: labels every state (a :class:`ScriptedLabeler` with the ``labels`` the runner recorded in
+            those episodes).
         window: keep only the last ``window`` states of each failure episode (``None``: all).
 
     Returns:
@@ -186,7 +269,13 @@ def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeR
         for r in runs:
             keep = slice(None) if (window is None or source == LABELER_STATE) else slice(-window, None)
             obs, segs = r.observations[keep], (None if r.segments is None else r.segments[keep])
-            td = labeler.label(torch.as_tensor(np.asarray(obs)), segs)
+            if isinstance(labeler, ScriptedLabeler):
+                if r.labels is None:
+                    raise ValueError(f"episode {r.scenario_seed} has no recorded labels for the scripted labeler: run it "
+                                     "with privileged_label=labeler.privileged")
+                td = labeler.label(torch.as_tensor(np.asarray(obs)), segs, r.labels[keep])
+            else:
+                td = labeler.label(torch.as_tensor(np.asarray(obs)), segs)
             td.set("seed", torch.full((len(td),), r.scenario_seed, dtype=torch.int64))
             td.set("source", torch.full((len(td),), source, dtype=torch.int64))
             td.set("segment", torch.as_tensor([segment_code(x) for x in segs] if segs is not None else [-1] * len(td),
