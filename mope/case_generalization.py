@@ -173,7 +173,7 @@ def labeler_paths(cfg: DictConfig) -> dict[str, str]:
     """
     value = cfg.case_generalization.labeler
     key = "case_generalization.labeler"
-    if isinstance(value, str) and value == SCRIPTED:
+    if is_scripted(cfg):
         return {}
     if OmegaConf.is_dict(value) or isinstance(value, dict):
         paths = {str(k): str(v) for k, v in dict(value).items()}

@@ -570,17 +570,22 @@ def _scripted_driver(vehicle, seed: int, rule: GapAcceptance | None):
     return Driver(vehicle, random_seed=seed)
 
 
+def _roundabout_node(node) -> bool:
+    """Whether a road node belongs to a roundabout block."""
+    return _BLOCK_KINDS.get(_route_block_of_node(node)[-1:]) == "roundabout"
+
+
 def _roundabout_road(index) -> bool:
     """Whether a lane index's road touches a roundabout block (its ring, or the entry / exit roads that end or start
     there)."""
-    return index is not None and any(_BLOCK_KINDS.get(_route_block_of_node(n)[-1:]) == "roundabout" for n in index[:2])
+    return index is not None and any(_roundabout_node(n) for n in index[:2])
 
 
 def _entering_roundabout(vehicle) -> bool:
     """Whether ``vehicle`` is on the road before a roundabout on its route or on an entry road, not yet on the ring."""
     index = vehicle.lane_index
     if _roundabout_road(index):
-        return not all(_BLOCK_KINDS.get(_route_block_of_node(n)[-1:]) == "roundabout" for n in index[:2])
+        return not all(_roundabout_node(n) for n in index[:2])
     return any(_roundabout_road(x.index) for x in vehicle.navigation.next_ref_lanes or [])
 
 
