@@ -281,3 +281,50 @@ def test_the_scorer_rebuilds_the_simulator_for_every_episode_so_an_episode_depen
     assert second == alone and alone["seed"] == 100022
     reused = score_scripted_driver(cfg, "gap_acceptance", episodes=2, offset=21, rule=rule, fresh_env=False)["per_episode"][1]
     assert reused["seed"] == 100022 and reused["route_completion"] != alone["route_completion"]
+
+
+def test_keeping_right_at_the_roundabout_turns_session_41s_entry_crash_into_an_arrival():
+    """Urban under protocol=paper, held-out episode 100002: S41's driver enters the roundabout in the inner lane and is
+    hit there by traffic leaving the ring, which runs wide over the centre line (experts/README.md, "Session 43").
+    With ``roundabout_right_lane`` the ego changes to the outer lane before the roundabout, keeps to it through the
+    entry and the ring, and arrives."""
+    from mope.config import compose
+    from mope.envs.factory import make_gym_env
+    from mope.envs.metadrive_backend import _roundabout_node
+    from mope.envs.scenarios import scenario_from_config
+    from mope.experts.demos import score_scripted_driver
+
+    cfg = compose(["env=metadrive", "scenario=urban", "protocol=paper"])
+    old = score_scripted_driver(cfg, "gap_acceptance", episodes=1, offset=2, rule=GapAcceptance(**_S41))
+    (ep,) = old["per_episode"]
+    assert (ep["seed"], ep["outcome"]) == (100002, "crash")
+    assert 0.55 < ep["route_completion"] < 0.65  # at the roundabout's entry
+
+    rule = GapAcceptance(**_S41, roundabout_right_lane=1.0)
+    env_cfg = dict(cfg.env)
+    backend = env_cfg.pop("backend")
+    env = make_gym_env(scenario_from_config(cfg), backend=backend, split="eval", env_cfg=env_cfg)
+    try:
+        env.reset(seed=100002, options={"scenario_seed": 100002})
+        entry_lanes = []  # (lane index, number of lanes of its road) on each step on a roundabout's entry road
+        while True:
+            ego = env.unwrapped._env.agent
+            index = ego.lane_index
+            if not _roundabout_node(index[0]) and _roundabout_node(index[1]):
+                entry_lanes.append((index[2], len(ego.navigation.current_ref_lanes)))
+            _, _, terminated, truncated, info = env.step(env.unwrapped.scripted_action(gap_acceptance=rule))
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    assert info["success"]
+    assert len(entry_lanes) > 10
+    assert all(k == n - 1 for k, n in entry_lanes), entry_lanes  # the outer lane all the way in
+
+
+def test_roundabout_right_lane_is_checked_and_off_by_default():
+    from mope.config import ConfigError
+
+    assert GapAcceptance().roundabout_right_lane == 0.0
+    with pytest.raises(ConfigError, match=r"gap_acceptance`.*roundabout_right_lane must be >= 0"):
+        GapAcceptance.from_config({"roundabout_right_lane": -1})

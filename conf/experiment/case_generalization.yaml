@@ -31,10 +31,12 @@ case_generalization:
   # probe episodes online, from the live simulator (DAgger's labels), and drives the failure seeds itself.
   labeler: shipped
   # labeler=scripted only: fields of the gap-acceptance rule (mope.envs.yielding.GapAcceptance). The default is
-  # session 41's rule "S41" (experts/README.md, "Session 41"): 0.76 of 100 on the paper protocol's urban, 0.68 of
-  # 50 on held-out urban (one reused simulator; the fresh-simulator rates are in the same section).
+  # session 43's rule "S43" (experts/README.md, "Session 43"): session 41's "S41" + keeping to the outer lane at
+  # roundabouts + 5.5 m/s on junction turns. Fresh simulator per episode: 0.91 of 100 on the paper protocol's urban
+  # (seeds 100050-100149; S41 0.79 on the same), 0.82 of 50 on held-out urban (S41 0.66).
   gap_acceptance: {stop_margin: 5, pursuit: 0.6, pursuit_min: 3, roundabout_speed: 5.5, lane_change_lookahead: 3,
-                   curve_compensation: 1, roundabout_decel: 1.5, alongside_guard: 2, roundabout_path_width: 5}
+                   curve_compensation: 1, roundabout_decel: 1.5, alongside_guard: 2, roundabout_path_width: 5,
+                   roundabout_right_lane: 1, turn_speed: 5.5}
   # Fig. 7: iteration-0 failure cases rendered top-down before (π_0) and after (π_N); 0 disables.
   renders: 2
   # Simulator worker processes for evaluation, probes and the labeler's rollouts (0: in this process).

@@ -522,7 +522,8 @@ def _scripted_driver(vehicle, seed: int, rule: GapAcceptance | None):
     from metadrive.policy.idm_policy import IDMPolicy
     from metadrive.utils.math import wrap_to_pi
 
-    if rule is None or (rule.pursuit <= 0 and rule.roundabout_speed <= 0 and rule.alongside_guard <= 0):
+    if rule is None or (rule.pursuit <= 0 and rule.roundabout_speed <= 0 and rule.alongside_guard <= 0
+                        and rule.roundabout_right_lane <= 0):
         return IDMPolicy(vehicle, random_seed=seed)
 
     class Driver(IDMPolicy):
@@ -544,6 +545,26 @@ def _scripted_driver(vehicle, seed: int, rule: GapAcceptance | None):
             wheelbase = float(ego.FRONT_WHEELBASE + ego.REAR_WHEELBASE)
             delta = math.atan2(2.0 * wheelbase * math.sin(alpha), max(float(np.linalg.norm(d)), 1e-3))
             return float(np.clip(delta / math.radians(ego.max_steering), -1.0, 1.0))
+
+        def lane_change_policy(self, all_objects):
+            ego = self.control_object
+            lanes = list(ego.navigation.current_ref_lanes or [])
+            following = list(ego.navigation.next_ref_lanes or [])
+            if (rule.roundabout_right_lane <= 0 or self.routing_target_lane not in lanes
+                    or (following and len(following) < len(lanes))  # the IDM's own lane choice for a lane drop
+                    or not (_roundabout_road(ego.lane_index) or any(_roundabout_road(x.index) for x in following))):
+                return super().lane_change_policy(all_objects)
+            # on and before a roundabout: keep right (see GapAcceptance.roundabout_right_lane)
+            from metadrive.policy.idm_policy import FrontBackObjects
+
+            around = FrontBackObjects.get_find_front_back_objs(all_objects, self.routing_target_lane, ego.position,
+                                                               self.MAX_LONG_DIST, lanes)
+            self.target_speed = self.NORMAL_SPEED
+            k = lanes.index(self.routing_target_lane)
+            if (k + 1 < len(lanes) and around.right_back_min_distance() >= self.SAFE_LANE_CHANGE_DISTANCE
+                    and around.right_front_min_distance() >= 5):
+                return around.right_front_object(), around.right_front_min_distance(), lanes[k + 1]
+            return around.front_object(), around.front_min_distance(), self.routing_target_lane
 
         def acceleration(self, front_obj, dist_to_front) -> float:
             ego = self.control_object

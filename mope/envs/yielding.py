@@ -28,8 +28,11 @@ from mope.config import ConfigError
 _SESSION_41 = ("lane_change_lookahead", "curve_compensation", "roundabout_decel", "alongside_guard",
                "roundabout_path_width")
 
+#: The MetaDrive-only option added in session 43 (see :class:`GapAcceptance`).
+_SESSION_43 = ("roundabout_right_lane",)
+
 #: Options only MetaDrive's scripted driver has; highway-env's driver refuses them.
-METADRIVE_ONLY = ("pursuit", "roundabout_speed", *_SESSION_41)
+METADRIVE_ONLY = ("pursuit", "roundabout_speed", *_SESSION_41, *_SESSION_43)
 
 
 @dataclass(frozen=True)
@@ -91,6 +94,11 @@ class GapAcceptance:
     # ``path_width`` (m) for conflicts while the ego enters a roundabout (on the road before it or its entry road);
     # traffic leaving and circling the ring passes wider of its lanes' centre lines than ``path_width``. 0: path_width.
     roundabout_path_width: float = 0.0
+    # Session 43 (experts/README.md, "Session 43"), MetaDrive only. > 0: on the road before a roundabout and on its
+    # roads, the IDM changes lanes only to the right (when MetaDrive's IDM deems the change safe) and never overtakes
+    # to the left, so that the ego enters and circles in the outer lane. In the traces of S41's failures, traffic that
+    # left the ring ran wide over the centre line into the entry's inner lane, where the ego was. 0: off.
+    roundabout_right_lane: float = 0.0
 
     def __post_init__(self):
         for name in ("path_width", "time_gap", "go_speed", "go_accel", "look_ahead", "horizon", "radius", "stop_decel",
@@ -99,7 +107,7 @@ class GapAcceptance:
                 raise ValueError(f"GapAcceptance.{name} must be > 0, got {getattr(self, name)}")
         if not self.stop_margin >= 0:
             raise ValueError(f"GapAcceptance.stop_margin must be >= 0 (0: off), got {self.stop_margin}")
-        for name in ("turn_speed", "pursuit", "roundabout_speed", *_SESSION_41):
+        for name in ("turn_speed", "pursuit", "roundabout_speed", *_SESSION_41, *_SESSION_43):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"GapAcceptance.{name} must be >= 0 (0: off), got {getattr(self, name)}")
         for name, needs in (("lane_change_lookahead", "pursuit"), ("curve_compensation", "pursuit"),
