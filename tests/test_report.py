@@ -215,6 +215,40 @@ def test_fig4_from_iterations(tmp_path):
     assert not any("Fig. 4 skipped" in n for n in rep.notes)
 
 
+
+def test_fig7_from_the_renders_in_a_run_folder(tmp_path):
+    """A case-generalization run folder with fig7/ renders gets a Fig. 7 panel (π_0 and π_N side by side, the
+    outcomes at the failure step in the titles); a run whose renders are missing gets none, and says so."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mope.report.figures import render_outcome
+
+    cases = [{"seed": s, "failure_step": 140 + s, "before": {"out_of_road": True}, "after": {}} for s in (1, 20)]
+    base = {"format": "mope-casegen-v1", "method": "mope", "backend": "metadrive", "experiment": "case_generalization",
+            "iterations": [{"iteration": k, "success": 0.2 * k} for k in range(4)], "renders": cases}
+    write(tmp_path / "seed=0", {**base, "seed": 0})
+    rng = np.random.default_rng(0)
+    (tmp_path / "seed=0" / "fig7").mkdir()
+    for case in cases:
+        for when in ("before", "after"):
+            plt.imsave(tmp_path / "seed=0" / "fig7" / f"seed={case['seed']}_{when}.png", rng.random((40, 40, 3)))
+    rep = make_report(tmp_path)
+    fig = tmp_path / "report" / "fig7_case_generalization_metadrive_mope_seed=0.png"
+    assert fig in rep.files and fig.stat().st_size > 5000
+    assert "fig7_case_generalization_metadrive_mope_seed=0.png" in (tmp_path / "report" / "report.md").read_text()
+    assert render_outcome(cases[0]["before"], 141) == "out of road at step 141"
+    assert render_outcome(cases[0]["after"], 141) == "still driving at step 141"
+
+    (tmp_path / "seed=0" / "fig7" / "seed=20_after.png").unlink()  # one case incomplete: the other is drawn
+    write(tmp_path / "seed=1", {**base, "seed": 1})  # renders listed, no PNGs
+    rep = make_report(tmp_path)
+    assert fig in rep.files
+    assert not (tmp_path / "report" / "fig7_case_generalization_metadrive_mope_seed=1.png").exists()
+
+
 # ------------------------------------------------------------------------------- the configs
 def sweep_jobs(*args: str) -> list[list[str]]:
     """The jobs `python train.py -m <args>` launches, expanded as Hydra's basic sweeper does (nothing runs)."""

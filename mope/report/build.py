@@ -15,11 +15,11 @@ from mope.io import atomic_write_text
 from mope.plotting import write_png
 from mope.report.ceiling import ceiling_markdown
 from mope.report.cost import cost_csv_rows, cost_markdown, cost_records
-from mope.report.figures import (DPI, plot_final_success, plot_gates, plot_iterations, plot_mope_vs_pen,
-                                 plot_success_matrices)
+from mope.report.figures import (DPI, fig7_cases, plot_fig7, plot_final_success, plot_gates, plot_iterations,
+                                 plot_mope_vs_pen, plot_success_matrices)
 from mope.report.gates import bandit_head_records, bandit_markdown, gate_records, routing_markdown
 from mope.report.reproduce import Reproduction, compare, reproductions_csv_rows, reproductions_markdown
-from mope.report.runs import Collection, Run, as_folders, find_runs, group_by_setting, scenarios_of
+from mope.report.runs import Collection, Run, as_folders, find_runs, group_by_setting, method_rank, scenarios_of
 from mope.report.stats import Row, iteration_stats, table_rows
 from mope.report.tables import (PAPER_SCENARIOS, csv_text, episode_pairs, episode_pairs_markdown, forgetting_markdown,
                                 is_mope_label,
@@ -219,7 +219,24 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
         md += [f"## Fig. 4: case generalization ({experiment} · {backend})", "", f"![Fig. 4]({fname})", ""]
     if not by_exp:
         notes.append("Fig. 4 skipped: no run has an `iterations` list (case-generalization runs)")
-    notes.append("Fig. 7 (failure renders) is not produced by the report")
+    rendered = 0
+    for (experiment, backend), runs in sorted(by_exp.items()):
+        for run in sorted(runs, key=lambda r: (method_rank(r.method), str(r.seed))):
+            if not fig7_cases(run):
+                continue
+            if not rendered:
+                md += ["## Fig. 7: failure cases before and after", "",
+                       "Each run's iteration-0 failure cases (`case_generalization.renders` of them), top-down at the "
+                       "step where π_0's episode ended: π_0 on the left, the last iteration's policy on the right "
+                       "(the same held-out seed, played again).", ""]
+            fname = f"fig7_{slug(experiment, backend, run.method, f'seed={run.seed}')}.png"
+            files.append(write_png(out / fname, plot_fig7(run, f"{experiment} · {backend} · {run.method}, seed "
+                                                               f"{run.seed}"), dpi=DPI))
+            md += [f"### {run.method}, seed {run.seed} ({experiment} · {backend})", "", f"![Fig. 7]({fname})", ""]
+            rendered += 1
+    if by_exp and not rendered:
+        notes.append("Fig. 7 skipped: no case-generalization run folder holds its renders (fig7/, written when "
+                     "case_generalization.renders > 0; archived records carry none)")
 
     if not found.finished:
         notes.insert(0, "No finished run: Table 1 and Figs. 3, 5, 6 are empty")

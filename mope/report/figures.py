@@ -10,6 +10,7 @@ Each ``plot_*`` returns a figure and writes nothing; :func:`mope.report.build.ma
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -156,3 +157,46 @@ def plot_iterations(runs: Sequence[Run], title: str, confidence: float = 0.95):
     ax.set_title(f"Fig. 4: success per case-generalization iteration\n{title}", fontsize=9)
     return fig
 
+
+
+#: The outcome flags of a Fig. 7 render, in the order they are named.
+_RENDER_OUTCOMES = ("success", "crash", "out_of_road", "timeout")
+
+
+def render_outcome(outcome: dict | None, step: int) -> str:
+    """How a Fig. 7 frame's episode stood at ``step``: the flags that had ended it there, or "still driving"."""
+    ended = [k.replace("_", " ") for k in _RENDER_OUTCOMES if (outcome or {}).get(k)]
+    return f"{' + '.join(ended) if ended else 'still driving'} at step {step}"
+
+
+def fig7_cases(run: Run) -> list[tuple[dict, Path, Path]]:
+    """The Fig. 7 cases of a case-generalization run whose folder holds its renders: ``(case, before.png,
+    after.png)`` for each case of its ``renders`` list whose two PNGs are in the run's ``fig7/`` folder."""
+    folder = Path(run.path).parent / "fig7"
+    cases = []
+    for case in run.data.get("renders") or []:
+        pair = tuple(folder / f"seed={case.get('seed')}_{when}.png" for when in ("before", "after"))
+        if all(p.is_file() for p in pair):
+            cases.append((case, *pair))
+    return cases
+
+
+def plot_fig7(run: Run, title: str):
+    """Fig. 7: each iteration-0 failure case of one run, top-down, under π_0 (left) and π_N (right) at the step
+    where π_0's episode ended."""
+    from matplotlib.image import imread
+
+    cases = fig7_cases(run)
+    if not cases:
+        raise ValueError(f"{run.path}: no Fig. 7 renders next to it (fig7/seed=<s>_before.png / _after.png)")
+    last = max((int(it.get("iteration", 0)) for it in run.data.get("iterations") or []), default=0)
+    fig = figure(6.0, 3.1 * len(cases))
+    axes = fig.subplots(len(cases), 2, squeeze=False)
+    for row, (case, before, after) in zip(axes, cases):
+        step = int(case.get("failure_step", 0))
+        for ax, png, who, when in ((row[0], before, "π_0", "before"), (row[1], after, f"π_{last}", "after")):
+            ax.imshow(imread(png))
+            ax.set_axis_off()
+            ax.set_title(f"seed {case.get('seed')}, {who}: {render_outcome(case.get(when), step)}", fontsize=8)
+    fig.suptitle(f"Fig. 7: failure cases before and after case generalization\n{title}", fontsize=9)
+    return fig
