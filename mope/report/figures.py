@@ -15,6 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
+from mope.envs.layout import OUTCOME_KEYS
 from mope.plotting import colors, figure, label_axes
 from mope.report.gates import gate_phases
 from mope.report.runs import Run
@@ -158,14 +159,9 @@ def plot_iterations(runs: Sequence[Run], title: str, confidence: float = 0.95):
     return fig
 
 
-
-#: The outcome flags of a Fig. 7 render, in the order they are named.
-_RENDER_OUTCOMES = ("success", "crash", "out_of_road", "timeout")
-
-
 def render_outcome(outcome: dict | None, step: int) -> str:
     """How a Fig. 7 frame's episode stood at ``step``: the flags that had ended it there, or "still driving"."""
-    ended = [k.replace("_", " ") for k in _RENDER_OUTCOMES if (outcome or {}).get(k)]
+    ended = [k.replace("_", " ") for k in OUTCOME_KEYS if (outcome or {}).get(k)]
     return f"{' + '.join(ended) if ended else 'still driving'} at step {step}"
 
 
