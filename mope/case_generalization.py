@@ -29,8 +29,8 @@ it is on (the env's ``segment`` info: highway-env's urban seed is one layout, Me
 is three blocks and the segment is the block the ego drives on or towards). A single policy.pt path
 instead labels every state with one expert, e.g. one trained on urban itself
 (``python train.py stage=expert scenario=urban``); a mapping ``{kind: policy.pt}`` routes to other experts.
-``scripted`` (MetaDrive) is the privileged scripted driver with the gap-acceptance rule of
-``case_generalization.gap_acceptance`` (:class:`~mope.experts.labelers.ScriptedLabeler`): it needs the
+``scripted`` (MetaDrive, highway-env) is the backend's privileged scripted driver with the gap-acceptance rule of
+``case_generalization.gap_acceptance.<backend>`` (:class:`~mope.experts.labelers.ScriptedLabeler`): it needs the
 live simulator, so its labels are taken online, in every state of the probe episodes (the runner's
 ``privileged_label``), and it drives the failure seeds with the same labels.
 
@@ -130,7 +130,7 @@ def check_config(cfg: DictConfig) -> None:
 #: ``case_generalization.labeler`` for the privileged scripted driver.
 SCRIPTED = "scripted"
 #: The backends whose scripted driver takes a gap-acceptance rule (``env.unwrapped.scripted_action(gap_acceptance=...)``).
-SCRIPTED_BACKENDS = ("metadrive",)
+SCRIPTED_BACKENDS = ("metadrive", "highway")
 
 
 def is_scripted(cfg: DictConfig) -> bool:
@@ -140,15 +140,39 @@ def is_scripted(cfg: DictConfig) -> bool:
 
 
 def scripted_rule(cfg: DictConfig) -> GapAcceptance:
-    """The scripted labeler's rule, ``case_generalization.gap_acceptance`` (fields of
+    """The scripted labeler's rule, ``case_generalization.gap_acceptance.<env.backend>`` (fields of
     :class:`~mope.envs.yielding.GapAcceptance`); raises :class:`ConfigError` naming the key on a bad
-    field, or on a backend whose scripted driver takes no rule."""
+    field, on a missing entry for the backend, or on a backend whose scripted driver takes no rule."""
     backend = cfg.env.backend
     if backend not in SCRIPTED_BACKENDS:
         raise ConfigError(f"config key `case_generalization.labeler`: `{SCRIPTED}` is the privileged scripted driver with a "
                           f"gap-acceptance rule, which the {backend} backend does not have (only {list(SCRIPTED_BACKENDS)}); "
                           "use `shipped`, a policy.pt path or a mapping {segment kind: policy.pt}")
-    return GapAcceptance.from_config(cfg.case_generalization.get("gap_acceptance"), "case_generalization.gap_acceptance")
+    return GapAcceptance.from_config(scripted_rule_fields(cfg), f"case_generalization.gap_acceptance.{backend}")
+
+
+def scripted_rule_fields(cfg: DictConfig) -> dict[str, Any]:
+    """The fields ``case_generalization.gap_acceptance`` sets for ``env.backend``'s driver (the rest keep
+    :class:`~mope.envs.yielding.GapAcceptance`'s defaults).
+
+    Raises:
+        ConfigError: naming the key when the entry is missing or the rule is given flat (a field name at the top).
+    """
+    rules = to_container(cfg.case_generalization.get("gap_acceptance") or {})
+    backend = cfg.env.backend
+    flat = sorted(k for k in rules if k not in SCRIPTED_BACKENDS)
+    if flat:
+        raise ConfigError(f"config key `case_generalization.gap_acceptance`: it holds one rule per backend "
+                          f"({' / '.join(SCRIPTED_BACKENDS)}), not fields ({', '.join(flat)}); write "
+                          f"`case_generalization.gap_acceptance.{backend}.{flat[0]}=...`")
+    if backend not in rules:
+        raise ConfigError(f"config key `case_generalization.gap_acceptance.{backend}` is missing: give the {backend} "
+                          "driver's rule (`{}` for the defaults of mope.envs.yielding.GapAcceptance)")
+    fields = rules[backend]
+    if fields is not None and not isinstance(fields, dict):
+        raise ConfigError(f"config key `case_generalization.gap_acceptance.{backend}`: give a mapping of "
+                          f"GapAcceptance fields (got {fields!r})")
+    return dict(fields or {})
 
 
 def probe_seeds(spec: ScenarioSpec, n: int, seed: int, iteration: int) -> list[int]:
@@ -270,13 +294,16 @@ _TRAIN_KEYS = ("observation", "action", "action_loc", "action_scale")
 def case_identity(cfg: DictConfig, spec: ScenarioSpec) -> dict[str, Any]:
     """What decides a case-generalization run's results: the stream, the case scenario, the learner
     (:func:`mope.results.learner_identity`), the stream's dataset keys, ``case_generalization`` (but ``renders``, and
-    ``gap_acceptance`` unless the labeler is ``scripted``), the labeler's files (by sha256; the scripted labeler's
+    ``gap_acceptance`` unless the labeler is ``scripted``, then its backend's entry only), the labeler's files (by sha256; the scripted labeler's
     whole rule instead), the env and the seed."""
     cg = cfg.case_generalization
     skip = ("renders",) if is_scripted(cfg) else ("renders", "gap_acceptance")
+    case = {k: v for k, v in to_container(cg).items() if k not in skip}
+    if is_scripted(cfg):  # the backend's rule only (another backend's entry decides nothing here)
+        case["gap_acceptance"] = scripted_rule_fields(cfg)
     ident = {"stream": list(cfg.tasks.order), "scenario": spec.to_dict(), **learner_identity(cfg),
              "datasets": dataset_keys(cfg, cfg.tasks.order),
-             "case_generalization": {k: v for k, v in to_container(cg).items() if k not in skip},
+             "case_generalization": case,
              "labeler_sha256": {k: file_sha256(v) for k, v in labeler_paths(cfg).items()},
              "env": to_container(cfg.env), "seed": int(cfg.seed)}
     if is_scripted(cfg):

@@ -183,8 +183,8 @@ class CaseGeneralizationSchema:
     eval_episodes: int = 50
     probe_episodes: int = 50
     failure_window: Optional[int] = None
-    labeler: Any = "shipped"  # `shipped`, `scripted` (MetaDrive), a policy.pt path or a {kind: path} mapping
-    # labeler=scripted: GapAcceptance fields (checked by mope.case_generalization.scripted_rule)
+    labeler: Any = "shipped"  # `shipped`, `scripted`, a policy.pt path or a {kind: path} mapping
+    # labeler=scripted: {backend: GapAcceptance fields} (checked by mope.case_generalization.scripted_rule)
     gap_acceptance: Dict[str, Any] = field(default_factory=dict)
     renders: int = 2
     num_workers: int = 0

@@ -1,6 +1,7 @@
 """Case generalization (stage=case_generalization): failure probes on train seeds, labelling, the
-iteration loop end to end on MetaDrive (tiny budgets, random experts), its results and resume."""
+iteration loop end to end on MetaDrive and highway-env (tiny budgets, random experts), its results and resume."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -8,7 +9,7 @@ import pytest
 import torch
 
 from mope.case_generalization import (check_config, is_failure, labeler_paths, load_aggregated, make_labeler,
-                                      probe_seeds, run_case_generalization)
+                                      probe_seeds, run_case_generalization, scripted_rule)
 from mope.config import ConfigError, compose, to_container
 from mope.envs.yielding import GapAcceptance
 from mope.envs.scenarios import scenario_from_config
@@ -367,22 +368,59 @@ def test_the_scripted_labeler_config_its_rule_in_the_identity_and_bad_input_name
     check_config(cfg)
     labeler = make_labeler(cfg)
     assert isinstance(labeler, ScriptedLabeler) and labeler_paths(cfg) == {}
-    assert labeler.rule == GapAcceptance(**to_container(cfg.case_generalization.gap_acceptance))
+    assert labeler.rule == GapAcceptance(**to_container(cfg.case_generalization.gap_acceptance.metadrive))
     assert labeler.rule.pursuit == 0.6 and labeler.rule.roundabout_path_width == 5.0  # session 41's rule
     urban = scenario_from_config(cfg, "urban")
-    other = compose([*base, "++case_generalization.gap_acceptance.time_gap=2.5"])
+    other = compose([*base, "++case_generalization.gap_acceptance.metadrive.time_gap=2.5"])
     assert case_identity(cfg, urban)["labeler_rule"]["time_gap"] == 2.0
     assert case_identity(other, urban)["labeler_rule"]["time_gap"] == 2.5
     # A SAC labeler's run does not depend on the (unused) rule.
     sac = ["+experiment=case_generalization", f"case_generalization.labeler={urban_labeler}"]
     assert case_identity(compose(sac), urban) == case_identity(
-        compose([*sac, "++case_generalization.gap_acceptance.time_gap=2.5"]), urban)
-    with pytest.raises(ConfigError, match="`case_generalization.labeler`.*highway"):
-        check_config(compose(["+experiment=case_generalization", "env=highway", "case_generalization.labeler=scripted"]))
-    with pytest.raises(ConfigError, match="`case_generalization.gap_acceptance.tme_gap`"):
-        check_config(compose([*base, "+case_generalization.gap_acceptance.tme_gap=2"]))
-    with pytest.raises(ConfigError, match="`case_generalization.gap_acceptance`.*time_gap"):
-        check_config(compose([*base, "++case_generalization.gap_acceptance.time_gap=0"]))
+        compose([*sac, "++case_generalization.gap_acceptance.metadrive.time_gap=2.5"]), urban)
+    # Another backend's entry decides nothing: the identity holds the run's own backend's rule only.
+    assert case_identity(compose([*base, "++case_generalization.gap_acceptance.highway.time_gap=2.5"]), urban) == \
+        case_identity(cfg, urban)
+    with pytest.raises(ConfigError, match="`case_generalization.gap_acceptance.metadrive.tme_gap`"):
+        check_config(compose([*base, "+case_generalization.gap_acceptance.metadrive.tme_gap=2"]))
+    with pytest.raises(ConfigError, match="`case_generalization.gap_acceptance.metadrive`.*time_gap"):
+        check_config(compose([*base, "++case_generalization.gap_acceptance.metadrive.time_gap=0"]))
+    # A rule given flat (as before session 44) is refused with the key to write instead.
+    with pytest.raises(ConfigError, match="one rule per backend.*`case_generalization.gap_acceptance.metadrive.time_gap"):
+        check_config(compose([*base, "+case_generalization.gap_acceptance.time_gap=2.5"]))
+    with pytest.raises(ConfigError, match="`case_generalization.gap_acceptance.metadrive` is missing"):
+        check_config(compose([*base, "~case_generalization.gap_acceptance.metadrive"]))
+    with pytest.raises(ConfigError, match="`case_generalization.labeler`.*toy"):
+        check_config(compose(["+experiment=case_generalization", "env=toy", "case_generalization.labeler=scripted",
+                              "case_generalization.renders=0"]))
+
+
+def test_highway_envs_scripted_labeler_takes_its_own_rule_and_drives_the_runners_episode_as_the_scorer():
+    """On highway-env the scripted labeler is highway-env's pure-pursuit driver with the rule's defaults (MetaDrive's
+    S43 fields would be refused there); through the runner it plays the scorer's episode to the step."""
+    from mope.envs.factory import make_gym_env
+    from mope.experts.demos import score_scripted_driver
+
+    base = ["+experiment=case_generalization", "env=highway", "scenario=urban", "case_generalization.labeler=scripted"]
+    cfg = compose(base)
+    check_config(cfg)
+    labeler = make_labeler(cfg)
+    assert isinstance(labeler, ScriptedLabeler) and labeler.rule == GapAcceptance()
+    spec = scenario_from_config(cfg, "urban")
+    bad = make_labeler(compose([*base, "+case_generalization.gap_acceptance.highway.pursuit=0.6"]))
+    env = make_gym_env(spec, backend="highway", split="eval")
+    try:
+        env.reset(options={"scenario_seed": spec.eval_seeds.start})
+        with pytest.raises(ConfigError, match="MetaDrive's driver only"):
+            bad.privileged(env)
+    finally:
+        env.close()
+    (ref,) = score_scripted_driver(cfg, "gap_acceptance", episodes=1, offset=0, rule=labeler.rule)["per_episode"]
+    with EpisodeRunner("highway", num_workers=0) as runner:
+        (res,) = runner.run(labeler, [(spec, spec.eval_seeds.start)], record_observations=True, progress=False,
+                            privileged_label=labeler.privileged)
+    assert ref["outcome"] == "success" and res.success and res.length == ref["steps"]
+    assert res.labels.shape == (res.length, 2) and np.ptp(res.labels[:, 0]) > 0
 
 
 def test_probe_seeds_come_from_urbans_train_range_never_its_eval_range():
@@ -478,15 +516,17 @@ def untimed(iterations):
              "train_stats": {k: v for k, v in it.get("train_stats", {}).items() if not timed(k)}} for it in iterations]
 
 
-@pytest.mark.slow
-def test_the_scripted_labeler_labels_the_probes_failure_states_online_and_drives_their_seeds(tmp_path, random_experts):
-    """labeler=scripted end to end: W_1's policy rows are π_0's states on its failure seeds with the driver's action
-    in each (replayed here with the runner's online labels), its labeler rows the driver's own episodes there."""
+@pytest.mark.parametrize("backend", [pytest.param("metadrive", marks=pytest.mark.slow), "highway"])
+def test_the_scripted_labeler_labels_the_probes_failure_states_online_and_drives_their_seeds(tmp_path, random_experts,
+                                                                                             backend):
+    """labeler=scripted end to end, on both backends: W_1's policy rows are π_0's states on its failure seeds with the
+    driver's action in each (replayed here with the runner's online labels), its labeler rows the driver's own
+    episodes there."""
     from mope.results import load_checkpoint
     from mope.stream_state import make_method, restore_policy
     from mope.stream_steps import PolicyActor
 
-    cfg = tiny(tmp_path, random_experts, "scripted", "case_generalization.iterations=1")
+    cfg = tiny(tmp_path, random_experts, "scripted", "case_generalization.iterations=1", f"env={backend}")
     res = run_case_generalization(cfg, tmp_path / "hydra")
     it = res["iterations"][1]
     assert res["complete"] and it["trained"] and it["failure_cases"] > 0
@@ -500,7 +540,7 @@ def test_the_scripted_labeler_labels_the_probes_failure_states_online_and_drives
     policy.eval()
     labeler = make_labeler(cfg)
     jobs = [(spec, s) for s in it["failure_seeds"]]
-    with EpisodeRunner("metadrive", num_workers=0) as runner:
+    with EpisodeRunner(backend, num_workers=0) as runner:
         seen = runner.run(PolicyActor(policy, method), jobs, record_observations=True, split="train", progress=False,
                           privileged_label=labeler.privileged)
         driven = runner.run(labeler, jobs, record_observations=True, split="train", progress=False,
@@ -510,4 +550,5 @@ def test_the_scripted_labeler_labels_the_probes_failure_states_online_and_drives
         assert torch.equal(w["observation"][rows], torch.as_tensor(np.concatenate([r.observations for r in runs])))
         assert torch.equal(w["action"][rows], torch.as_tensor(np.concatenate([r.labels for r in runs])))
     assert it["labeler_success"] == float(np.mean([r.success for r in driven]))
-    assert res["identity"]["labeler_rule"]["pursuit"] == 0.6
+    assert res["identity"]["labeler_rule"] == dataclasses.asdict(scripted_rule(cfg))
+    assert res["identity"]["labeler_rule"]["pursuit"] == (0.6 if backend == "metadrive" else 0.0)

@@ -328,3 +328,35 @@ def test_roundabout_right_lane_is_checked_and_off_by_default():
     assert GapAcceptance().roundabout_right_lane == 0.0
     with pytest.raises(ConfigError, match=r"gap_acceptance`.*roundabout_right_lane must be >= 0"):
         GapAcceptance.from_config({"roundabout_right_lane": -1})
+
+
+# ------------------------------------------------- session 44: highway-env's rear guard (no stopping in front of traffic)
+def behind(gap, speed):
+    """A vehicle on the ego's line, ``gap`` m behind its position (the origin), driving east at ``speed``."""
+    return line([-float(gap), 0.0], [1.0, 0.0]), speed
+
+
+def test_a_fast_vehicle_close_behind_is_a_rear_threat_and_a_far_slow_or_leading_one_is_not():
+    guard = GapAcceptance(rear_guard=1.5)
+    ego = np.zeros(2)
+    # 10 m behind at 7 m/s, the ego at rest: (10 - 5) / 7 = 0.71 s < 1.5 s
+    assert guard.rear_threat(0.0, ego, [behind(10, 7.0)])
+    # 30 m behind: (30 - 5) / 7 = 3.6 s
+    assert not guard.rear_threat(0.0, ego, [behind(30, 7.0)])
+    # as fast as the ego (no closing), or ahead of it and driving away, or beside it (3.5 m to the side)
+    assert not guard.rear_threat(7.0, ego, [behind(10, 7.0)])
+    assert not guard.rear_threat(0.0, ego, [(line([10.0, 0.0], [1.0, 0.0]), 7.0)])
+    assert not guard.rear_threat(0.0, ego, [(line([-10.0, 3.5], [1.0, 0.0]), 7.0)])
+    # off by default, and checked
+    assert not GapAcceptance().rear_threat(0.0, ego, [behind(10, 7.0)])
+    with pytest.raises(ValueError, match="rear_guard"):
+        GapAcceptance(rear_guard=-1.0)
+
+
+def test_the_highway_only_rear_guard_is_refused_on_metadrive():
+    from mope.config import ConfigError, compose
+    from mope.experts.demos import score_scripted_driver
+
+    with pytest.raises(ConfigError, match=r"gap_acceptance\.rear_guard`.*highway-env"):
+        score_scripted_driver(compose(["env=metadrive", "scenario=intersection"]), "gap_acceptance", episodes=1,
+                              rule=GapAcceptance(rear_guard=1.5))

@@ -26,18 +26,22 @@ case_generalization:
   # experts/<backend>/<kind>/policy.pt of the stream's scenario kinds, each state routed to the expert of
   # its route segment (the env's `segment` info). A policy.pt path: one expert for every state (e.g.
   # runs/experts/${env.backend}/urban/policy.pt from `stage=expert scenario=urban`). A mapping
-  # {intersection: path, circular: path, roundabout: path}: route to those experts. `scripted` (MetaDrive only):
-  # the privileged scripted driver (IDM + pure pursuit) with the yielding rule below; it labels every state of the
+  # {intersection: path, circular: path, roundabout: path}: route to those experts. `scripted` (MetaDrive and
+  # highway-env): the backend's privileged scripted driver with the yielding rule below; it labels every state of the
   # probe episodes online, from the live simulator (DAgger's labels), and drives the failure seeds itself.
   labeler: shipped
-  # labeler=scripted only: fields of the gap-acceptance rule (mope.envs.yielding.GapAcceptance). The default is
-  # session 43's rule "S43" (experts/README.md, "Session 43"): session 41's "S41" + keeping to the outer lane at
-  # roundabouts. Fresh simulator per episode, the paper protocol's urban: 0.96 of seeds 100000-100049 (the held-out
-  # episodes this experiment evaluates on), 0.91 of the unseen 100050-100149 (S41: 0.78 / 0.79). On held-out urban
-  # (random maps) S43 drives 0.70 of 50 and S43 + turn_speed: 5.5 0.82 (that variant drives 0.80 / 0.91 on paper).
-  gap_acceptance: {stop_margin: 5, pursuit: 0.6, pursuit_min: 3, roundabout_speed: 5.5, lane_change_lookahead: 3,
-                   curve_compensation: 1, roundabout_decel: 1.5, alongside_guard: 2, roundabout_path_width: 5,
-                   roundabout_right_lane: 1}
+  # labeler=scripted only: the gap-acceptance rule of each backend's driver (fields of mope.envs.yielding.GapAcceptance);
+  # a run takes the one of its env.backend, e.g. `++case_generalization.gap_acceptance.metadrive.turn_speed=5.5`.
+  gap_acceptance:
+    # Session 43's rule "S43" (experts/README.md, "Session 43"): session 41's "S41" + keeping to the outer lane at
+    # roundabouts. Fresh simulator per episode, the paper protocol's urban: 0.96 of seeds 100000-100049 (the held-out
+    # episodes this experiment evaluates on), 0.91 of the unseen 100050-100149 (S41: 0.78 / 0.79). On held-out urban
+    # (random maps) S43 drives 0.70 of 50 and S43 + turn_speed: 5.5 0.82 (that variant drives 0.80 / 0.91 on paper).
+    metadrive: {stop_margin: 5, pursuit: 0.6, pursuit_min: 3, roundabout_speed: 5.5, lane_change_lookahead: 3,
+                curve_compensation: 1, roundabout_decel: 1.5, alongside_guard: 2, roundabout_path_width: 5,
+                roundabout_right_lane: 1}
+    # The rule's defaults (its MetaDrive-only fields stay 0: highway-env's driver steers by pure pursuit at 7 m/s).
+    highway: {}
   # Fig. 7: iteration-0 failure cases rendered top-down before (π_0) and after (π_N); 0 disables.
   renders: 2
   # Simulator worker processes for evaluation, probes and the labeler's rollouts (0: in this process).

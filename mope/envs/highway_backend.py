@@ -374,7 +374,10 @@ class HighwayDrivingEnv(gym.Env):
             if v is ego or np.linalg.norm(v.position - ego.position) > rule.radius:
                 continue
             others.append((_vehicle_route_points(v, net, rule.look_ahead), float(v.speed)))
-        return rule.conflict(ego_path[: int(rule.look_ahead)], float(ego.speed), np.asarray(ego.position, float), others)
+        pos = np.asarray(ego.position, float)
+        if rule.rear_threat(float(ego.speed), pos, others):  # stopping here would be the crash
+            return False
+        return rule.conflict(ego_path[: int(rule.look_ahead)], float(ego.speed), pos, others)
 
     def _make_core(self):
         o = self.options if self.spec_.kind != "urban" else self.options[self.options["layouts"][0]]

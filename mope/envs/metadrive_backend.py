@@ -22,7 +22,7 @@ import numpy as np
 
 from mope.envs.layout import ACTION_DIM, LIDAR, LIDAR_BEAMS, NAV, OBS_DIM, SEGMENT_KEY, make_info, terminal_reward
 from mope.envs.scenarios import ScenarioSpec, choose_scenario_seed
-from mope.envs.yielding import GapAcceptance, lane_points
+from mope.envs.yielding import HIGHWAY_ONLY, GapAcceptance, lane_points
 
 #: MetaDrive 0.4.3 numbers its LiDAR beams counter-clockwise seen from above (beam k at heading
 #: + k·1.5°); the paper's layout is clockwise. Beam k of ours is MetaDrive's beam (240 − k) mod 240.
@@ -466,6 +466,12 @@ class MetaDriveDrivingEnv(gym.Env):
         demonstrator.
         """
         if self._driver is None:
+            from mope.config import ConfigError
+
+            for name in HIGHWAY_ONLY:
+                if gap_acceptance is not None and getattr(gap_acceptance, name) > 0:
+                    raise ConfigError(f"config key `gap_acceptance.{name}`: highway-env's driver only (MetaDrive's IDM "
+                                      "keeps its own distance to traffic); leave it at 0 here")
             self._driver = _scripted_driver(self._env.agent, self.scenario_seed, gap_acceptance)
         action = np.clip(np.asarray(self._driver.act(), dtype=np.float32), -1.0, 1.0)
         if gap_acceptance is not None and gap_acceptance.turn_speed > 0 and self.near_turn(gap_acceptance.turn_approach):

@@ -34,6 +34,12 @@ _SESSION_43 = ("roundabout_right_lane",)
 #: Options only MetaDrive's scripted driver has; highway-env's driver refuses them.
 METADRIVE_ONLY = ("pursuit", "roundabout_speed", *_SESSION_41, *_SESSION_43)
 
+#: Options only highway-env's scripted driver has (session 44); MetaDrive's driver refuses them.
+HIGHWAY_ONLY = ("rear_guard",)
+
+#: The length (m) of a car, bumper to bumper, for the gap to a vehicle behind.
+CAR_LENGTH = 5.0
+
 
 @dataclass(frozen=True)
 class GapAcceptance:
@@ -99,6 +105,13 @@ class GapAcceptance:
     # to the left, so that the ego enters and circles in the outer lane. In the traces of S41's failures, traffic that
     # left the ring ran wide over the centre line into the entry's inner lane, where the ego was. 0: off.
     roundabout_right_lane: float = 0.0
+    # Session 44 (experts/README.md, "Session 44"), highway-env only. > 0: no yielding while a vehicle behind, whose
+    # route runs through the ego's position, would close the gap to it within this many seconds: the ego goes on
+    # instead of stopping in front of it. highway-env's IDM traffic never yields at its roundabouts and sees a car
+    # standing on the next lane only ~8 m before it; 16 of the driver's 17 urban failures (held-out seeds
+    # 100000-100099) were that traffic running into the ego where it had stopped to yield, on the entry arc or in the
+    # ring. 0: off.
+    rear_guard: float = 0.0
 
     def __post_init__(self):
         for name in ("path_width", "time_gap", "go_speed", "go_accel", "look_ahead", "horizon", "radius", "stop_decel",
@@ -107,7 +120,7 @@ class GapAcceptance:
                 raise ValueError(f"GapAcceptance.{name} must be > 0, got {getattr(self, name)}")
         if not self.stop_margin >= 0:
             raise ValueError(f"GapAcceptance.stop_margin must be >= 0 (0: off), got {self.stop_margin}")
-        for name in ("turn_speed", "pursuit", "roundabout_speed", *_SESSION_41, *_SESSION_43):
+        for name in ("turn_speed", "pursuit", "roundabout_speed", *_SESSION_41, *_SESSION_43, *HIGHWAY_ONLY):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"GapAcceptance.{name} must be >= 0 (0: off), got {getattr(self, name)}")
         for name, needs in (("lane_change_lookahead", "pursuit"), ("curve_compensation", "pursuit"),
@@ -152,6 +165,24 @@ class GapAcceptance:
         t_acc = (vt - v0) / a
         t_in = (np.sqrt(v0 ** 2 + 2 * a * np.minimum(s, s_acc)) - v0) / a
         return np.where(s <= s_acc, t_in, t_acc + (s - s_acc) / vt)
+
+    def rear_threat(self, ego_speed: float, ego_pos: np.ndarray, others: list[tuple[np.ndarray, float]]) -> bool:
+        """Whether a vehicle behind would close the gap to the ego within ``rear_guard`` seconds (never with
+        ``rear_guard`` 0): its route ahead (``others`` as in :meth:`conflict`) passes within ``path_width`` of the
+        ego's position ``j`` m on, and ``j`` less a car length, over its speed above the ego's, is under
+        ``rear_guard``."""
+        if self.rear_guard <= 0:
+            return False
+        v_ego = max(float(ego_speed), 0.0)
+        for path, speed in others:
+            if len(path) < 2:
+                continue
+            d = np.linalg.norm(path - np.asarray(ego_pos, float)[None], axis=1)
+            j = int(np.argmin(d))
+            closing = max(float(speed), 0.0) - v_ego
+            if j >= 1 and d[j] < self.path_width and closing > 0.5 and (j - CAR_LENGTH) / closing < self.rear_guard:
+                return True
+        return False
 
     def conflict(self, ego_path: np.ndarray, ego_speed: float, ego_pos: np.ndarray,
                  others: list[tuple[np.ndarray, float]]) -> bool:
