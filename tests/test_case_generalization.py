@@ -396,8 +396,9 @@ def test_the_scripted_labeler_config_its_rule_in_the_identity_and_bad_input_name
 
 
 def test_highway_envs_scripted_labeler_takes_its_own_rule_and_drives_the_runners_episode_as_the_scorer():
-    """On highway-env the scripted labeler is highway-env's pure-pursuit driver with the rule's defaults (MetaDrive's
-    S43 fields would be refused there); through the runner it plays the scorer's episode to the step."""
+    """On highway-env the scripted labeler is highway-env's pure-pursuit driver with its own rule (session 44's rear
+    guard; MetaDrive's S43 fields would be refused there); through the runner it plays the scorer's episode to the
+    step."""
     from mope.envs.factory import make_gym_env
     from mope.experts.demos import score_scripted_driver
 
@@ -405,7 +406,7 @@ def test_highway_envs_scripted_labeler_takes_its_own_rule_and_drives_the_runners
     cfg = compose(base)
     check_config(cfg)
     labeler = make_labeler(cfg)
-    assert isinstance(labeler, ScriptedLabeler) and labeler.rule == GapAcceptance()
+    assert isinstance(labeler, ScriptedLabeler) and labeler.rule == GapAcceptance(rear_guard=3.5)
     spec = scenario_from_config(cfg, "urban")
     bad = make_labeler(compose([*base, "+case_generalization.gap_acceptance.highway.pursuit=0.6"]))
     env = make_gym_env(spec, backend="highway", split="eval")

@@ -360,3 +360,17 @@ def test_the_highway_only_rear_guard_is_refused_on_metadrive():
     with pytest.raises(ConfigError, match=r"gap_acceptance\.rear_guard`.*highway-env"):
         score_scripted_driver(compose(["env=metadrive", "scenario=intersection"]), "gap_acceptance", episodes=1,
                               rule=GapAcceptance(rear_guard=1.5))
+
+
+def test_the_rear_guard_turns_a_rear_end_crash_at_a_highway_roundabout_entry_into_an_arrival():
+    """Held-out urban episode 100034 of highway-env (its roundabout layout): the yielding driver stops on the entry arc
+    for ring traffic and the car behind, which sees it only ~8 m before, runs into it; with the rear guard the driver
+    goes on instead and arrives."""
+    from mope.config import compose
+    from mope.experts.demos import score_scripted_driver
+
+    cfg = compose(["env=highway", "scenario=urban"])
+    plain = score_scripted_driver(cfg, "gap_acceptance", episodes=1, offset=34)
+    guarded = score_scripted_driver(cfg, "gap_acceptance", episodes=1, offset=34, rule=GapAcceptance(rear_guard=3.5))
+    assert plain["crash"] == 1.0 and plain["per_episode"][0]["segment"] == "roundabout"
+    assert guarded["success"] == 1.0

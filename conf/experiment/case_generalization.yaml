@@ -40,8 +40,11 @@ case_generalization:
     metadrive: {stop_margin: 5, pursuit: 0.6, pursuit_min: 3, roundabout_speed: 5.5, lane_change_lookahead: 3,
                 curve_compensation: 1, roundabout_decel: 1.5, alongside_guard: 2, roundabout_path_width: 5,
                 roundabout_right_lane: 1}
-    # The rule's defaults (its MetaDrive-only fields stay 0: highway-env's driver steers by pure pursuit at 7 m/s).
-    highway: {}
+    # Session 44 (experts/README.md, "Session 44"): the rule's defaults + `rear_guard: 3.5` (go on rather than stop in
+    # front of a vehicle about to close the gap; highway-env's traffic never yields at its roundabouts). Held-out urban:
+    # 0.91 of seeds 100000-100099 (the first 50 are this experiment's eval episodes), 0.915 of the unseen
+    # 100100-100299; the defaults alone 0.83 of the first 100.
+    highway: {rear_guard: 3.5}
   # Fig. 7: iteration-0 failure cases rendered top-down before (π_0) and after (π_N); 0 disables.
   renders: 2
   # Simulator worker processes for evaluation, probes and the labeler's rollouts (0: in this process).
