@@ -108,9 +108,9 @@ class GapAcceptance:
     # Session 44 (experts/README.md, "Session 44"), highway-env only. > 0: no yielding while a vehicle behind, whose
     # route runs through the ego's position, would close the gap to it within this many seconds: the ego goes on
     # instead of stopping in front of it. highway-env's IDM traffic never yields at its roundabouts and sees a car
-    # standing on the next lane only ~8 m before it; 16 of the driver's 17 urban failures (held-out seeds
-    # 100000-100099) were that traffic running into the ego where it had stopped to yield, on the entry arc or in the
-    # ring. 0: off.
+    # standing on the next lane only ~8 m before it; in 14 of the driver's 17 urban failures (held-out seeds
+    # 100000-100099) that traffic ran into the ego where it had stopped to yield, on the entry arc or in the ring.
+    # 0: off.
     rear_guard: float = 0.0
 
     def __post_init__(self):
