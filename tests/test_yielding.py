@@ -259,7 +259,8 @@ def test_the_metadrive_only_driver_options_are_refused_on_highway_env():
 
     for name in METADRIVE_ONLY:
         # the options that refine pursuit or roundabout_speed come with it, and the first one set is named
-        needs = {"lane_change_lookahead": "pursuit", "curve_compensation": "pursuit", "roundabout_decel": "roundabout_speed"}
+        needs = {"lane_change_lookahead": "pursuit", "curve_compensation": "pursuit", "roundabout_decel": "roundabout_speed",
+                 "right_lane_from_entry": "roundabout_right_lane"}
         values = {name: 1.0, **({needs[name]: 1.0} if name in needs else {})}
         named = next(n for n in METADRIVE_ONLY if n in values)
         with pytest.raises(ConfigError, match=rf"gap_acceptance\.{named}`.*MetaDrive"):
@@ -322,12 +323,31 @@ def test_keeping_right_at_the_roundabout_turns_session_41s_entry_crash_into_an_a
     assert all(k == n - 1 for k, n in entry_lanes), entry_lanes  # the outer lane all the way in
 
 
+def test_keeping_right_only_from_the_entry_road_is_too_late_for_seed_100002():
+    """Session 44's ``right_lane_from_entry`` (keep right only from the roundabout's entry road on): episode 100002,
+    which S43 arrives on (the test above), ends at the entry again as S41's does: the change to the outer lane comes too
+    late (0.76 of seeds 100000-100049 against S43's 0.96, experts/README.md, "Session 44")."""
+    from mope.config import compose
+    from mope.experts.demos import score_scripted_driver
+
+    cfg = compose(["env=metadrive", "scenario=urban", "protocol=paper"])
+    rule = GapAcceptance(**_S41, roundabout_right_lane=1.0, right_lane_from_entry=1.0)
+    (ep,) = score_scripted_driver(cfg, "gap_acceptance", episodes=1, offset=2, rule=rule)["per_episode"]
+    assert (ep["seed"], ep["outcome"], ep["segment"]) == (100002, "crash", "roundabout")
+    assert 0.55 < ep["route_completion"] < 0.65  # at the roundabout's entry
+
+
 def test_roundabout_right_lane_is_checked_and_off_by_default():
     from mope.config import ConfigError
 
     assert GapAcceptance().roundabout_right_lane == 0.0
     with pytest.raises(ConfigError, match=r"gap_acceptance`.*roundabout_right_lane must be >= 0"):
         GapAcceptance.from_config({"roundabout_right_lane": -1})
+    # session 44's refinement acts only with it
+    assert GapAcceptance().right_lane_from_entry == 0.0
+    with pytest.raises(ConfigError, match=r"right_lane_from_entry acts only with roundabout_right_lane"):
+        GapAcceptance.from_config({"right_lane_from_entry": 1})
+    assert GapAcceptance(roundabout_right_lane=1, right_lane_from_entry=1).right_lane_from_entry == 1.0
 
 
 # ------------------------------------------------- session 44: highway-env's rear guard (no stopping in front of traffic)

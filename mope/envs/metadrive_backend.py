@@ -558,7 +558,8 @@ def _scripted_driver(vehicle, seed: int, rule: GapAcceptance | None):
             following = list(ego.navigation.next_ref_lanes or [])
             if (rule.roundabout_right_lane <= 0 or self.routing_target_lane not in lanes
                     or (following and len(following) < len(lanes))  # the IDM's own lane choice for a lane drop
-                    or not (_roundabout_road(ego.lane_index) or any(_roundabout_road(x.index) for x in following))):
+                    or not (_roundabout_road(ego.lane_index)
+                            or (rule.right_lane_from_entry <= 0 and any(_roundabout_road(x.index) for x in following)))):
                 return super().lane_change_policy(all_objects)
             # on and before a roundabout: keep right (see GapAcceptance.roundabout_right_lane)
             from metadrive.policy.idm_policy import FrontBackObjects

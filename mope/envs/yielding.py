@@ -29,7 +29,7 @@ _SESSION_41 = ("lane_change_lookahead", "curve_compensation", "roundabout_decel"
                "roundabout_path_width")
 
 #: The MetaDrive-only option added in session 43 (see :class:`GapAcceptance`).
-_SESSION_43 = ("roundabout_right_lane",)
+_SESSION_43 = ("roundabout_right_lane", "right_lane_from_entry")
 
 #: Options only MetaDrive's scripted driver has; highway-env's driver refuses them.
 METADRIVE_ONLY = ("pursuit", "roundabout_speed", *_SESSION_41, *_SESSION_43)
@@ -105,6 +105,10 @@ class GapAcceptance:
     # to the left, so that the ego enters and circles in the outer lane. In the traces of S41's failures, traffic that
     # left the ring ran wide over the centre line into the entry's inner lane, where the ego was. 0: off.
     roundabout_right_lane: float = 0.0
+    # Session 44, MetaDrive only, with ``roundabout_right_lane``: > 0: keep right only from the roundabout's entry road
+    # on, not on the road before it (on urban that is the curve's last road, where session 43's cloned policies left
+    # the road from the outer lane). 0: off (keep right from the road before the entry, as session 43's S43).
+    right_lane_from_entry: float = 0.0
     # Session 44 (experts/README.md, "Session 44"), highway-env only. > 0: no yielding while a vehicle behind, whose
     # route runs through the ego's position, would close the gap to it within this many seconds: the ego goes on
     # instead of stopping in front of it. highway-env's IDM traffic never yields at its roundabouts and sees a car
@@ -124,7 +128,7 @@ class GapAcceptance:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"GapAcceptance.{name} must be >= 0 (0: off), got {getattr(self, name)}")
         for name, needs in (("lane_change_lookahead", "pursuit"), ("curve_compensation", "pursuit"),
-                            ("roundabout_decel", "roundabout_speed")):
+                            ("roundabout_decel", "roundabout_speed"), ("right_lane_from_entry", "roundabout_right_lane")):
             if getattr(self, name) > 0 and not getattr(self, needs) > 0:
                 raise ValueError(f"GapAcceptance.{name} acts only with {needs} > 0; set {needs} too (or {name}=0)")
         if not self.pursuit_min > 0:
