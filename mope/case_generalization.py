@@ -294,8 +294,8 @@ _TRAIN_KEYS = ("observation", "action", "action_loc", "action_scale")
 def case_identity(cfg: DictConfig, spec: ScenarioSpec) -> dict[str, Any]:
     """What decides a case-generalization run's results: the stream, the case scenario, the learner
     (:func:`mope.results.learner_identity`), the stream's dataset keys, ``case_generalization`` (but ``renders``, and
-    ``gap_acceptance`` unless the labeler is ``scripted``, then its backend's entry only), the labeler's files (by sha256; the scripted labeler's
-    whole rule instead), the env and the seed."""
+    ``gap_acceptance`` unless the labeler is ``scripted``, then its backend's entry only), the labeler's files (by
+    sha256; the scripted labeler's whole rule instead), the env and the seed."""
     cg = cfg.case_generalization
     skip = ("renders",) if is_scripted(cfg) else ("renders", "gap_acceptance")
     case = {k: v for k, v in to_container(cg).items() if k not in skip}

@@ -28,7 +28,8 @@ from mope.config import ConfigError
 _SESSION_41 = ("lane_change_lookahead", "curve_compensation", "roundabout_decel", "alongside_guard",
                "roundabout_path_width")
 
-#: The MetaDrive-only option added in session 43 (see :class:`GapAcceptance`).
+#: The MetaDrive-only options of keeping to the outer lane at roundabouts: session 43's and its session-44
+#: refinement (see :class:`GapAcceptance`).
 _SESSION_43 = ("roundabout_right_lane", "right_lane_from_entry")
 
 #: Options only MetaDrive's scripted driver has; highway-env's driver refuses them.
