@@ -119,6 +119,10 @@ def check_config(cfg: DictConfig) -> None:
     w = cg.failure_window
     require(w is None or (isinstance(w, int) and w > 0), "case_generalization.failure_window",
             f"got {w!r}; use null (every visited state) or a positive number of final steps")
+    v = cg.get("labeler_min_speed")
+    require(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= 1),
+            "case_generalization.labeler_min_speed",
+            f"got {v!r}; use null (keep every labeler state) or a speed feature in (0, 1], e.g. 0.02 (standstills)")
     spec = scenario_from_config(cfg, cg.scenario)
     require(cg.probe_episodes <= spec.train_seeds.num, "case_generalization.probe_episodes",
             f"{cg.probe_episodes} probes asked but scenarios.{spec.name}.train_seeds holds {spec.train_seeds.num}")
@@ -295,7 +299,8 @@ def case_identity(cfg: DictConfig, spec: ScenarioSpec) -> dict[str, Any]:
     """What decides a case-generalization run's results: the stream, the case scenario, the learner
     (:func:`mope.results.learner_identity`), the stream's dataset keys, ``case_generalization`` (but ``renders``, and
     ``gap_acceptance`` unless the labeler is ``scripted``, then its backend's entry only), the labeler's files (by
-    sha256; the scripted labeler's whole rule instead), the env and the seed."""
+    sha256; the scripted labeler's whole rule instead), the env and the seed. Fields added since some runs were
+    written are compared as :data:`mope.results.LATER_IDENTITY_FIELDS` says."""
     cg = cfg.case_generalization
     skip = ("renders",) if is_scripted(cfg) else ("renders", "gap_acceptance")
     case = {k: v for k, v in to_container(cg).items() if k not in skip}
@@ -456,7 +461,7 @@ def improve(run: CaseRun, runner: EpisodeRunner, k: int) -> dict:
     failures = [r for r in probes if is_failure(r)]
     driven = runner.run(run.labeler, [(spec, r.scenario_seed) for r in failures], record_observations=True,
                         split="train", progress=c.progress, desc=f"labeler {spec.name} {k}", privileged_label=privileged)
-    w = aggregate(failures, driven, run.labeler, cg.failure_window)
+    w = aggregate(failures, driven, run.labeler, cg.failure_window, cg.get("labeler_min_speed"))
     data_info = {"trained": len(w) > 0, "probe_seeds": seeds, "probe_success": float(np.mean([r.success for r in probes])),
                  "failure_cases": len(failures),
                  "failure_seeds": [r.scenario_seed for r in failures],

@@ -198,6 +198,28 @@ LATER_KEYS: dict[str, dict[str, Any]] = {
 }
 
 
+#: Fields added later *inside* identity entries, with the value that behaves as the code did before them; both a
+#: stored identity and today's are compared without them at that value (:func:`comparable_identity`), so folders
+#: written before a field existed still resume and check. The scripted labeler's rule (``labeler_rule``, fields of
+#: :class:`mope.envs.yielding.GapAcceptance`) gained ``roundabout_right_lane`` in session 43, ``rear_guard`` in
+#: session 44 and ``right_lane_from_entry`` in session 44 (0 = off for each); ``case_generalization`` gained
+#: ``labeler_min_speed`` in session 45 (null = keep every labeler state).
+LATER_IDENTITY_FIELDS: dict[str, dict[str, Any]] = {
+    "labeler_rule": {"roundabout_right_lane": 0.0, "rear_guard": 0.0, "right_lane_from_entry": 0.0},
+    "case_generalization": {"labeler_min_speed": None},
+}
+
+
+def comparable_identity(identity: dict[str, Any]) -> dict[str, Any]:
+    """``identity`` without the :data:`LATER_IDENTITY_FIELDS` at their earlier behaviour (the form two identities are
+    compared in)."""
+    out = dict(identity)
+    for key, later in LATER_IDENTITY_FIELDS.items():
+        if isinstance(out.get(key), dict):
+            out[key] = {k: v for k, v in out[key].items() if not (k in later and v == later[k])}
+    return out
+
+
 def _without_later_keys(section: str, values: dict[str, Any]) -> dict[str, Any]:
     later = LATER_KEYS.get(section, {})
     return {k: v for k, v in values.items() if not (k in later and v == later[k])}
@@ -224,11 +246,15 @@ def dataset_keys(cfg: DictConfig, tasks) -> dict[str, str]:
 def check_identity(path: Path, prev: dict | None, identity: dict) -> None:
     """Refuses a file (``path``) whose stored identity ``prev`` is not ``identity``.
 
+    Both are compared as :func:`comparable_identity` gives them.
+
     Raises:
         ConfigError: naming ``path`` and the identity keys that differ (``prev`` ``None``: passes).
     """
-    now = json.loads(json.dumps(identity))
-    if prev is not None and prev != now:
+    if prev is None:
+        return
+    prev, now = comparable_identity(prev), comparable_identity(json.loads(json.dumps(identity)))
+    if prev != now:
         diff = sorted(k for k in set(prev) | set(now) if prev.get(k) != now.get(k))
         raise ConfigError(
             f"{path} was written by a run with a different config (differs in: {', '.join(diff)}); "

@@ -3,6 +3,7 @@ iteration loop end to end on MetaDrive and highway-env (tiny budgets, random exp
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,11 +12,12 @@ import torch
 from mope.case_generalization import (check_config, is_failure, labeler_paths, load_aggregated, make_labeler,
                                       probe_seeds, run_case_generalization, scripted_rule)
 from mope.config import ConfigError, compose, to_container
+from mope.results import check_identity
 from mope.envs.yielding import GapAcceptance
 from mope.envs.scenarios import scenario_from_config
 from mope.eval import EpisodeResult, EpisodeRunner
 from mope.experts.labelers import (LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, ScriptedAction,
-                                   ScriptedLabeler, aggregate)
+                                   ScriptedLabeler, aggregate, segment_code)
 
 
 def _random_policy(path, seed):
@@ -360,6 +362,44 @@ def test_scripted_labels_are_the_recorded_actions_with_a_narrow_gaussian():
                   [], labeler)
 
 
+def test_labeler_min_speed_leaves_out_the_labelers_standstills_only():
+    """``labeler_min_speed`` drops the labeler's own states below that speed feature (its waits), with their labels and
+    segments, and never the policy's states."""
+    from mope.case_generalization import case_identity
+    from mope.envs.layout import SPEED
+
+    labeler = ScriptedLabeler(GapAcceptance())
+    rng = np.random.default_rng(3)
+    obs = rng.random((5, 259), dtype=np.float32)
+    obs[:, SPEED] = [0.0, 0.3, 0.01, 0.5, 0.019]  # rows 0, 2, 4 stand still
+    acts = np.array([[0.1, -1.0], [0.2, 0.5], [0.3, -1.0], [0.4, 0.8], [0.5, 1.0]], np.float32)
+    segs = ["intersection", "circular", "roundabout", "roundabout", "circular"]
+    fail = EpisodeResult("urban", 7, False, True, False, False, -1.0, 5, 0.2, observations=obs, labels=acts, segments=segs)
+    drive = EpisodeResult("urban", 7, True, False, False, False, 3.0, 5, 1.0, observations=obs, labels=acts, segments=segs)
+    w = aggregate([fail], [drive], labeler, labeler_min_speed=0.02)
+    assert w["source"].tolist() == [POLICY_STATE] * 5 + [LABELER_STATE] * 2
+    mine = w["source"] == LABELER_STATE
+    assert torch.equal(w["observation"][mine], torch.as_tensor(obs[[1, 3]]))
+    assert torch.equal(w["action"][mine], torch.as_tensor(acts[[1, 3]]))
+    assert w["segment"][mine].tolist() == [segment_code("circular"), segment_code("roundabout")]
+    assert torch.equal(aggregate([fail], [drive], labeler)["observation"][5:], torch.as_tensor(obs))  # default: all
+    # Left at null the key matches a run made before it existed (it resumes); set, it is another run.
+    base = ["+experiment=case_generalization", "env=highway", "case_generalization.labeler=scripted"]
+    cfg = compose(base)
+    check_config(cfg)
+    urban = scenario_from_config(cfg, "urban")
+    now = json.loads(json.dumps(case_identity(cfg, urban)))
+    before = {**now, "case_generalization": {k: v for k, v in now["case_generalization"].items()
+                                             if k != "labeler_min_speed"}}
+    check_identity(Path("results.json"), before, now)
+    with pytest.raises(ConfigError, match="differs in: case_generalization"):
+        check_identity(Path("results.json"), before,
+                       case_identity(compose([*base, "case_generalization.labeler_min_speed=0.02"]), urban))
+    for bad in ("0", "1.5", "true"):
+        with pytest.raises(ConfigError, match="`case_generalization.labeler_min_speed`"):
+            check_config(compose([*base, f"case_generalization.labeler_min_speed={bad}"]))
+
+
 def test_the_scripted_labeler_config_its_rule_in_the_identity_and_bad_input_named(urban_labeler):
     from mope.case_generalization import case_identity
 
@@ -378,6 +418,15 @@ def test_the_scripted_labeler_config_its_rule_in_the_identity_and_bad_input_name
     sac = ["+experiment=case_generalization", f"case_generalization.labeler={urban_labeler}"]
     assert case_identity(compose(sac), urban) == case_identity(
         compose([*sac, "++case_generalization.gap_acceptance.metadrive.time_gap=2.5"]), urban)
+    # Rule fields added after runs were written (session 41's runs lack roundabout_right_lane, rear_guard and
+    # right_lane_from_entry) match those runs at their off value, and only there.
+    now = json.loads(json.dumps(case_identity(cfg, urban)))
+    s41_era = {**now, "labeler_rule": {k: v for k, v in now["labeler_rule"].items()
+                                       if k not in ("rear_guard", "right_lane_from_entry")}}
+    check_identity(Path("results.json"), s41_era, now)
+    with pytest.raises(ConfigError, match="differs in: .*labeler_rule"):
+        check_identity(Path("results.json"), s41_era, case_identity(
+            compose([*base, "++case_generalization.gap_acceptance.metadrive.right_lane_from_entry=1"]), urban))
     # Another backend's entry decides nothing: the identity holds the run's own backend's rule only.
     assert case_identity(compose([*base, "++case_generalization.gap_acceptance.highway.time_gap=2.5"]), urban) == \
         case_identity(cfg, urban)

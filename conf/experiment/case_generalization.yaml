@@ -22,6 +22,10 @@ case_generalization:
   probe_episodes: 50
   # Keep only the last `failure_window` states of each failure episode (null: every visited state).
   failure_window: null
+  # Leave out the labeler's own states (its drives of the failure seeds) whose speed feature obs[3] is below this;
+  # null keeps them all. 0.02 drops its standstills, where 0.93 of the labels are a yield's brake (docs/results.md,
+  # highway-env's case generalization, session 45); the policy's states are always kept.
+  labeler_min_speed: null
   # Who labels the failure states and drives the failure seeds. `shipped`: the shipped SAC experts
   # experts/<backend>/<kind>/policy.pt of the stream's scenario kinds, each state routed to the expert of
   # its route segment (the env's `segment` info). A policy.pt path: one expert for every state (e.g.

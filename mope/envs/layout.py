@@ -38,6 +38,8 @@ NAV = slice(9, 19)
 LIDAR = slice(19, 259)
 LIDAR_BEAMS = 240
 LIDAR_RANGE_M = 50.0
+#: The ego's speed / max speed (``obs[SPEED]``; at a standstill about 1 / (max km/h + 1), under 0.02 on both backends).
+SPEED = 3
 
 #: Boolean info keys (episode outcome flags).
 OUTCOME_KEYS = ("success", "crash", "out_of_road", "timeout")

@@ -25,6 +25,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from mope.config import ConfigError
+from mope.envs.layout import SPEED
 from mope.envs.scenarios import KINDS
 from mope.envs.yielding import GapAcceptance
 from mope.eval import EpisodeResult
@@ -247,7 +248,8 @@ def segment_code(segment: str | None) -> int:
 
 
 def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeResult],
-              labeler: Labeler | RoutedLabeler | ScriptedLabeler, window: int | None = None) -> TensorDict:
+              labeler: Labeler | RoutedLabeler | ScriptedLabeler, window: int | None = None,
+              labeler_min_speed: float | None = None) -> TensorDict:
     """W_k of case generalization: the labelled states of the policy's failure episodes and of the labeler's own episodes on
     the same seeds, with each row's ``seed``, ``source`` (:data:`POLICY_STATE` / :data:`LABELER_STATE`)
     and ``segment`` (:func:`segment_code`: which kind's expert a routed labeler used).
@@ -259,6 +261,9 @@ def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeR
         labeler: labels every state (a :class:`ScriptedLabeler` with the ``labels`` the runner recorded in
             those episodes).
         window: keep only the last ``window`` states of each failure episode (``None``: all).
+        labeler_min_speed: leave out the labeler's own states whose speed feature ``obs[SPEED]`` is below this
+            (e.g. 0.02: its standstills, where nearly every label is a yield's brake); ``None``: keep all. The
+            policy's states are always kept.
 
     Returns:
         The rows (``observation``, ``action``, ``action_loc``, ``action_scale``, ``seed``, ``source``,
@@ -276,6 +281,11 @@ def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeR
                 td = labeler.label(torch.as_tensor(np.asarray(obs)), segs, r.labels[keep])
             else:
                 td = labeler.label(torch.as_tensor(np.asarray(obs)), segs)
+            segs = None if segs is None else list(segs)
+            if source == LABELER_STATE and labeler_min_speed is not None:
+                moving = np.asarray(obs)[:, SPEED] >= labeler_min_speed
+                td = td[torch.as_tensor(moving)]
+                segs = None if segs is None else [x for x, m in zip(segs, moving) if m]
             td.set("seed", torch.full((len(td),), r.scenario_seed, dtype=torch.int64))
             td.set("source", torch.full((len(td),), source, dtype=torch.int64))
             td.set("segment", torch.as_tensor([segment_code(x) for x in segs] if segs is not None else [-1] * len(td),

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from mope.report.runs import Run, float_matrix
+from mope.results import comparable_identity
 
 #: Verdicts, in the order the report lists them.
 REPRODUCED, DIFFERS, OTHER_CONFIG = "reproduced", "differs", "different config"
@@ -96,10 +97,12 @@ def _canonical(x: Any) -> str:
 
 
 def identity_diff(a: dict, b: dict) -> list[str] | None:
-    """The top-level identity keys whose values differ (``None`` when either record has no identity)."""
+    """The top-level identity keys whose values differ (``None`` when either record has no identity), compared as
+    :func:`mope.results.comparable_identity` gives them."""
     ia, ib = a.get("identity"), b.get("identity")
     if not isinstance(ia, dict) or not isinstance(ib, dict) or not ia or not ib:
         return None
+    ia, ib = comparable_identity(ia), comparable_identity(ib)
     return sorted(k for k in set(ia) | set(ib) if _canonical(ia.get(k)) != _canonical(ib.get(k)))
 
 
