@@ -281,7 +281,6 @@ def aggregate(failures: Sequence[EpisodeResult], labeler_runs: Sequence[EpisodeR
                 td = labeler.label(torch.as_tensor(np.asarray(obs)), segs, r.labels[keep])
             else:
                 td = labeler.label(torch.as_tensor(np.asarray(obs)), segs)
-            segs = None if segs is None else list(segs)
             if source == LABELER_STATE and labeler_min_speed is not None:
                 moving = np.asarray(obs)[:, SPEED] >= labeler_min_speed
                 td = td[torch.as_tensor(moving)]
