@@ -216,13 +216,17 @@ def comparable_identity(identity: dict[str, Any]) -> dict[str, Any]:
     out = dict(identity)
     for key, later in LATER_IDENTITY_FIELDS.items():
         if isinstance(out.get(key), dict):
-            out[key] = {k: v for k, v in out[key].items() if not (k in later and v == later[k])}
+            out[key] = _without_earlier(out[key], later)
     return out
 
 
-def _without_later_keys(section: str, values: dict[str, Any]) -> dict[str, Any]:
-    later = LATER_KEYS.get(section, {})
+def _without_earlier(values: dict[str, Any], later: dict[str, Any]) -> dict[str, Any]:
+    """``values`` without the keys of ``later`` that hold the value ``later`` gives them."""
     return {k: v for k, v in values.items() if not (k in later and v == later[k])}
+
+
+def _without_later_keys(section: str, values: dict[str, Any]) -> dict[str, Any]:
+    return _without_earlier(values, LATER_KEYS.get(section, {}))
 
 
 def learner_identity(cfg: DictConfig) -> dict[str, Any]:
