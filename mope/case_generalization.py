@@ -61,7 +61,7 @@ from mope.continual import run_continual
 from mope.envs.scenarios import ScenarioSpec, scenario_from_config
 from mope.errors import CheckpointError
 from mope.envs.yielding import GapAcceptance
-from mope.eval import EpisodeResult, EpisodeRunner
+from mope.eval import EpisodeResult, EpisodeRunner, episode_details, eval_jobs, summarize
 from mope.experts.checkpoint import file_sha256
 from mope.experts.labelers import (LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, ScriptedLabeler, aggregate,
                                    shipped_paths)
@@ -112,6 +112,9 @@ def check_config(cfg: DictConfig) -> None:
                 f"got {v!r}; it must be a positive integer")
     require(isinstance(cg.renders, int) and cg.renders >= 0, "case_generalization.renders",
             f"got {cg.renders!r}; it must be an integer >= 0 (0: no renders)")
+    v = cg.get("eval_labeler", True)
+    require(isinstance(v, bool), "case_generalization.eval_labeler",
+            f"got {v!r}; use true (play the labeler on the held-out episodes once) or false")
     require(cfg.env.backend != "toy" or cg.renders == 0, "case_generalization.renders",
             f"got {cg.renders}; the toy env draws no frames, set case_generalization.renders=0")
     require(isinstance(cg.num_workers, int) and not isinstance(cg.num_workers, bool) and cg.num_workers >= 0,
@@ -297,12 +300,12 @@ _TRAIN_KEYS = ("observation", "action", "action_loc", "action_scale")
 
 def case_identity(cfg: DictConfig, spec: ScenarioSpec) -> dict[str, Any]:
     """What decides a case-generalization run's results: the stream, the case scenario, the learner
-    (:func:`mope.results.learner_identity`), the stream's dataset keys, ``case_generalization`` (but ``renders``, and
-    ``gap_acceptance`` unless the labeler is ``scripted``, then its backend's entry only), the labeler's files (by
+    (:func:`mope.results.learner_identity`), the stream's dataset keys, ``case_generalization`` (but ``renders``,
+    ``eval_labeler``, and ``gap_acceptance`` unless the labeler is ``scripted``, then its backend's entry only), the labeler's files (by
     sha256; the scripted labeler's whole rule instead), the env and the seed. Fields added since some runs were
     written are compared as :data:`mope.results.LATER_IDENTITY_FIELDS` says."""
     cg = cfg.case_generalization
-    skip = ("renders",) if is_scripted(cfg) else ("renders", "gap_acceptance")
+    skip = ("renders", "eval_labeler") if is_scripted(cfg) else ("renders", "eval_labeler", "gap_acceptance")
     case = {k: v for k, v in to_container(cg).items() if k not in skip}
     if is_scripted(cfg):  # the backend's rule only (another backend's entry decides nothing here)
         case["gap_acceptance"] = scripted_rule_fields(cfg)
@@ -344,6 +347,8 @@ class CaseRun:
     obs_dim: int
     action_dim: int
     iterations: list[dict] = field(default_factory=list)
+    #: The labeler on the held-out episodes (:func:`evaluate_labeler`), once measured.
+    labeler_eval: dict[str, Any] | None = None
 
     def results(self, complete: bool) -> Results:
         """The results record as it stands: the iterations as a one-column stream (``initial`` is
@@ -364,7 +369,7 @@ class CaseRun:
             task_stats=[it["train_stats"] for it in its[1:] if it.get("train_stats")], iterations=its,
             stream={"results": str(self.out / "stream" / RESULTS_FILE), "tasks": self.stream_tasks,
                     "final_success": (self.stream.get("matrices") or {}).get("success", [[]])[-1]},
-            identity=self.identity)
+            identity=self.identity, labeler_eval=self.labeler_eval)
 
 
 def run_stream(cfg: DictConfig, out: Path, run_dir: Path) -> dict:
@@ -499,6 +504,40 @@ def evaluate_iteration(run: CaseRun, runner: EpisodeRunner, k: int, data_info: d
     return row
 
 
+#: The labeler's own episodes on the held-out seeds (:func:`evaluate_labeler`), in the run folder.
+LABELER_EVAL_FILE = "labeler_eval.json"
+
+
+def evaluate_labeler(run: CaseRun, runner: EpisodeRunner) -> dict[str, Any] | None:
+    """The labeler itself on the iterations' held-out episodes: the same runner, seeds and simulator settings as
+    :func:`evaluate_iteration` (the scripted labeler with its privileged labels), so Fig. 4 can set every iteration
+    against the driver its data came from.
+
+    Measured once per run folder: ``labeler_eval.json`` holds the summary and the per-episode outcomes, and a
+    rerun reads it back (the folder's identity pins the labeler and the episodes). ``None`` with
+    ``case_generalization.eval_labeler=false``.
+    """
+    cfg, spec = run.cfg, run.spec
+    if not cfg.case_generalization.get("eval_labeler", True):
+        return None
+    path = run.out / LABELER_EVAL_FILE
+    if path.is_file():
+        try:
+            return dict(json.loads(path.read_text())["summary"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise CheckpointError(f"{path} is not a labeler evaluation ({exc!r}); delete it: rerunning measures it "
+                                  "again") from exc
+    n = int(cfg.case_generalization.eval_episodes)
+    with measured("labeler_eval") as cost, seeded(cfg.seed, "eval", "labeler"):
+        results = runner.run(run.labeler, eval_jobs([spec], n), split="eval", progress=cfg.continual.progress,
+                             desc=f"labeler eval {spec.name}", privileged_label=getattr(run.labeler, "privileged", None))
+    summary = {**{key: summarize(results)[spec.name][key] for key in OUTCOMES}, "episodes": len(results),
+               "env_steps": int(sum(r.length for r in results)), "wall_seconds": cost["labeler_eval_wall_seconds"],
+               "cpu_seconds": cost["labeler_eval_cpu_seconds"]}
+    atomic_write_text(path, json.dumps({"summary": summary, "episodes_detail": episode_details(results)}))
+    return summary
+
+
 def write_iteration(run: CaseRun, k: int) -> None:
     """Checkpoint ``iter_<k>.pt``, then ``results.json``.
 
@@ -558,4 +597,8 @@ def run_case_generalization(cfg: DictConfig, run_dir: Path) -> dict:
             print(f"iteration {k}: {run.spec.name} success {row['success']:.2f} over {row['episodes']} held-out episodes"
                   + ("" if data_info is None else f"; trained on {data_info['dataset_size']} states from "
                      f"{data_info['failure_cases']}/{cg.probe_episodes} failure cases"))
+        run.labeler_eval = evaluate_labeler(run, runner)
+    if run.labeler_eval is not None:
+        print(f"the labeler on the same {run.labeler_eval['episodes']} held-out episodes: {run.spec.name} success "
+              f"{run.labeler_eval['success']:.2f}")
     return finish(run)

@@ -44,7 +44,8 @@ CHECKPOINTS_DIR = "checkpoints"
 #: columns: evaluation scenario j) and a case-generalization iteration's row.
 OUTCOMES = ("success", "crash", "out_of_road", "timeout", "route_completion", "return_")
 #: Keys of :class:`Results` that only some records hold; ``to_dict`` leaves them out while ``None``.
-OPTIONAL_KEYS = ("final_eval_episodes", "eval_offset", "protocol", "iterations", "stream", "renders", "experts")
+OPTIONAL_KEYS = ("final_eval_episodes", "eval_offset", "protocol", "iterations", "stream", "renders", "labeler_eval",
+                 "experts")
 
 
 # ------------------------------------------------------------------------------ the results record
@@ -89,6 +90,10 @@ class Results:
     identity: dict[str, Any]
     #: Case generalization: the Fig. 7 renders (final record only).
     renders: list[dict[str, Any]] | None = None
+    #: Case generalization: the labeler itself on the same held-out episodes as every iteration (its outcome rates,
+    #: ``episodes``, ``wall_seconds``; Fig. 4's reference line); absent in older records and with
+    #: ``case_generalization.eval_labeler=false``.
+    labeler_eval: dict[str, Any] | None = None
     #: Per task scenario, the expert its dataset came from (:func:`mope.experts.datasets.expert_record`:
     #: dataset key, expert sha256, the expert's quoted held-out success); absent in older records.
     experts: dict[str, dict[str, Any]] | None = None

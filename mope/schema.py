@@ -188,6 +188,7 @@ class CaseGeneralizationSchema:
     # labeler=scripted: {backend: GapAcceptance fields} (checked by mope.case_generalization.scripted_rule)
     gap_acceptance: Dict[str, Any] = field(default_factory=dict)
     renders: int = 2
+    eval_labeler: bool = True  # play the labeler itself on the held-out episodes once (Fig. 4's reference line)
     num_workers: int = 0
 
 

@@ -15,7 +15,8 @@ from mope.config import ConfigError, compose, to_container
 from mope.results import check_identity
 from mope.envs.yielding import GapAcceptance
 from mope.envs.scenarios import scenario_from_config
-from mope.eval import EpisodeResult, EpisodeRunner
+from mope.errors import CheckpointError
+from mope.eval import EpisodeResult, EpisodeRunner, eval_jobs
 from mope.experts.labelers import (LABELER_STATE, POLICY_STATE, Labeler, RoutedLabeler, ScriptedAction,
                                    ScriptedLabeler, aggregate, segment_code)
 
@@ -492,6 +493,7 @@ def test_probe_seeds_come_from_urbans_train_range_never_its_eval_range():
     ("case_generalization.scenario=intersection", "case_generalization.scenario"),
     ("case_generalization.labeler=/nowhere/policy.pt", "case_generalization.labeler"),
     ("case_generalization.probe_episodes=6000", "case_generalization.probe_episodes"),
+    ("case_generalization.eval_labeler=3", "case_generalization.eval_labeler"),
 ])
 def test_bad_case_generalization_config_names_the_key(override, key, urban_labeler):
     cfg = compose(["+experiment=case_generalization", f"case_generalization.labeler={urban_labeler}", override])
@@ -559,6 +561,31 @@ def test_rerun_after_deleting_the_last_iteration_checkpoint_gives_identical_resu
     assert resumed["matrices"] == full["matrices"]
 
 
+def test_a_finished_run_without_the_labelers_evaluation_gains_it_on_rerun_and_keeps_its_iterations(
+        tmp_path, random_experts, capsys):
+    """A record written with ``eval_labeler=false`` (or before the option existed) keeps its identity: rerunning its
+    command with the option on resumes after the last iteration, measures only the labeler and adds ``labeler_eval``;
+    a further rerun reads ``labeler_eval.json`` back rather than playing the episodes again."""
+    base = ["case_generalization.iterations=1", "env=highway", "method=er", "policy=mlp"]
+    off = tiny(tmp_path, random_experts, "scripted", *base, "case_generalization.eval_labeler=false")
+    first = run_case_generalization(off, tmp_path / "hydra")
+    assert "labeler_eval" not in first and not (tmp_path / "run" / "labeler_eval.json").exists()
+    on = tiny(tmp_path, random_experts, "scripted", *base)
+    second = run_case_generalization(on, tmp_path / "hydra")
+    assert "resuming" in capsys.readouterr().out
+    assert untimed(second["iterations"]) == untimed(first["iterations"])
+    assert second["labeler_eval"]["episodes"] == 2 and 0 <= second["labeler_eval"]["success"] <= 1
+    stored = json.loads((tmp_path / "run" / "labeler_eval.json").read_text())
+    assert [e["seed"] for e in stored["episodes_detail"]] == [s for _, s in eval_jobs([scenario_from_config(on, "urban")], 2)]
+    assert json.loads((tmp_path / "run" / "results.json").read_text())["labeler_eval"] == second["labeler_eval"]
+    stored["summary"]["success"] = 0.123  # a marker: the next rerun must take the file's figure, not play again
+    (tmp_path / "run" / "labeler_eval.json").write_text(json.dumps(stored))
+    assert run_case_generalization(on, tmp_path / "hydra")["labeler_eval"]["success"] == 0.123
+    (tmp_path / "run" / "labeler_eval.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="labeler_eval.json.*delete it"):
+        run_case_generalization(on, tmp_path / "hydra")
+
+
 def untimed(iterations):
     """The iterations without wall-clock or CPU-time figures (they differ between two runs)."""
     timed = lambda k: k.endswith("seconds") or k == "samples_per_s"  # noqa: E731
@@ -600,5 +627,11 @@ def test_the_scripted_labeler_labels_the_probes_failure_states_online_and_drives
         assert torch.equal(w["observation"][rows], torch.as_tensor(np.concatenate([r.observations for r in runs])))
         assert torch.equal(w["action"][rows], torch.as_tensor(np.concatenate([r.labels for r in runs])))
     assert it["labeler_success"] == float(np.mean([r.success for r in driven]))
+    # The labeler itself on the iterations' held-out episodes (Fig. 4's reference): replayed here the same way.
+    with EpisodeRunner(backend, num_workers=0) as runner:
+        own = runner.run(labeler, eval_jobs([spec], 2), progress=False, privileged_label=labeler.privileged)
+    assert res["labeler_eval"]["episodes"] == 2
+    assert res["labeler_eval"]["success"] == float(np.mean([r.success for r in own]))
+    assert res["labeler_eval"]["env_steps"] == sum(r.length for r in own)
     assert res["identity"]["labeler_rule"] == dataclasses.asdict(scripted_rule(cfg))
     assert res["identity"]["labeler_rule"]["pursuit"] == (0.6 if backend == "metadrive" else 0.0)

@@ -12,6 +12,7 @@ from scipy import stats
 
 from mope.config import CONF_DIR, compose
 from mope.report import PAPER_TABLE1, main, make_report
+from mope.report.stats import Stat
 
 TASKS = ["intersection", "circular", "roundabout"]
 METHODS = {"er": 0.0, "mope": 0.1}  # method -> offset of its success matrix
@@ -208,11 +209,20 @@ def test_fig4_from_iterations(tmp_path):
         data = {"format": "mope-casegen-v1", "method": "mope", "seed": seed, "backend": "metadrive",
                 "experiment": "case_generalization",
                 "iterations": [{"iteration": k, "success": 0.5 + 0.1 * k + 0.01 * seed} for k in range(3)]}
+        if seed != SEEDS[-1]:  # the last seed's record predates the labeler's evaluation
+            data["labeler_eval"] = {"success": 0.9, "episodes": 50}
         write(tmp_path / f"seed={seed}", data)
     rep = make_report(tmp_path)
     fig = tmp_path / "report" / "fig4_case_generalization_metadrive.png"
     assert fig in rep.files and fig.stat().st_size > 5000
     assert not any("Fig. 4 skipped" in n for n in rep.notes)
+    # Fig. 4's numbers beside it: mean ± half-width over the seeds per iteration, the labeler's own figure over the
+    # runs that measured it, and the paper's MoPE (MetaDrive) at iterations 2 and 3.
+    text = (tmp_path / "report" / "report.md").read_text()
+    per_it = [Stat.of([100 * (0.5 + 0.1 * k + 0.01 * s) for s in SEEDS]) for k in range(3)]
+    assert f"| mope | {', '.join(map(str, SEEDS))} | " + " | ".join(st.text(1) for st in per_it) + " |" in text
+    assert f"| the labeler itself, same episodes | {len(SEEDS) - 1} runs | " + " | ".join(["90.0 ± 0.0"] * 3) in text
+    assert "| the paper's mope | | — | — | 84 |" in text
 
 
 

@@ -51,6 +51,10 @@ case_generalization:
     highway: {rear_guard: 3.5}
   # Fig. 7: iteration-0 failure cases rendered top-down before (π_0) and after (π_N); 0 disables.
   renders: 2
+  # Play the labeler itself once on the same held-out episodes as every iteration (same runner, seeds and simulator
+  # settings): results.json's `labeler_eval`, Fig. 4's dashed line. A measurement only, not part of the run's
+  # identity; rerunning a finished run's command adds it to a record written before it existed.
+  eval_labeler: true
   # Simulator worker processes for evaluation, probes and the labeler's rollouts (0: in this process).
   num_workers: 0
 

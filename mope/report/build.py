@@ -21,10 +21,9 @@ from mope.report.gates import bandit_head_records, bandit_markdown, gate_records
 from mope.report.reproduce import Reproduction, compare, reproductions_csv_rows, reproductions_markdown
 from mope.report.runs import Collection, Run, as_folders, find_runs, group_by_setting, method_rank, scenarios_of
 from mope.report.stats import Row, iteration_stats, table_rows
-from mope.report.tables import (PAPER_SCENARIOS, csv_text, episode_pairs, episode_pairs_markdown, forgetting_markdown,
-                                is_mope_label,
-                                paired_csv_rows, paired_markdown,
-                                setting_title, slug, table_csv_rows, table_markdown)
+from mope.report.tables import (PAPER_FIG4, PAPER_SCENARIOS, csv_text, episode_pairs, episode_pairs_markdown,
+                                forgetting_markdown, is_mope_label, iterations_markdown, paired_csv_rows,
+                                paired_markdown, setting_title, slug, table_csv_rows, table_markdown)
 from mope.results import RESULTS_FILE
 
 
@@ -215,8 +214,12 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
                          "`iteration` / `success` values")
             continue
         fname = f"fig4_{slug(experiment, backend)}.png"
-        files.append(write_png(out / fname, plot_iterations(runs, f"{experiment} · {backend}", confidence), dpi=DPI))
-        md += [f"## Fig. 4: case generalization ({experiment} · {backend})", "", f"![Fig. 4]({fname})", ""]
+        paper = PAPER_FIG4 if backend == "metadrive" else None  # the paper's Fig. 4 is MetaDrive's
+        files.append(write_png(out / fname, plot_iterations(runs, f"{experiment} · {backend}", confidence, paper),
+                               dpi=DPI))
+        md += [f"## Fig. 4: case generalization ({experiment} · {backend})", "", f"![Fig. 4]({fname})", "",
+               "Urban success (%) per iteration (iteration 0: the stream alone):", "",
+               iterations_markdown(runs, confidence, paper)]
     if not by_exp:
         notes.append("Fig. 4 skipped: no run has an `iterations` list (case-generalization runs)")
     rendered = 0

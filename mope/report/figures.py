@@ -19,7 +19,7 @@ from mope.envs.layout import OUTCOME_KEYS
 from mope.plotting import colors, figure, label_axes
 from mope.report.gates import gate_phases
 from mope.report.runs import Run
-from mope.report.stats import Row, Stat, iteration_stats, mean_matrix
+from mope.report.stats import Row, Stat, iteration_stats, labeler_stat, mean_matrix
 
 #: Resolution of the report's PNGs.
 DPI = 120
@@ -143,15 +143,28 @@ def plot_gates(runs: Sequence[Run], scenarios: Sequence[str], title: str):
 
 
 
-def plot_iterations(runs: Sequence[Run], title: str, confidence: float = 0.95):
-    """Fig. 4(b): success per case-generalization iteration, one line per method, interval bars."""
+def plot_iterations(runs: Sequence[Run], title: str, confidence: float = 0.95,
+                    paper: dict[str, dict[int, float]] | None = None):
+    """Fig. 4(b): success per case-generalization iteration, one line per method (mean over seeds, interval bars,
+    ``n`` seeds in the legend); the labeler's own success on the same episodes as a dashed line where the runs
+    measured it (``labeler_eval``); ``paper``'s figures ({method: {iteration: %}}) as open stars."""
     stats = iteration_stats(runs, confidence)
-    fig = figure(5.0, 3.4)
+    fig = figure(5.4, 3.4)
     ax = fig.add_subplot()
-    for (method, its), color in zip(stats.items(), colors(len(stats))):
+    palette = dict(zip(stats, colors(len(stats))))
+    for i, (method, its) in enumerate(stats.items()):
         ks = list(its)
-        ax.errorbar(ks, [its[k].mean for k in ks], yerr=_err([its[k] for k in ks]), marker="o", capsize=3,
-                    color=color, label=method)
+        n = sorted({its[k].n for k in ks})
+        dodge = 0.06 * (i - (len(stats) - 1) / 2)  # side by side, so that overlapping bars stay readable
+        ax.errorbar([k + dodge for k in ks], [its[k].mean for k in ks], yerr=_err([its[k] for k in ks]), marker="o", capsize=3,
+                    color=palette[method], label=f"{method} (n={n[0]}{f'–{n[-1]}' if n[-1] != n[0] else ''})")
+    lab = labeler_stat(runs, confidence)
+    if lab.n:
+        ax.axhline(lab.mean, color="0.35", linestyle="--", linewidth=1.2, label=f"labeler itself ({lab.mean:.0f} %)")
+    for method, its in (paper or {}).items():
+        ks = sorted(its)
+        ax.plot(ks, [its[k] for k in ks], linestyle="none", marker="*", markersize=10, markerfacecolor="none",
+                color=palette.get(method, "k"), label=f"paper's {method}")
     label_axes(ax, "iteration", "success (%)", (-2, 102))
     ax.set_xticks(sorted({k for its in stats.values() for k in its}))  # iterations are whole numbers
     fig.legend(fontsize=7, loc="outside right upper")

@@ -129,6 +129,14 @@ def iteration_stats(runs: Sequence[Run], confidence: float = 0.95) -> dict[str, 
             for m, its in sorted(values.items(), key=lambda kv: method_rank(kv[0]))}
 
 
+def labeler_stat(runs: Sequence[Run], confidence: float = 0.95) -> Stat:
+    """Fig. 4's reference: the labeler's own success (%) on the runs' held-out episodes (``labeler_eval``), over the
+    runs that measured it (a deterministic labeler gives every run of a folder the same figure)."""
+    return Stat.of([100 * float(r.data["labeler_eval"]["success"]) for r in runs
+                    if isinstance(r.data.get("labeler_eval"), dict)
+                    and isinstance(r.data["labeler_eval"].get("success"), (int, float))], confidence)
+
+
 def paired_difference(reference: Sequence[Run], other: Sequence[Run], scenarios: Sequence[str],
                       confidence: float = 0.95) -> tuple[list, dict[str, Stat]]:
     """``reference − other`` in final success (%), paired by seed: per scenario and their average.

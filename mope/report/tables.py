@@ -16,7 +16,8 @@ import numpy as np
 from scipy import stats
 
 from mope.report.runs import Run
-from mope.report.stats import (CL_COLUMNS, DASH, EpisodePairs, Row, Stat, paired_difference, paired_episodes,
+from mope.report.stats import (CL_COLUMNS, DASH, EpisodePairs, Row, Stat, iteration_stats, labeler_stat,
+                               paired_difference, paired_episodes,
                                seeds_needed)
 
 #: The paper's Table 1 (final success, %, MetaDrive, stream intersection → circular → roundabout).
@@ -26,6 +27,10 @@ PAPER_TABLE1: dict[str, dict[str, float]] = {
     "owl": {"intersection": 96.84, "circular": 98.7, "roundabout": 55.49},
     "mope": {"intersection": 96.44, "circular": 99.43, "roundabout": 84.17},
 }
+#: The paper's Fig. 4 (MetaDrive urban success, %, MoPE) as its text gives it (§IV-C: "The second iteration reaches
+#: 84%", "the third iteration achieves the highest success rate of 87%"), at our iteration numbers (0: the stream
+#: alone). The paper gives no figure for its first iteration or for the other methods.
+PAPER_FIG4: dict[str, dict[int, float]] = {"mope": {2: 84.0, 3: 87.0}}
 #: The paper's stream: a scenario named here gets a ``paper`` column beside ours.
 PAPER_SCENARIOS = ("intersection", "circular", "roundabout")
 
@@ -44,6 +49,30 @@ def slug(*parts: str) -> str:
 def paper_value(method: str, scenario: str) -> float | None:
     """The paper's Table 1 number (%) for ``method`` on ``scenario`` (``None`` where it has none)."""
     return PAPER_TABLE1.get(method, {}).get(scenario)
+
+
+def iterations_markdown(runs: Sequence[Run], confidence: float = 0.95,
+                        paper: dict[str, dict[int, float]] | None = None) -> str:
+    """Fig. 4's numbers: per method and iteration the urban success (%) as mean ± the half-width of its interval over
+    seeds, with the seeds per method; the labeler's own success on the same episodes (``labeler_eval``) and
+    ``paper``'s figures as rows below."""
+    stats = iteration_stats(runs, confidence)
+    ks = sorted({k for its in stats.values() for k in its})
+    if not ks:
+        return ""
+    seeds = {m: sorted({r.seed for r in runs if r.method == m}, key=str) for m in stats}
+    lines = ["| method | seeds | " + " | ".join(f"iteration {k}" for k in ks) + " |",
+             "|---|---|" + "---:|" * len(ks)]
+    for m, its in stats.items():
+        lines.append(f"| {m} | {', '.join(map(str, seeds[m]))} | "
+                     + " | ".join(its[k].text(1) if k in its else DASH for k in ks) + " |")
+    lab = labeler_stat(runs, confidence)
+    if lab.n:
+        lines.append(f"| the labeler itself, same episodes | {lab.n} runs | " + " | ".join([lab.text(1)] * len(ks)) + " |")
+    for m, its in (paper or {}).items():
+        lines.append(f"| the paper's {m} | | " + " | ".join(DASH if its.get(k) is None else f"{its[k]:.0f}" for k in ks) + " |")
+    return "\n".join(lines) + (f"\n\n± is the half-width of the {confidence:.0%} t interval over seeds; (n=1): one seed."
+                               " Every iteration plays the same held-out episodes.\n")
 
 
 def table_markdown(rows: Sequence[Row], scenarios: Sequence[str], confidence: float = 0.95,
