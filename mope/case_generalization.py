@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
@@ -112,6 +113,10 @@ def check_config(cfg: DictConfig) -> None:
                 f"got {v!r}; it must be a positive integer")
     require(isinstance(cg.renders, int) and cg.renders >= 0, "case_generalization.renders",
             f"got {cg.renders!r}; it must be an integer >= 0 (0: no renders)")
+    v = cg.get("earlier_iterations", "reservoir")
+    require(v in EARLIER_ITERATIONS, "case_generalization.earlier_iterations",
+            f"got {v!r}; use `reservoir` (the reservoir's sample of W_1 … W_(k-1), Algorithm 1) or `all` (every earlier "
+            "W_j in full, DAgger's aggregate)")
     v = cg.get("eval_labeler", True)
     require(isinstance(v, bool), "case_generalization.eval_labeler",
             f"got {v!r}; use true (play the labeler on the held-out episodes once) or false")
@@ -296,6 +301,21 @@ def write_renders(out: Path, cases: Sequence[dict], before, after, method_before
 # -------------------------------------------------------------------------------------- the loop
 #: The keys of W_k that training reads (those of every expert dataset).
 _TRAIN_KEYS = ("observation", "action", "action_loc", "action_scale")
+#: ``case_generalization.earlier_iterations``: how W_1 … W_(k-1) enter iteration k's training set W̃_k.
+#: ``reservoir`` (default, the paper's Algorithm 1): only through the reservoir's sample of history
+#: (``replay.history_size`` rows shared with the stream's tasks); ``all``: every earlier W_j in full, beside W_k
+#: (DAgger's aggregate D = D_1 ∪ … ∪ D_k), and the reservoir's sample as before.
+EARLIER_ITERATIONS = ("reservoir", "all")
+
+
+def training_set(run: "CaseRun", k: int, w: TensorDict) -> TensorDict:
+    """The rows iteration ``k`` learns as its task: W_k's, and with ``earlier_iterations=all`` W_1 … W_(k-1)'s before
+    them (read back from ``datasets/``, so a resumed run rebuilds the same set)."""
+    rows = [w.select(*_TRAIN_KEYS)]
+    if run.cfg.case_generalization.get("earlier_iterations", "reservoir") == "all":
+        rows = [load_aggregated(run.data_dir / f"W_{it['iteration']}.pt").select(*_TRAIN_KEYS)
+                for it in run.iterations if it.get("trained") and it["iteration"] < k] + rows
+    return torch.cat(rows) if len(rows) > 1 else rows[0]
 
 
 def case_identity(cfg: DictConfig, spec: ScenarioSpec) -> dict[str, Any]:
@@ -437,7 +457,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> CaseRun:
     for row in iterations:
         if row.get("trained"):
             w = load_aggregated(run.data_dir / f"W_{row['iteration']}.pt")
-            finished.append((len(stream_tasks) + row["iteration"] - 1, w.select(*_TRAIN_KEYS)))
+            finished.append((len(stream_tasks) + row["iteration"] - 1, training_set(run, row["iteration"], w)))
     restore_data_state(method, replay, finished, state.get("replay"))
     return run
 
@@ -477,7 +497,9 @@ def improve(run: CaseRun, runner: EpisodeRunner, k: int) -> dict:
                  "labeler_success": float(np.mean([r.success for r in driven])) if driven else None}
     if len(w):
         save_aggregated(run.data_dir / f"W_{k}.pt", w)
-        run.policy, stats = learn_task(cfg, T + k - 1, w.select(*_TRAIN_KEYS), run.policy, run.method, run.replay)
+        data = training_set(run, k, w)
+        data_info["training_rows"] = len(data)
+        run.policy, stats = learn_task(cfg, T + k - 1, data, run.policy, run.method, run.replay)
         run.grown.append(T + k - 1)
         data_info["train_stats"] = {"task": run.tasks[k - 1], **{s: float(v) for s, v in stats.items()}}
     return data_info

@@ -208,10 +208,11 @@ LATER_KEYS: dict[str, dict[str, Any]] = {
 #: written before a field existed still resume and check. The scripted labeler's rule (``labeler_rule``, fields of
 #: :class:`mope.envs.yielding.GapAcceptance`) gained ``roundabout_right_lane`` in session 43, ``rear_guard`` in
 #: session 44 and ``right_lane_from_entry`` in session 44 (0 = off for each); ``case_generalization`` gained
-#: ``labeler_min_speed`` in session 45 (null = keep every labeler state).
+#: ``labeler_min_speed`` in session 45 (null = keep every labeler state) and ``earlier_iterations`` in session 46
+#: (``reservoir`` = Algorithm 1's sample of history only).
 LATER_IDENTITY_FIELDS: dict[str, dict[str, Any]] = {
     "labeler_rule": {"roundabout_right_lane": 0.0, "rear_guard": 0.0, "right_lane_from_entry": 0.0},
-    "case_generalization": {"labeler_min_speed": None},
+    "case_generalization": {"labeler_min_speed": None, "earlier_iterations": "reservoir"},
 }
 
 

@@ -184,6 +184,7 @@ class CaseGeneralizationSchema:
     probe_episodes: int = 50
     failure_window: Optional[int] = None
     labeler_min_speed: Optional[float] = None  # drop the labeler's own states below this speed feature (null: keep all)
+    earlier_iterations: str = "reservoir"  # how W_1 … W_(k-1) enter iteration k's training set: reservoir | all
     labeler: Any = "shipped"  # `shipped`, `scripted`, a policy.pt path or a {kind: path} mapping
     # labeler=scripted: {backend: GapAcceptance fields} (checked by mope.case_generalization.scripted_rule)
     gap_acceptance: Dict[str, Any] = field(default_factory=dict)

@@ -396,6 +396,15 @@ def test_labeler_min_speed_leaves_out_the_labelers_standstills_only():
     with pytest.raises(ConfigError, match="differs in: case_generalization"):
         check_identity(Path("results.json"), before,
                        case_identity(compose([*base, "case_generalization.labeler_min_speed=0.02"]), urban))
+    # So do session 46's earlier_iterations (at `reservoir`) and eval_labeler (a measurement, never in the identity).
+    session45 = {**now, "case_generalization": {k: v for k, v in now["case_generalization"].items()
+                                                if k != "earlier_iterations"}}
+    assert "eval_labeler" not in now["case_generalization"]
+    check_identity(Path("results.json"), session45, case_identity(
+        compose([*base, "case_generalization.eval_labeler=false"]), urban))
+    with pytest.raises(ConfigError, match="differs in: case_generalization"):
+        check_identity(Path("results.json"), session45,
+                       case_identity(compose([*base, "case_generalization.earlier_iterations=all"]), urban))
     for bad in ("0", "1.5", "true"):
         with pytest.raises(ConfigError, match="`case_generalization.labeler_min_speed`"):
             check_config(compose([*base, f"case_generalization.labeler_min_speed={bad}"]))
@@ -494,6 +503,7 @@ def test_probe_seeds_come_from_urbans_train_range_never_its_eval_range():
     ("case_generalization.labeler=/nowhere/policy.pt", "case_generalization.labeler"),
     ("case_generalization.probe_episodes=6000", "case_generalization.probe_episodes"),
     ("case_generalization.eval_labeler=3", "case_generalization.eval_labeler"),
+    ("case_generalization.earlier_iterations=everything", "case_generalization.earlier_iterations"),
 ])
 def test_bad_case_generalization_config_names_the_key(override, key, urban_labeler):
     cfg = compose(["+experiment=case_generalization", f"case_generalization.labeler={urban_labeler}", override])
@@ -584,6 +594,39 @@ def test_a_finished_run_without_the_labelers_evaluation_gains_it_on_rerun_and_ke
     (tmp_path / "run" / "labeler_eval.json").write_text("{not json")
     with pytest.raises(CheckpointError, match="labeler_eval.json.*delete it"):
         run_case_generalization(on, tmp_path / "hydra")
+
+
+def test_earlier_iterations_all_learns_every_earlier_w_in_full_and_resumes_to_the_same_run(
+        tmp_path, random_experts, monkeypatch, capsys):
+    """``earlier_iterations=all``: iteration k learns W_1 … W_k concatenated (earlier ones first); the default learns W_k
+    alone. A rerun after losing the last checkpoint rebuilds the same training sets and results."""
+    import mope.case_generalization as cg_mod
+
+    learnt = []
+    real = cg_mod.learn_task
+    monkeypatch.setattr(cg_mod, "learn_task", lambda cfg, t, data, *a, **kw: (learnt.append((t, data.clone())),
+                                                                             real(cfg, t, data, *a, **kw))[1])
+    base = ["case_generalization.iterations=2", "env=highway", "method=er", "policy=mlp",
+            "case_generalization.eval_labeler=false"]
+    res = run_case_generalization(tiny(tmp_path / "all", random_experts, "scripted", *base,
+                                       "case_generalization.earlier_iterations=all"), tmp_path / "hydra")
+    w1, w2 = (load_aggregated(tmp_path / "all" / "run" / "datasets" / f"W_{k}.pt") for k in (1, 2))
+    assert [t for t, _ in learnt] == [1, 2]
+    assert torch.equal(learnt[0][1]["observation"], w1["observation"])
+    assert torch.equal(learnt[1][1]["observation"], torch.cat([w1["observation"], w2["observation"]]))
+    assert torch.equal(learnt[1][1]["action"], torch.cat([w1["action"], w2["action"]]))
+    assert res["iterations"][2]["training_rows"] == len(w1) + len(w2)
+    (tmp_path / "all" / "run" / "checkpoints" / "iter_2.pt").unlink()
+    resumed = run_case_generalization(tiny(tmp_path / "all", random_experts, "scripted", *base,
+                                           "case_generalization.earlier_iterations=all"), tmp_path / "hydra")
+    assert "resuming" in capsys.readouterr().out
+    assert untimed(resumed["iterations"]) == untimed(res["iterations"])
+    assert torch.equal(learnt[-1][1]["observation"], learnt[1][1]["observation"])
+    learnt.clear()
+    default = run_case_generalization(tiny(tmp_path / "one", random_experts, "scripted", *base), tmp_path / "hydra")
+    w2_default = load_aggregated(tmp_path / "one" / "run" / "datasets" / "W_2.pt")
+    assert torch.equal(learnt[1][1]["observation"], w2_default["observation"])
+    assert default["iterations"][2]["training_rows"] == len(w2_default)
 
 
 def untimed(iterations):

@@ -26,6 +26,10 @@ case_generalization:
   # null keeps them all. 0.02 drops its standstills, where 0.93 of the labels are a yield's brake (docs/results.md,
   # highway-env's case generalization, session 45); the policy's states are always kept.
   labeler_min_speed: null
+  # How the earlier iterations' data W_1 ... W_(k-1) enter iteration k's training set. `reservoir` (the paper's
+  # Algorithm 1): only through the reservoir's sample of history (replay.history_size rows, shared with the stream's
+  # tasks). `all`: every earlier W_j in full beside W_k (DAgger's aggregate), and the reservoir's sample as before.
+  earlier_iterations: reservoir
   # Who labels the failure states and drives the failure seeds. `shipped`: the shipped SAC experts
   # experts/<backend>/<kind>/policy.pt of the stream's scenario kinds, each state routed to the expert of
   # its route segment (the env's `segment` info). A policy.pt path: one expert for every state (e.g.
