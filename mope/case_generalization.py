@@ -505,6 +505,42 @@ def improve(run: CaseRun, runner: EpisodeRunner, k: int) -> dict:
     return data_info
 
 
+def label_errors(policy, method, data_dir: Path, k: int) -> dict[str, float]:
+    """π_k's error on every aggregated dataset learnt so far: per ``W_j`` (j ≤ k, in ``data_dir``), the mean over its
+    rows of ‖π_k's test-time action − the labeler's label‖². ``W_k``'s entry is the fit of the data just learnt, the
+    earlier ones what is left of theirs (forgetting across iterations, the analogue of the success matrix's columns)."""
+    out = {}
+    method.begin_eval(policy)
+    policy.eval()
+    with torch.no_grad():
+        for j in range(1, k + 1):
+            path = data_dir / f"W_{j}.pt"
+            if not path.is_file():  # an iteration without failure cases learnt nothing
+                continue
+            w = load_aggregated(path)
+            err = 0.0
+            for i in range(0, len(w), 4096):
+                part = w[i:i + 4096]
+                act = method.act(policy, TensorDict({"observation": part["observation"]}, batch_size=[len(part)]))
+                err += float(((act["action"] - part["action"]) ** 2).sum())
+            out[f"W_{j}"] = err / max(1, len(w))
+    policy.train()
+    return out
+
+
+def add_label_errors(run: CaseRun) -> None:
+    """Fills ``label_error`` into the iteration rows that lack it (records written before session 46), from each
+    iteration's checkpoint and the datasets; a no-op for rows that have it."""
+    for it in run.iterations[1:]:
+        if "label_error" in it or not run.checkpoints.path(it["iteration"]).is_file():
+            continue
+        state = run.checkpoints.load(it["iteration"], run.identity)
+        method = make_method(run.cfg)
+        method.load_state_dict(state["method"])
+        policy = restore_policy(run.cfg, state["policy"], run.checkpoints.path(it["iteration"]))
+        it["label_error"] = label_errors(policy, method, run.data_dir, it["iteration"])
+
+
 def evaluate_iteration(run: CaseRun, runner: EpisodeRunner, k: int, data_info: dict | None) -> dict:
     """π_k on the case scenario's held-out seeds: ``episodes_iter_<k>.json`` and the iteration's row.
 
@@ -522,6 +558,8 @@ def evaluate_iteration(run: CaseRun, runner: EpisodeRunner, k: int, data_info: d
         row["gate_weights"], row["gate_entropy"] = ev["gate_weights"], ev["gate_entropy"]
         row["gate_argmax_share"] = ev.get("gate_argmax_share")
     row.update(data_info or {"trained": False, "failure_cases": None, "dataset_size": None})
+    if k > 0:
+        row["label_error"] = label_errors(run.policy, run.method, run.data_dir, k)
     run.iterations.append(row)
     return row
 
@@ -574,12 +612,14 @@ def write_iteration(run: CaseRun, k: int) -> None:
 
 
 def finish(run: CaseRun) -> dict:
-    """The complete record, with the Fig. 7 renders when ``case_generalization.renders`` > 0.
+    """The complete record (iteration rows without ``label_error`` get it from their checkpoints), with the Fig. 7
+    renders when ``case_generalization.renders`` > 0.
 
     Returns:
         The record (:meth:`Results.to_dict`), as ``results.json`` holds it.
     """
     cfg, cg, its = run.cfg, run.cfg.case_generalization, run.iterations
+    add_label_errors(run)
     final = run.results(complete=True)
     if int(cg.renders) > 0 and int(cg.iterations) > 0 and its[1].get("failures"):
         first = run.checkpoints.load(0, run.identity)

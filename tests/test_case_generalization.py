@@ -525,6 +525,7 @@ def test_mope_iterations_grow_an_expert_each_and_aggregate_visited_failure_state
     # One stream task, then one new expert per trained iteration.
     assert all(it["trained"] for it in its[1:])
     assert [len(it["gate_weights"]) for it in its] == [1, 2, 3]
+    assert [list(it.get("label_error", {})) for it in its] == [[], ["W_1"], ["W_1", "W_2"]]
     assert res["initial"]["success"] == [its[0]["success"]]
     assert [row[0] for row in res["matrices"]["success"]] == [its[1]["success"], its[2]["success"]]
     spec = scenario_from_config(cfg, "urban")
@@ -588,6 +589,14 @@ def test_a_finished_run_without_the_labelers_evaluation_gains_it_on_rerun_and_ke
     stored = json.loads((tmp_path / "run" / "labeler_eval.json").read_text())
     assert [e["seed"] for e in stored["episodes_detail"]] == [s for _, s in eval_jobs([scenario_from_config(on, "urban")], 2)]
     assert json.loads((tmp_path / "run" / "results.json").read_text())["labeler_eval"] == second["labeler_eval"]
+    # label_error is recorded as each iteration ends; a record from before it gets it from the checkpoints.
+    from mope.case_generalization import add_label_errors, prepare
+
+    run = prepare(on, tmp_path / "hydra")
+    recorded = [it.pop("label_error") for it in run.iterations[1:]]
+    add_label_errors(run)
+    assert [it["label_error"]["W_1"] for it in run.iterations[1:]] == pytest.approx([r["W_1"] for r in recorded])
+    assert recorded[0]["W_1"] > 0
     stored["summary"]["success"] = 0.123  # a marker: the next rerun must take the file's figure, not play again
     (tmp_path / "run" / "labeler_eval.json").write_text(json.dumps(stored))
     assert run_case_generalization(on, tmp_path / "hydra")["labeler_eval"]["success"] == 0.123
@@ -676,5 +685,15 @@ def test_the_scripted_labeler_labels_the_probes_failure_states_online_and_drives
     assert res["labeler_eval"]["episodes"] == 2
     assert res["labeler_eval"]["success"] == float(np.mean([r.success for r in own]))
     assert res["labeler_eval"]["env_steps"] == sum(r.length for r in own)
+    # π_1's error on the W_1 it learnt, as the iteration row records it: ‖test-time action − label‖², mean over rows.
+    path = tmp_path / "run" / "checkpoints" / "iter_1.pt"
+    after = load_checkpoint(path)
+    method.load_state_dict(after["method"])
+    pi_1 = restore_policy(cfg, after["policy"], path)
+    pi_1.eval()
+    act = PolicyActor(pi_1, method).act(w["observation"].numpy(), list(range(len(w))))
+    expected = float(((torch.as_tensor(act) - w["action"]) ** 2).sum(1).mean())
+    assert list(it["label_error"]) == ["W_1"] and it["label_error"]["W_1"] == pytest.approx(expected, rel=1e-5)
+    assert "label_error" not in res["iterations"][0]
     assert res["identity"]["labeler_rule"] == dataclasses.asdict(scripted_rule(cfg))
     assert res["identity"]["labeler_rule"]["pursuit"] == (0.6 if backend == "metadrive" else 0.0)

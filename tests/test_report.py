@@ -208,7 +208,9 @@ def test_fig4_from_iterations(tmp_path):
     for seed in SEEDS:
         data = {"format": "mope-casegen-v1", "method": "mope", "seed": seed, "backend": "metadrive",
                 "experiment": "case_generalization",
-                "iterations": [{"iteration": k, "success": 0.5 + 0.1 * k + 0.01 * seed} for k in range(3)]}
+                "iterations": [{"iteration": k, "success": 0.5 + 0.1 * k + 0.01 * seed,
+                                **({"label_error": {f"W_{j}": 0.1 * j + 0.01 * seed + 0.1 * (k - j)
+                                                    for j in range(1, k + 1)}} if k else {})} for k in range(3)]}
         if seed != SEEDS[-1]:  # the last seed's record predates the labeler's evaluation
             data["labeler_eval"] = {"success": 0.9, "episodes": 50}
         write(tmp_path / f"seed={seed}", data)
@@ -223,6 +225,11 @@ def test_fig4_from_iterations(tmp_path):
     assert f"| mope | {', '.join(map(str, SEEDS))} | " + " | ".join(st.text(1) for st in per_it) + " |" in text
     assert f"| the labeler itself, same episodes | {len(SEEDS) - 1} runs | " + " | ".join(["90.0 ± 0.0"] * 3) in text
     assert "| the paper's mope | | — | — | 84 |" in text
+    # Forgetting across iterations: π_k on W_j, the mean over seeds (row π_2: W_1's 0.2 + mean seed term, W_2's 0.2 + …).
+    m = np.mean([0.01 * s for s in SEEDS])
+    assert "| policy | on W_1 | on W_2 | seeds |" in text
+    assert f"| π_1 | {0.1 + m:.3f} | — | {len(SEEDS)} |" in text
+    assert f"| π_2 | {0.2 + m:.3f} | {0.2 + m:.3f} | {len(SEEDS)} |" in text
 
 
 

@@ -17,7 +17,8 @@ Finds every ``results.json`` under ``folder`` (any depth: a sweep folder, an exp
 - ``fig4_<experiment>_<backend>.png``: success per case-generalization iteration, for runs whose
   results hold an ``iterations`` list (``[{"iteration": k, "success": float, ...}]``), with the labeler's
   own success (``labeler_eval``) and, on MetaDrive, the paper's MoPE (:data:`~mope.report.tables.PAPER_FIG4`);
-  ``report.md`` lists the same numbers (:func:`~mope.report.tables.iterations_markdown`);
+  ``report.md`` lists the same numbers (:func:`~mope.report.tables.iterations_markdown`) and π_k's error on each
+  aggregated dataset W_j (:func:`~mope.report.tables.label_error_markdown`, forgetting across iterations);
 - ``imitation_ceiling.md``: for ``+experiment=imitation_ceiling`` runs, each shipped expert's
   held-out success beside one-task and joint behaviour cloning
   (:func:`~mope.report.ceiling.ceiling_markdown`);
@@ -56,7 +57,8 @@ from mope.report.runs import METHOD_ORDER, Collection, Run, find_runs, group_by_
 from mope.report.stats import (CL_COLUMNS, DASH, EpisodePairs, Row, Stat, final_success, iteration_stats,
                                labeler_stat, mean_matrix, paired_difference, paired_episodes, run_metrics, table_rows)
 from mope.report.tables import (PAPER_FIG4, PAPER_SCENARIOS, PAPER_TABLE1, episode_pairs, episode_pairs_markdown,
-                                forgetting_markdown, is_mope_label, iterations_markdown, paired_csv_rows, paired_markdown,
+                                forgetting_markdown, is_mope_label, iterations_markdown, label_error_markdown,
+                                paired_csv_rows, paired_markdown,
                                 paper_value, setting_title, slug, table_csv_rows, table_markdown)
 
 __all__ = [
@@ -64,7 +66,7 @@ __all__ = [
     "Report", "Reproduction", "Row", "Run", "compare", "Stat", "ceiling_markdown", "expert_eval", "final_success", "find_runs",
     "EpisodePairs", "episode_pairs", "episode_pairs_markdown", "forgetting_markdown", "gate_phases", "is_mope_label", "paired_csv_rows",
     "paired_difference", "paired_episodes", "paired_markdown", "gate_records", "group_by_setting", "iteration_stats", "iterations_markdown",
-    "labeler_stat", "main",
+    "label_error_markdown", "labeler_stat", "main",
     "make_report", "mean_matrix", "method_rank", "own_expert_share", "paper_value", "plot_final_success",
     "plot_gates", "plot_iterations", "plot_mope_vs_pen", "plot_success_matrices", "routing_accuracy",
     "routing_markdown", "run_metrics", "scenarios_of", "setting_title", "slug", "table_csv_rows", "table_markdown",

@@ -22,8 +22,8 @@ from mope.report.reproduce import Reproduction, compare, reproductions_csv_rows,
 from mope.report.runs import Collection, Run, as_folders, find_runs, group_by_setting, method_rank, scenarios_of
 from mope.report.stats import Row, iteration_stats, table_rows
 from mope.report.tables import (PAPER_FIG4, PAPER_SCENARIOS, csv_text, episode_pairs, episode_pairs_markdown,
-                                forgetting_markdown, is_mope_label, iterations_markdown, paired_csv_rows,
-                                paired_markdown, setting_title, slug, table_csv_rows, table_markdown)
+                                forgetting_markdown, is_mope_label, iterations_markdown, label_error_markdown,
+                                paired_csv_rows, paired_markdown, setting_title, slug, table_csv_rows, table_markdown)
 from mope.results import RESULTS_FILE
 
 
@@ -220,6 +220,9 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
         md += [f"## Fig. 4: case generalization ({experiment} · {backend})", "", f"![Fig. 4]({fname})", "",
                "Urban success (%) per iteration (iteration 0: the stream alone):", "",
                iterations_markdown(runs, confidence, paper)]
+        errors = label_error_markdown(runs)
+        if errors:
+            md += ["### Forgetting across iterations", "", errors]
     if not by_exp:
         notes.append("Fig. 4 skipped: no run has an `iterations` list (case-generalization runs)")
     rendered = 0

@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 from scipy import stats
 
-from mope.report.runs import Run
+from mope.report.runs import Run, method_rank
 from mope.report.stats import (CL_COLUMNS, DASH, EpisodePairs, Row, Stat, iteration_stats, labeler_stat,
                                paired_difference, paired_episodes,
                                seeds_needed)
@@ -73,6 +73,34 @@ def iterations_markdown(runs: Sequence[Run], confidence: float = 0.95,
         lines.append(f"| the paper's {m} | | " + " | ".join(DASH if its.get(k) is None else f"{its[k]:.0f}" for k in ks) + " |")
     return "\n".join(lines) + (f"\n\n± is the half-width of the {confidence:.0%} t interval over seeds; (n=1): one seed."
                                " Every iteration plays the same held-out episodes.\n")
+
+
+def label_error_markdown(runs: Sequence[Run]) -> str:
+    """Forgetting across iterations: per method, π_k's error on each aggregated dataset W_j (the iteration rows'
+    ``label_error``: mean ‖action − label‖² over W_j's rows), averaged over the seeds that recorded it. The diagonal is
+    the fit of the data just learnt, the cells left of it what is left of the earlier iterations' data."""
+    cells: dict[str, dict[tuple[int, int], list[float]]] = {}
+    for run in runs:
+        for it in run.data.get("iterations") or []:
+            for key, v in ((it.get("label_error") or {}) if isinstance(it, dict) else {}).items():
+                if isinstance(v, (int, float)) and str(key).startswith("W_"):
+                    cells.setdefault(run.method, {}).setdefault((int(it["iteration"]), int(key[2:])), []).append(float(v))
+    if not cells:
+        return ""
+    lines = []
+    for m in sorted(cells, key=method_rank):
+        ks = sorted({k for k, _ in cells[m]})
+        js = sorted({j for _, j in cells[m]})
+        lines += [f"**{m}**", "", "| policy | " + " | ".join(f"on W_{j}" for j in js) + " | seeds |",
+                  "|---|" + "---:|" * len(js) + "---:|"]
+        for k in ks:
+            vals = [cells[m].get((k, j)) for j in js]
+            n = max(len(v) for v in vals if v)
+            lines.append(f"| π_{k} | " + " | ".join(DASH if not v else f"{np.mean(v):.3f}" for v in vals) + f" | {n} |")
+        lines.append("")
+    return ("π_k's error on each aggregated dataset W_j: the mean over W_j's rows of ‖π_k's action − the label‖², "
+            "averaged over seeds. The diagonal is the fit of the data just learnt; left of it, what is left of the "
+            "earlier iterations' data.\n\n" + "\n".join(lines))
 
 
 def table_markdown(rows: Sequence[Row], scenarios: Sequence[str], confidence: float = 0.95,
