@@ -574,12 +574,10 @@ def evaluate_labeler(run: CaseRun, runner: EpisodeRunner) -> dict[str, Any] | No
     against the driver its data came from.
 
     Measured once per run folder: ``labeler_eval.json`` holds the summary and the per-episode outcomes, and a
-    rerun reads it back (the folder's identity pins the labeler and the episodes). ``None`` with
-    ``case_generalization.eval_labeler=false``.
+    rerun reads it back (the folder's identity pins the labeler and the episodes), also with
+    ``case_generalization.eval_labeler=false``, which only skips measuring it (``None`` where it was never measured).
     """
     cfg, spec = run.cfg, run.spec
-    if not cfg.case_generalization.get("eval_labeler", True):
-        return None
     path = run.out / LABELER_EVAL_FILE
     if path.is_file():
         try:
@@ -587,6 +585,8 @@ def evaluate_labeler(run: CaseRun, runner: EpisodeRunner) -> dict[str, Any] | No
         except (ValueError, KeyError, TypeError) as exc:
             raise CheckpointError(f"{path} is not a labeler evaluation ({exc!r}); delete it: rerunning measures it "
                                   "again") from exc
+    if not cfg.case_generalization.get("eval_labeler", True):
+        return None
     n = int(cfg.case_generalization.eval_episodes)
     with measured("labeler_eval") as cost, seeded(cfg.seed, "eval", "labeler"):
         results = runner.run(run.labeler, eval_jobs([spec], n), split="eval", progress=cfg.continual.progress,

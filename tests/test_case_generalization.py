@@ -600,6 +600,7 @@ def test_a_finished_run_without_the_labelers_evaluation_gains_it_on_rerun_and_ke
     stored["summary"]["success"] = 0.123  # a marker: the next rerun must take the file's figure, not play again
     (tmp_path / "run" / "labeler_eval.json").write_text(json.dumps(stored))
     assert run_case_generalization(on, tmp_path / "hydra")["labeler_eval"]["success"] == 0.123
+    assert run_case_generalization(off, tmp_path / "hydra")["labeler_eval"]["success"] == 0.123  # kept, not measured
     (tmp_path / "run" / "labeler_eval.json").write_text("{not json")
     with pytest.raises(CheckpointError, match="labeler_eval.json.*delete it"):
         run_case_generalization(on, tmp_path / "hydra")
