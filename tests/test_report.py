@@ -223,7 +223,7 @@ def test_fig4_from_iterations(tmp_path):
     text = (tmp_path / "report" / "report.md").read_text()
     per_it = [Stat.of([100 * (0.5 + 0.1 * k + 0.01 * s) for s in SEEDS]) for k in range(3)]
     assert f"| mope | {', '.join(map(str, SEEDS))} | " + " | ".join(st.text(1) for st in per_it) + " |" in text
-    assert f"| the labeler itself, same episodes | {len(SEEDS) - 1} runs | " + " | ".join(["90.0 ± 0.0"] * 3) in text
+    assert f"| the labeler itself, same episodes | {len(SEEDS) - 1} runs | " + " | ".join(["90.0"] * 3) in text
     assert "| the paper's mope | | — | — | 84 |" in text
     # Forgetting across iterations: π_k on W_j, the mean over seeds (row π_2: W_1's 0.2 + mean seed term, W_2's 0.2 + …).
     m = np.mean([0.01 * s for s in SEEDS])

@@ -68,7 +68,9 @@ def iterations_markdown(runs: Sequence[Run], confidence: float = 0.95,
                      + " | ".join(its[k].text(1) if k in its else DASH for k in ks) + " |")
     lab = labeler_stat(runs, confidence)
     if lab.n:
-        lines.append(f"| the labeler itself, same episodes | {lab.n} runs | " + " | ".join([lab.text(1)] * len(ks)) + " |")
+        cell = f"{lab.mean:.1f}" if lab.n == 1 or lab.half == 0 else lab.text(1)  # one driver, one figure per folder
+        lines.append(f"| the labeler itself, same episodes | {lab.n} run{'s' if lab.n > 1 else ''} | "
+                     + " | ".join([cell] * len(ks)) + " |")
     for m, its in (paper or {}).items():
         lines.append(f"| the paper's {m} | | " + " | ".join(DASH if its.get(k) is None else f"{its[k]:.0f}" for k in ks) + " |")
     return "\n".join(lines) + (f"\n\n± is the half-width of the {confidence:.0%} t interval over seeds; (n=1): one seed."
