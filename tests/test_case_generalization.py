@@ -618,23 +618,23 @@ def test_earlier_iterations_all_learns_every_earlier_w_in_full_and_resumes_to_th
                                                                              real(cfg, t, data, *a, **kw))[1])
     base = ["case_generalization.iterations=2", "env=highway", "method=er", "policy=mlp",
             "case_generalization.eval_labeler=false"]
-    res = run_case_generalization(tiny(tmp_path / "all", random_experts, "scripted", *base,
+    res = run_case_generalization(tiny(tmp_path, random_experts, "scripted", *base, f"continual.out_dir={tmp_path / 'all'}",
                                        "case_generalization.earlier_iterations=all"), tmp_path / "hydra")
-    w1, w2 = (load_aggregated(tmp_path / "all" / "run" / "datasets" / f"W_{k}.pt") for k in (1, 2))
+    w1, w2 = (load_aggregated(tmp_path / "all" / "datasets" / f"W_{k}.pt") for k in (1, 2))
     assert [t for t, _ in learnt] == [1, 2]
     assert torch.equal(learnt[0][1]["observation"], w1["observation"])
     assert torch.equal(learnt[1][1]["observation"], torch.cat([w1["observation"], w2["observation"]]))
     assert torch.equal(learnt[1][1]["action"], torch.cat([w1["action"], w2["action"]]))
     assert res["iterations"][2]["training_rows"] == len(w1) + len(w2)
-    (tmp_path / "all" / "run" / "checkpoints" / "iter_2.pt").unlink()
-    resumed = run_case_generalization(tiny(tmp_path / "all", random_experts, "scripted", *base,
+    (tmp_path / "all" / "checkpoints" / "iter_2.pt").unlink()
+    resumed = run_case_generalization(tiny(tmp_path, random_experts, "scripted", *base, f"continual.out_dir={tmp_path / 'all'}",
                                            "case_generalization.earlier_iterations=all"), tmp_path / "hydra")
     assert "resuming" in capsys.readouterr().out
     assert untimed(resumed["iterations"]) == untimed(res["iterations"])
     assert torch.equal(learnt[-1][1]["observation"], learnt[1][1]["observation"])
     learnt.clear()
-    default = run_case_generalization(tiny(tmp_path / "one", random_experts, "scripted", *base), tmp_path / "hydra")
-    w2_default = load_aggregated(tmp_path / "one" / "run" / "datasets" / "W_2.pt")
+    default = run_case_generalization(tiny(tmp_path, random_experts, "scripted", *base), tmp_path / "hydra")
+    w2_default = load_aggregated(tmp_path / "run" / "datasets" / "W_2.pt")
     assert torch.equal(learnt[1][1]["observation"], w2_default["observation"])
     assert default["iterations"][2]["training_rows"] == len(w2_default)
 
