@@ -41,7 +41,7 @@ def untimed(results: dict) -> dict:
     for s in out.get("task_stats", []):
         for key in [k for k in s if k.endswith("seconds") or k == "samples_per_s"]:
             s.pop(key)
-    for it in out.get("iterations", []):
+    for it in [*out.get("iterations", []), out.get("labeler_eval") or {}]:
         for s in (it, it.get("train_stats") or {}):
             for key in [k for k in s if k.endswith("seconds") or k == "samples_per_s"]:
                 s.pop(key)
