@@ -39,8 +39,10 @@ Files in the run folder (``continual.out_dir``, ``experiment_name: case_generali
 is ``urban``, ``initial`` is iteration 0; plus the ``iterations`` list of Fig. 4),
 ``checkpoints/iter_<k>.pt`` (π_k, the method's state and the reservoir; a rerun resumes at the
 first missing one), ``datasets/W_<k>.pt`` (each aggregated dataset, with the ``seed`` and ``source`` of every
-row: 0 = a state π visited, 1 = a state the labeler visited, and its ``segment``), ``episodes_iter_<k>.json`` and, for
-Fig. 7, ``fig7/`` with top-down renders of iteration-0 failure cases under π_0 and π_N.
+row: 0 = a state π visited, 1 = a state the labeler visited, and its ``segment``), ``episodes_iter_<k>.json``,
+``labeler_eval.json`` (the labeler itself on the same held-out episodes, :func:`evaluate_labeler`) and, for
+Fig. 7, ``fig7/`` with top-down renders of iteration-0 failure cases under π_0 and π_N. Each iteration row also holds
+``label_error``, π_k's error on every W_j learnt so far (:func:`label_errors`: forgetting across iterations).
 """
 
 from __future__ import annotations
@@ -321,8 +323,8 @@ def training_set(run: "CaseRun", k: int, w: TensorDict) -> TensorDict:
 def case_identity(cfg: DictConfig, spec: ScenarioSpec) -> dict[str, Any]:
     """What decides a case-generalization run's results: the stream, the case scenario, the learner
     (:func:`mope.results.learner_identity`), the stream's dataset keys, ``case_generalization`` (but ``renders``,
-    ``eval_labeler``, and ``gap_acceptance`` unless the labeler is ``scripted``, then its backend's entry only), the labeler's files (by
-    sha256; the scripted labeler's whole rule instead), the env and the seed. Fields added since some runs were
+    ``eval_labeler``, and ``gap_acceptance`` unless the labeler is ``scripted``, then its backend's entry only), the
+    labeler's files (by sha256; the scripted labeler's whole rule instead), the env and the seed. Fields added since some runs were
     written are compared as :data:`mope.results.LATER_IDENTITY_FIELDS` says."""
     cg = cfg.case_generalization
     skip = ("renders", "eval_labeler") if is_scripted(cfg) else ("renders", "eval_labeler", "gap_acceptance")
