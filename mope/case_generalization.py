@@ -593,7 +593,8 @@ def evaluate_labeler(run: CaseRun, runner: EpisodeRunner) -> dict[str, Any] | No
     with measured("labeler_eval") as cost, seeded(cfg.seed, "eval", "labeler"):
         results = runner.run(run.labeler, eval_jobs([spec], n), split="eval", progress=cfg.continual.progress,
                              desc=f"labeler eval {spec.name}", privileged_label=getattr(run.labeler, "privileged", None))
-    summary = {**{key: summarize(results)[spec.name][key] for key in OUTCOMES}, "episodes": len(results),
+    rates = summarize(results)[spec.name]
+    summary = {**{key: rates[key] for key in OUTCOMES}, "episodes": len(results),
                "env_steps": int(sum(r.length for r in results)), "wall_seconds": cost["labeler_eval_wall_seconds"],
                "cpu_seconds": cost["labeler_eval_cpu_seconds"]}
     atomic_write_text(path, json.dumps({"summary": summary, "episodes_detail": episode_details(results)}))
