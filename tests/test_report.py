@@ -233,6 +233,38 @@ def test_fig4_from_iterations(tmp_path):
 
 
 
+def test_variants_against_their_base_run_episode_by_episode(tmp_path):
+    """A labelled variant (label er_all, method er) is set against the unlabelled er run of its seed at each iteration,
+    paired by held-out episode seed: won / lost counts and the exact sign test. A variant without a base run of its
+    seed gets no row, and the copied records keep the episodes_iter files the table reads."""
+    def run(folder, label, seed, outcomes):
+        data = {"format": "mope-casegen-v1", "method": "er", "seed": seed, "backend": "metadrive",
+                "experiment": "case_generalization",
+                "iterations": [{"iteration": k, "success": float(np.mean(o))} for k, o in enumerate(outcomes)]}
+        if label:
+            data["label"] = label
+        write(folder, data)
+        for k, o in enumerate(outcomes):
+            (folder / f"episodes_iter_{k}.json").write_text(json.dumps(
+                [{"seed": 100 + i, "success": bool(x)} for i, x in enumerate(o)]))
+
+    n = 12
+    base = [[0] * n, [1] * 3 + [0] * (n - 3)]
+    variant = [[0] * n, [0] + [1] * 10 + [0]]  # iteration 1: lost episode 100, won episodes 103-110
+    run(tmp_path / "er" / "seed=0", None, 0, base)
+    run(tmp_path / "er_all" / "seed=0", "er_all", 0, variant)
+    run(tmp_path / "er_all" / "seed=1", "er_all", 1, variant)  # no er seed 1: no row
+    make_report(tmp_path)
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "### Variants against their base run, episode by episode" in text
+    assert f"| er_all | er | 0 | 0 | 0 | 0 | {n} | 0 | 0 | 1 |" in text
+    p = 2 * stats.binom.cdf(1, 9, 0.5)  # 8 won, 1 lost
+    assert f"| er_all | er | 0 | 1 | {100 * 10 / n:.0f} | {100 * 3 / n:.0f} | {n} | 8 | 1 | {p:.2g} |" in text
+    assert "| er_all | er | 1 |" not in text
+    records = tmp_path / "report" / "records"
+    assert len(list(records.rglob("episodes_iter_1.json"))) == 3
+
+
 def test_fig7_from_the_renders_in_a_run_folder(tmp_path):
     """A case-generalization run folder with fig7/ renders gets a Fig. 7 panel (π_0 and π_N side by side, the
     outcomes at the failure step in the titles); a run whose renders are missing gets none, and says so."""

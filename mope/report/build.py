@@ -23,14 +23,16 @@ from mope.report.runs import Collection, Run, as_folders, find_runs, group_by_se
 from mope.report.stats import Row, iteration_stats, table_rows
 from mope.report.tables import (PAPER_FIG4, PAPER_SCENARIOS, csv_text, episode_pairs, episode_pairs_markdown,
                                 forgetting_markdown, is_mope_label, iterations_markdown, label_error_markdown,
-                                paired_csv_rows, paired_markdown, setting_title, slug, table_csv_rows, table_markdown)
+                                paired_csv_rows, paired_markdown, setting_title, slug, table_csv_rows, table_markdown,
+                                variants_markdown)
 from mope.results import RESULTS_FILE
 
 
 #: The folder of a report's output that holds a copy of each run's ``results.json``.
 RECORDS_DIR = "records"
-#: The per-episode files of a run folder that go into its record's folder beside ``results.json``.
-EPISODES_GLOB = "episodes_task_*.json"
+#: The per-episode files of a run folder that go into its record's folder beside ``results.json``: a continual
+#: run's per task, a case-generalization run's per iteration.
+EPISODES_GLOBS = ("episodes_task_*.json", "episodes_iter_*.json")
 #: What the report says above its seeds × episodes table.
 EPISODE_PAIRS_TEXT = (
     "Both methods of a seed play the same held-out episodes, so their outcomes pair episode by episode. Seeds "
@@ -53,8 +55,8 @@ def record_path(run: Run) -> Path:
 def write_records(found: Collection, folder: Path) -> list[Path]:
     """Copies the record of every finished and every case-generalization run into ``folder``, with
     the run's per-episode files (``episodes_task_<t>.json``, which the same-episode forgetting table
-    and OWL's head table read); each through a temporary file and a rename. A record read from that
-    very place is left as it is."""
+    and OWL's head table read; ``episodes_iter_<k>.json``, which the variants table reads); each through a
+    temporary file and a rename. A record read from that very place is left as it is."""
     written = []
     for run in found.recorded:
         dest = folder / record_path(run)
@@ -62,7 +64,7 @@ def write_records(found: Collection, folder: Path) -> list[Path]:
         if dest.resolve() == src.resolve():
             continue
         dest.parent.mkdir(parents=True, exist_ok=True)
-        for episodes in sorted(src.parent.glob(EPISODES_GLOB)):
+        for episodes in sorted(p for pattern in EPISODES_GLOBS for p in src.parent.glob(pattern)):
             written.append(atomic_write_text(dest.parent / episodes.name, episodes.read_text()))
         written.append(atomic_write_text(dest, src.read_text()))
     return written
@@ -223,6 +225,9 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
         errors = label_error_markdown(runs)
         if errors:
             md += ["### Forgetting across iterations", "", errors]
+        variants = variants_markdown(runs)
+        if variants:
+            md += ["### Variants against their base run, episode by episode", "", variants]
     if not by_exp:
         notes.append("Fig. 4 skipped: no run has an `iterations` list (case-generalization runs)")
     rendered = 0

@@ -66,6 +66,21 @@ class Run:
         data = self.episode_records(task)
         return None if data is None else {s: episode_outcomes(rows) for s, rows in data.items()}
 
+    def iteration_episodes(self, k: int) -> dict[int, bool] | None:
+        """The success of each held-out episode seed that case-generalization iteration ``k``'s policy played, from
+        the run folder's ``episodes_iter_<k>.json`` (``None`` when the file is not there or unreadable)."""
+        path = Path(self.path).parent / f"episodes_iter_{k}.json"
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+        return episode_outcomes(data) if isinstance(data, list) else None
+
+    @property
+    def base_method(self) -> str:
+        """The method a labelled run ran (``method``; :attr:`method` is its ``label`` where it has one)."""
+        return str(self.data.get("method", "?"))
+
     @property
     def archived(self) -> dict | None:
         """Where an archived record came from (its ``archived`` key, e.g. a record transcribed from

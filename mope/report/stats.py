@@ -262,3 +262,46 @@ def paired_episodes(reference: Sequence[Run], other: Sequence[Run], scenarios: S
         seed_sd, needed = math.nan, None
     return EpisodePairs(seeds, int(min(sum(d.size for d in diffs[k].values()) for k in seeds)), mean,
                         float(low), float(high), episode_se, seed_sd, needed)
+
+
+def sign_test(won: int, lost: int) -> float:
+    """The two-sided exact sign test of ``won`` against ``lost`` paired outcomes (ties left out): the chance of a
+    split at least this uneven if either side wins each untied pair with chance 1/2; 1.0 with no untied pair."""
+    n = won + lost
+    if n == 0:
+        return 1.0
+    return float(min(1.0, 2 * stats.binom.cdf(min(won, lost), n, 0.5)))
+
+
+@dataclass
+class IterationPairs:
+    """One case-generalization iteration of a variant run against its base run, episode by episode."""
+
+    iteration: int
+    #: Held-out episode seeds both runs played at this iteration.
+    episodes: int
+    #: Success of each run over those episodes (fractions).
+    variant: float
+    base: float
+    #: Episodes the variant succeeded in and the base did not, and the reverse.
+    won: int
+    lost: int
+    p: float
+
+
+def paired_iterations(base: Run, variant: Run) -> list[IterationPairs]:
+    """``variant`` against ``base`` at every iteration both recorded, paired by held-out episode seed (from their
+    ``episodes_iter_<k>.json``); iterations where either file is missing or they share no episode are left out."""
+    ks = sorted({int(it["iteration"]) for r in (base, variant) for it in r.data.get("iterations") or []
+                 if isinstance(it, dict) and "iteration" in it})
+    rows = []
+    for k in ks:
+        a, b = variant.iteration_episodes(k), base.iteration_episodes(k)
+        common = sorted(set(a or ()) & set(b or ()))
+        if not common:
+            continue
+        won = sum(a[e] and not b[e] for e in common)
+        lost = sum(b[e] and not a[e] for e in common)
+        rows.append(IterationPairs(k, len(common), float(np.mean([a[e] for e in common])),
+                                   float(np.mean([b[e] for e in common])), won, lost, sign_test(won, lost)))
+    return rows

@@ -17,8 +17,7 @@ from scipy import stats
 
 from mope.report.runs import Run, method_rank
 from mope.report.stats import (CL_COLUMNS, DASH, EpisodePairs, Row, Stat, iteration_stats, labeler_stat,
-                               paired_difference, paired_episodes,
-                               seeds_needed)
+                               paired_difference, paired_episodes, paired_iterations, seeds_needed)
 
 #: The paper's Table 1 (final success, %, MetaDrive, stream intersection → circular → roundabout).
 PAPER_TABLE1: dict[str, dict[str, float]] = {
@@ -103,6 +102,27 @@ def label_error_markdown(runs: Sequence[Run]) -> str:
     return ("π_k's error on each aggregated dataset W_j: the mean over W_j's rows of ‖π_k's action − the label‖², "
             "averaged over seeds. The diagonal is the fit of the data just learnt; left of it, what is left of the "
             "earlier iterations' data.\n\n" + "\n".join(lines))
+
+
+def variants_markdown(runs: Sequence[Run]) -> str:
+    """Every labelled variant of a case-generalization run (a run whose ``label`` is not its ``method``, e.g.
+    ``label=er_all`` with ``method=er``) against the unlabelled run of its method and seed, iteration by iteration
+    and episode by episode: both play the same held-out seeds, so each episode's outcome pairs."""
+    base = {(r.method, str(r.seed)): r for r in runs if r.method == r.base_method}
+    lines = []
+    for v in sorted((r for r in runs if r.method != r.base_method), key=lambda r: (r.method, str(r.seed))):
+        b = base.get((v.base_method, str(v.seed)))
+        for row in paired_iterations(b, v) if b is not None else []:
+            lines.append(f"| {v.method} | {v.base_method} | {v.seed} | {row.iteration} | {100 * row.variant:.0f} | "
+                         f"{100 * row.base:.0f} | {row.episodes} | {row.won} | {row.lost} | {row.p:.2g} |")
+    if not lines:
+        return ""
+    return ("| variant | against | seed | iteration | variant (%) | against (%) | episodes | won | lost | "
+            "sign-test p |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|\n" + "\n".join(lines) + "\n\n"
+            "`won`: episodes the variant arrived in and its base run did not; `lost`: the reverse; ties are left out of "
+            "the two-sided exact sign test. The test treats the episodes as independent trials: under "
+            "`protocol=paper` they share one map, so a deterministic policy can play one trajectory in many of them, "
+            "and p is then too small. Read it within one seed; seeds are not pooled here.\n")
 
 
 def table_markdown(rows: Sequence[Row], scenarios: Sequence[str], confidence: float = 0.95,
