@@ -233,6 +233,22 @@ def test_fig4_from_iterations(tmp_path):
 
 
 
+def test_fig4_numbers_say_how_many_seeds_reached_each_iteration(tmp_path):
+    """A run still going (seed 2 at iteration 0 only) is listed among its method's seeds; the later cells average the
+    seeds that reached them and say so."""
+    from mope.report.runs import Run
+    from mope.report.tables import iterations_markdown
+
+    success = {0: [0.1, 0.2, 0.3], 1: [0.3, 0.5, 0.4], 2: [0.2]}
+    runs = [Run(tmp_path / f"seed={s}" / "results.json",
+                {"method": "er", "seed": s, "iterations": [{"iteration": k, "success": v} for k, v in enumerate(vals)]})
+            for s, vals in success.items()]
+    text = iterations_markdown(runs)
+    two = [Stat.of([100 * success[s][k] for s in (0, 1)]) for k in (1, 2)]
+    assert (f"| er | 0, 1, 2 | {Stat.of([10.0, 30.0, 20.0]).text(1)} | {two[0].text(1)} (n=2) | "
+            f"{two[1].text(1)} (n=2) |") in text
+
+
 def test_variants_against_their_base_run_episode_by_episode(tmp_path):
     """A labelled variant (label er_all, method er) is set against the unlabelled er run of its seed at each iteration,
     paired by held-out episode seed: won / lost counts and the exact sign test. A variant without a base run of its

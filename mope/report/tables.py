@@ -53,8 +53,8 @@ def paper_value(method: str, scenario: str) -> float | None:
 def iterations_markdown(runs: Sequence[Run], confidence: float = 0.95,
                         paper: dict[str, dict[int, float]] | None = None) -> str:
     """Fig. 4's numbers: per method and iteration the urban success (%) as mean ± the half-width of its interval over
-    seeds, with the seeds per method; the labeler's own success on the same episodes (``labeler_eval``) and
-    ``paper``'s figures as rows below."""
+    seeds, with the seeds per method (a cell over fewer of them, where a run is still going, says its ``n``); the
+    labeler's own success on the same episodes (``labeler_eval``) and ``paper``'s figures as rows below."""
     stats = iteration_stats(runs, confidence)
     ks = sorted({k for its in stats.values() for k in its})
     if not ks:
@@ -62,9 +62,12 @@ def iterations_markdown(runs: Sequence[Run], confidence: float = 0.95,
     seeds = {m: sorted({r.seed for r in runs if r.method == m}, key=str) for m in stats}
     lines = ["| method | seeds | " + " | ".join(f"iteration {k}" for k in ks) + " |",
              "|---|---|" + "---:|" * len(ks)]
+    def cell(st: Stat, of: int) -> str:  # a cell over fewer seeds than its row lists says how many
+        return st.text(1) + (f" (n={st.n})" if 1 < st.n < of else "")
+
     for m, its in stats.items():
         lines.append(f"| {m} | {', '.join(map(str, seeds[m]))} | "
-                     + " | ".join(its[k].text(1) if k in its else DASH for k in ks) + " |")
+                     + " | ".join(cell(its[k], len(seeds[m])) if k in its else DASH for k in ks) + " |")
     lab = labeler_stat(runs, confidence)
     if lab.n:
         cell = f"{lab.mean:.1f}" if lab.n == 1 or lab.half == 0 else lab.text(1)  # one driver, one figure per folder
