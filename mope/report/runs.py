@@ -53,11 +53,7 @@ class Run:
         """Per scenario, the records of the episodes evaluated after task ``task`` in play order
         (held-out seed, outcome flags, return; OWL's ``head``), from the run folder's
         ``episodes_task_<task>.json`` (``None`` when the file is not there or unreadable)."""
-        path = Path(self.path).parent / f"episodes_task_{task}.json"
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, ValueError):
-            return None
+        data = self._folder_json(f"episodes_task_{task}.json")
         return {s: rows for s, rows in data.items() if isinstance(rows, list)} if isinstance(data, dict) else None
 
     def episodes(self, task: int) -> dict[str, dict[int, bool]] | None:
@@ -69,12 +65,15 @@ class Run:
     def iteration_episodes(self, k: int) -> dict[int, bool] | None:
         """The success of each held-out episode seed that case-generalization iteration ``k``'s policy played, from
         the run folder's ``episodes_iter_<k>.json`` (``None`` when the file is not there or unreadable)."""
-        path = Path(self.path).parent / f"episodes_iter_{k}.json"
+        data = self._folder_json(f"episodes_iter_{k}.json")
+        return episode_outcomes(data) if isinstance(data, list) else None
+
+    def _folder_json(self, name: str) -> Any:
+        """A JSON file of the run folder, parsed (``None`` when it is not there or unreadable)."""
         try:
-            data = json.loads(path.read_text())
+            return json.loads((Path(self.path).parent / name).read_text())
         except (OSError, ValueError):
             return None
-        return episode_outcomes(data) if isinstance(data, list) else None
 
     @property
     def base_method(self) -> str:

@@ -267,10 +267,7 @@ def paired_episodes(reference: Sequence[Run], other: Sequence[Run], scenarios: S
 def sign_test(won: int, lost: int) -> float:
     """The two-sided exact sign test of ``won`` against ``lost`` paired outcomes (ties left out): the chance of a
     split at least this uneven if either side wins each untied pair with chance 1/2; 1.0 with no untied pair."""
-    n = won + lost
-    if n == 0:
-        return 1.0
-    return float(min(1.0, 2 * stats.binom.cdf(min(won, lost), n, 0.5)))
+    return float(stats.binomtest(won, won + lost).pvalue) if won + lost else 1.0
 
 
 @dataclass

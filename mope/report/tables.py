@@ -62,12 +62,11 @@ def iterations_markdown(runs: Sequence[Run], confidence: float = 0.95,
     seeds = {m: sorted({r.seed for r in runs if r.method == m}, key=str) for m in stats}
     lines = ["| method | seeds | " + " | ".join(f"iteration {k}" for k in ks) + " |",
              "|---|---|" + "---:|" * len(ks)]
-    def cell(st: Stat, of: int) -> str:  # a cell over fewer seeds than its row lists says how many
-        return st.text(1) + (f" (n={st.n})" if 1 < st.n < of else "")
-
     for m, its in stats.items():
+        of = len(seeds[m])  # a cell over fewer seeds than its row lists says how many
         lines.append(f"| {m} | {', '.join(map(str, seeds[m]))} | "
-                     + " | ".join(cell(its[k], len(seeds[m])) if k in its else DASH for k in ks) + " |")
+                     + " | ".join(DASH if k not in its else its[k].text(1) + (f" (n={its[k].n})" if 1 < its[k].n < of
+                                                                               else "") for k in ks) + " |")
     lab = labeler_stat(runs, confidence)
     if lab.n:
         cell = f"{lab.mean:.1f}" if lab.n == 1 or lab.half == 0 else lab.text(1)  # one driver, one figure per folder
