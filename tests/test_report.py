@@ -705,6 +705,38 @@ def test_episode_pairs_split_the_spread_into_episode_noise_and_seeds(tmp_path):
     assert paired_episodes(ref[3:], oth[3:], TASKS) is None
 
 
+def test_case_generalization_runs_pair_on_their_last_iterations_episodes(tmp_path):
+    """A case-generalization run's final policy is its last iteration's (iteration T plays after task T − 1):
+    MoPE and ER pair episode by episode on episodes_iter_3.json, not on an earlier iteration's file; a run
+    that has not reached iteration T has no final episodes."""
+    from mope.report import paired_episodes
+    from mope.report.runs import Run
+
+    def run(folder, method, seed, per_iteration):
+        data = {"format": "mope-casegen-v1", "method": method, "seed": seed, "backend": "metadrive",
+                "experiment": "case_generalization", "tasks": ["urban_1", "urban_2", "urban_3"],
+                "eval_scenarios": ["urban"],
+                "iterations": [{"iteration": k, "success": float(np.mean(o))} for k, o in enumerate(per_iteration)]}
+        write(folder, data)
+        for k, o in enumerate(per_iteration):
+            (folder / f"episodes_iter_{k}.json").write_text(json.dumps(
+                [{"seed": 100000 + i, "success": bool(x)} for i, x in enumerate(o)]))
+        return Run(folder / "results.json", data)
+
+    n = 20
+    zeros = [0] * n
+    ref, oth = [], []
+    for k, wins in enumerate((6, 2, 4)):  # MoPE wins the first `wins` episodes at iteration 3, ER none
+        ref.append(run(tmp_path / f"m{k}", "mope", k, [zeros, zeros, [1] * n, [1] * wins + [0] * (n - wins)]))
+        oth.append(run(tmp_path / f"e{k}", "er", k, [zeros, zeros, zeros, zeros]))
+    assert ref[0].final_episodes() == {"urban": {100000 + i: i < 6 for i in range(n)}}
+    p = paired_episodes(ref, oth, ["urban"], n_resamples=2_000)
+    assert p.seeds == [0, 1, 2] and p.episodes == n
+    assert p.mean == pytest.approx(100 * np.mean([6, 2, 4]) / n)  # iteration 2's 100 % would give 100
+    short = run(tmp_path / "m3", "mope", 3, [zeros, zeros, zeros])  # stopped after iteration 2
+    assert short.final_episodes() is None
+
+
 def test_the_report_writes_the_episode_pairs_and_paired_csv(tmp_path):
     root = tmp_path / "runs"
     rng = np.random.default_rng(0)

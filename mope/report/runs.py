@@ -68,6 +68,19 @@ class Run:
         data = self._folder_json(f"episodes_iter_{k}.json")
         return episode_outcomes(data) if isinstance(data, list) else None
 
+    def final_episodes(self) -> dict[str, dict[int, bool]] | None:
+        """Per scenario, the success of each episode seed the final policy played: the episodes evaluated after
+        the last task (``episodes_task_<T-1>.json``) or, for a case-generalization run, those of its last
+        iteration (``episodes_iter_<T>.json``: iteration ``k`` is the policy after task ``k − 1``, and its one
+        evaluation scenario is the final row's); ``None`` when neither file is there."""
+        data = self.episodes(len(self.tasks) - 1)
+        if data is None and self.data.get("iterations"):
+            scenarios = self.data.get("eval_scenarios") or []
+            last = self.iteration_episodes(len(self.tasks))
+            if last is not None and len(scenarios) == 1:
+                data = {str(scenarios[0]): last}
+        return data
+
     def _folder_json(self, name: str) -> Any:
         """A JSON file of the run folder, parsed (``None`` when it is not there or unreadable)."""
         try:

@@ -163,7 +163,7 @@ def paired_difference(reference: Sequence[Run], other: Sequence[Run], scenarios:
 @dataclass
 class EpisodePairs:
     """``reference − other`` on the very same held-out episodes, over the seeds where both runs kept
-    their final episodes (``episodes_task_<T-1>.json``); every number in points of final success.
+    their final episodes (:meth:`Run.final_episodes`); every number in points of final success.
 
     Attributes:
         seeds: the seeds used (both runs finished and recorded their final episodes).
@@ -201,10 +201,6 @@ def seeds_needed(mean: float, sd: float, confidence: float = 0.95, most: int = 1
                  if stats.t.ppf(0.5 + confidence / 2, df=n - 1) * sd / math.sqrt(n) < abs(mean)), None)
 
 
-def _final_episodes(run: Run) -> dict[str, dict[int, bool]] | None:
-    return run.episodes(len(run.tasks) - 1)
-
-
 def paired_episodes(reference: Sequence[Run], other: Sequence[Run], scenarios: Sequence[str],
                     confidence: float = 0.95, n_resamples: int = 10_000, rng_seed: int = 0) -> EpisodePairs | None:
     """The difference ``reference − other`` paired by seed *and* by episode, with a bootstrap over
@@ -219,7 +215,7 @@ def paired_episodes(reference: Sequence[Run], other: Sequence[Run], scenarios: S
     oth = {r.seed: r for r in other}
     diffs: dict = {}
     for k in sorted(set(ref) & set(oth), key=str):
-        a, b = _final_episodes(ref[k]), _final_episodes(oth[k])
+        a, b = ref[k].final_episodes(), oth[k].final_episodes()
         if not a or not b or any(s not in a or s not in b for s in scenarios):
             continue
         per = {}
