@@ -249,6 +249,37 @@ def test_fig4_numbers_say_how_many_seeds_reached_each_iteration(tmp_path):
             f"{two[1].text(1)} (n=2) |") in text
 
 
+def test_the_iteration_cost_table_adds_each_iterations_probe_label_train_and_evaluation(tmp_path):
+    """Case-generalization iterations carry improve_cpu_seconds and eval_cpu_seconds: iteration 0 costs its
+    evaluation, later ones both; a run that stopped early counts where it got to and not in the total, and a run
+    without the keys is left out."""
+    def run(folder, method, seed, improve, evaluation):
+        its = [{"iteration": 0, "success": 0.0, "eval_cpu_seconds": evaluation[0]}]
+        its += [{"iteration": k, "success": 0.0, "improve_cpu_seconds": i, "eval_cpu_seconds": e}
+                for k, (i, e) in enumerate(zip(improve, evaluation[1:]), start=1)]
+        write(folder, {"format": "mope-casegen-v1", "method": method, "seed": seed, "backend": "metadrive",
+                       "experiment": "case_generalization", "iterations": its})
+
+    for k in range(3):  # seed k: iteration j's improve costs 600·j·(k+1) s, each evaluation 60·(k+1) s
+        run(tmp_path / "mope" / f"seed={k}", "mope", k, [600.0 * j * (k + 1) for j in (1, 2, 3)], [60.0 * (k + 1)] * 4)
+    run(tmp_path / "mope" / "seed=3", "mope", 3, [600.0], [60.0, 60.0])  # stopped after iteration 1
+    write(tmp_path / "er" / "seed=0", {"format": "mope-casegen-v1", "method": "er", "seed": 0, "backend": "metadrive",
+                                       "experiment": "case_generalization",
+                                       "iterations": [{"iteration": 0, "success": 0.1}]})  # no cost keys
+    make_report(tmp_path)
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "### What an iteration costs" in text
+    it0 = t_interval([1.0 * (k + 1) for k in range(3)] + [1.0])
+    it3 = t_interval([30.0 * (k + 1) + 1.0 * (k + 1) for k in range(3)])
+    whole = [(600 * 6 + 4 * 60) * (k + 1) / 60 for k in range(3)]
+    total = t_interval(whole)
+    row = next(line for line in text.splitlines() if line.startswith("| mope | 4 |"))
+    assert row.split(" | ")[2] == f"{it0[0]:.1f} ± {it0[1]:.1f}"
+    assert f"{it3[0]:.1f} ± {it3[1]:.1f} (n=3)" in row and row.endswith(f"| {total[0]:.1f} ± {total[1]:.1f} |")
+    assert "| er |" not in text.split("### What an iteration costs")[1].split("##")[0]
+    assert f"3 seeds of each method with all iterations: {3 * np.mean(whole) / 60:.1f} core-hours" in text
+
+
 def test_variants_against_their_base_run_episode_by_episode(tmp_path):
     """A labelled variant (label er_all, method er) is set against the unlabelled er run of its seed at each iteration,
     paired by held-out episode seed: won / lost counts and the exact sign test. A variant without a base run of its

@@ -14,7 +14,7 @@ from typing import Sequence
 from mope.io import atomic_write_text
 from mope.plotting import write_png
 from mope.report.ceiling import ceiling_markdown
-from mope.report.cost import cost_csv_rows, cost_markdown, cost_records
+from mope.report.cost import cost_csv_rows, cost_markdown, cost_records, iteration_cost_markdown
 from mope.report.figures import (DPI, fig7_cases, plot_fig7, plot_final_success, plot_gates, plot_iterations,
                                  plot_mope_vs_pen, plot_success_matrices)
 from mope.report.gates import bandit_head_records, bandit_markdown, gate_records, routing_markdown
@@ -228,6 +228,9 @@ def make_report(folder: str | Path | Sequence[str | Path], out: str | Path | Non
         variants = variants_markdown(runs)
         if variants:
             md += ["### Variants against their base run, episode by episode", "", variants]
+        iteration_cost = iteration_cost_markdown(runs, confidence=confidence)
+        if iteration_cost:
+            md += ["### What an iteration costs", "", iteration_cost]
     if not by_exp:
         notes.append("Fig. 4 skipped: no run has an `iterations` list (case-generalization runs)")
     rendered = 0

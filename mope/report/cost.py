@@ -6,13 +6,17 @@ unlike the wall time), ``eval_env_steps`` and ``eval_episodes`` (:mod:`mope.cont
 turns them into one record per method and backend, and a sweep plan: ``jobs × core-minutes / cores``.
 Runs from before the keys existed, or evaluated in worker processes (whose CPU time the parent does
 not see), are counted as "without cost data" and left out of the means.
+
+A case-generalization run's iterations carry their own ``improve_cpu_seconds`` (probe the failure cases, label
+them, learn the new task) and ``eval_cpu_seconds`` (:mod:`mope.case_generalization`);
+:func:`iteration_cost_markdown` tabulates them per iteration, since they grow with MoPE's columns.
 """
 
 from __future__ import annotations
 
 from typing import Sequence
 
-from mope.report.runs import Run
+from mope.report.runs import Run, method_rank
 from mope.report.stats import DASH, Stat
 
 #: The per-task keys a run's cost is read from.
@@ -96,3 +100,54 @@ def cost_markdown(records: Sequence[dict], seeds: int = 5, cores: int = 2, confi
                  f"interval over jobs. {seeds} seeds of the {len(measured)} method(s) with cost data: {hours:.1f} core-hours, "
                  f"about {hours / cores:.1f} h of wall time on {cores} cores kept busy.\n")
     return text
+
+
+def iteration_costs(run: Run) -> list[float] | None:
+    """Core-minutes of each case-generalization iteration of ``run``: iteration 0 its evaluation alone (the stream's
+    training is the stream run's cost), iteration ``k ≥ 1`` its probe + label + train (``improve_cpu_seconds``) and
+    its evaluation. ``None`` when an iteration lacks a key, or for a run without iterations."""
+    its = sorted((it for it in run.data.get("iterations") or [] if isinstance(it, dict) and "iteration" in it),
+                 key=lambda it: int(it["iteration"]))
+    if not its or [int(it["iteration"]) for it in its] != list(range(len(its))):
+        return None
+    out = []
+    for it in its:
+        keys = ("eval_cpu_seconds",) if int(it["iteration"]) == 0 else ("improve_cpu_seconds", "eval_cpu_seconds")
+        if any(not isinstance(it.get(k), (int, float)) for k in keys):
+            return None
+        out.append(sum(float(it[k]) for k in keys) / 60)
+    return out
+
+
+def iteration_cost_markdown(runs: Sequence[Run], seeds: int = 3, cores: int = 2, confidence: float = 0.95) -> str:
+    """Per method, the core-minutes of each case-generalization iteration (mean ± interval over the runs that
+    reached it) and of a whole run's iterations (over the runs that finished them all, the most any run reached),
+    with what ``seeds`` seeds of every method would take on ``cores`` cores. Empty when no run has the keys."""
+    by_method: dict[str, list[list[float]]] = {}
+    for run in runs:
+        c = iteration_costs(run)
+        if c is not None:
+            by_method.setdefault(run.method, []).append(c)
+    if not by_method:
+        return ""
+    n_it = max(len(c) for cs in by_method.values() for c in cs)
+    lines = ["| method | runs | " + " | ".join(f"iteration {k}" for k in range(n_it)) + " | all iterations |",
+             "|---|---:|" + "---:|" * (n_it + 1)]
+    total_h = 0.0
+    for method, cs in sorted(by_method.items(), key=lambda kv: method_rank(kv[0])):
+        cells = []
+        for k in range(n_it):
+            vals = [c[k] for c in cs if len(c) > k]
+            stat = Stat.of(vals, confidence) if vals else None
+            cells.append(DASH if stat is None else stat.text(1) + (f" (n={len(vals)})" if len(vals) < len(cs) else ""))
+        whole = [sum(c) for c in cs if len(c) == n_it]
+        cells.append(Stat.of(whole, confidence).text(1) if whole else DASH)
+        if whole:
+            total_h += seeds * Stat.of(whole, confidence).mean / 60
+        lines.append(f"| {method} | {len(cs)} | " + " | ".join(cells) + " |")
+    return ("\n".join(lines) + "\n\nCPU time of the job's own process (`time.process_time`, one thread), core-minutes, mean "
+            f"± {confidence:.0%} interval over runs; (n=k): k runs reached that iteration. Iteration 0 is the stream "
+            "policy's evaluation (the stream's own training is the stream section's cost); iterations 1 on add the "
+            "probe of failure cases, their labels and the new task's training. "
+            f"{seeds} seeds of each method with all iterations: {total_h:.1f} core-hours, about {total_h / cores:.1f} h "
+            f"of wall time on {cores} cores kept busy, beside the streams.\n")
