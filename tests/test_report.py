@@ -277,7 +277,16 @@ def test_the_iteration_cost_table_adds_each_iterations_probe_label_train_and_eva
     assert row.split(" | ")[2] == f"{it0[0]:.1f} ± {it0[1]:.1f}"
     assert f"{it3[0]:.1f} ± {it3[1]:.1f} (n=3)" in row and row.endswith(f"| {total[0]:.1f} ± {total[1]:.1f} |")
     assert "| er |" not in text.split("### What an iteration costs")[1].split("##")[0]
-    assert f"3 seeds of each method with all iterations: {3 * np.mean(whole) / 60:.1f} core-hours" in text
+    assert f"3 seeds of each method with all iterations (variants left out): {3 * np.mean(whole) / 60:.1f} core-hours" in text
+    # a labelled variant of mope is listed but not counted in the sweep
+    for k in range(3):
+        run(tmp_path / "mope_all" / f"seed={k}", "mope", k, [6000.0] * 3, [60.0] * 4)
+        data = json.loads((tmp_path / "mope_all" / f"seed={k}" / "results.json").read_text())
+        write(tmp_path / "mope_all" / f"seed={k}", {**data, "label": "mope_all"})
+    make_report(tmp_path)
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "| mope_all | 3 |" in text
+    assert f"(variants left out): {3 * np.mean(whole) / 60:.1f} core-hours" in text
 
 
 def test_variants_against_their_base_run_episode_by_episode(tmp_path):

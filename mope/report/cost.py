@@ -122,8 +122,10 @@ def iteration_costs(run: Run) -> list[float] | None:
 def iteration_cost_markdown(runs: Sequence[Run], seeds: int = 3, cores: int = 2, confidence: float = 0.95) -> str:
     """Per method, the core-minutes of each case-generalization iteration (mean ± interval over the runs that
     reached it) and of a whole run's iterations (over the runs that finished them all, the most any run reached),
-    with what ``seeds`` seeds of every method would take on ``cores`` cores. Empty when no run has the keys."""
+    with what ``seeds`` seeds of every method would take on ``cores`` cores (labelled variants, whose ``label`` is
+    not their method, are listed but left out of that sum). Empty when no run has the keys."""
     by_method: dict[str, list[list[float]]] = {}
+    variants = {run.method for run in runs if run.method != run.base_method}
     for run in runs:
         c = iteration_costs(run)
         if c is not None:
@@ -142,12 +144,12 @@ def iteration_cost_markdown(runs: Sequence[Run], seeds: int = 3, cores: int = 2,
             cells.append(DASH if stat is None else stat.text(1) + (f" (n={len(vals)})" if len(vals) < len(cs) else ""))
         whole = [sum(c) for c in cs if len(c) == n_it]
         cells.append(Stat.of(whole, confidence).text(1) if whole else DASH)
-        if whole:
+        if whole and method not in variants:
             total_h += seeds * Stat.of(whole, confidence).mean / 60
         lines.append(f"| {method} | {len(cs)} | " + " | ".join(cells) + " |")
     return ("\n".join(lines) + "\n\nCPU time of the job's own process (`time.process_time`, one thread), core-minutes, mean "
             f"± {confidence:.0%} interval over runs; (n=k): k runs reached that iteration. Iteration 0 is the stream "
             "policy's evaluation (the stream's own training is the stream section's cost); iterations 1 on add the "
             "probe of failure cases, their labels and the new task's training. "
-            f"{seeds} seeds of each method with all iterations: {total_h:.1f} core-hours, about {total_h / cores:.1f} h "
+            f"{seeds} seeds of each method with all iterations (variants left out): {total_h:.1f} core-hours, about {total_h / cores:.1f} h "
             f"of wall time on {cores} cores kept busy, beside the streams.\n")
