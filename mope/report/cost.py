@@ -139,17 +139,16 @@ def iteration_cost_markdown(runs: Sequence[Run], seeds: int = 3, cores: int = 2,
     for method, cs in sorted(by_method.items(), key=lambda kv: method_rank(kv[0])):
         cells = []
         for k in range(n_it):
-            vals = [c[k] for c in cs if len(c) > k]
-            stat = Stat.of(vals, confidence) if vals else None
-            cells.append(DASH if stat is None else stat.text(1) + (f" (n={len(vals)})" if len(vals) < len(cs) else ""))
-        whole = [sum(c) for c in cs if len(c) == n_it]
-        cells.append(Stat.of(whole, confidence).text(1) if whole else DASH)
-        if whole and method not in variants:
-            total_h += seeds * Stat.of(whole, confidence).mean / 60
+            stat = Stat.of([c[k] for c in cs if len(c) > k], confidence)
+            cells.append(DASH if not stat.n else stat.text(1) + (f" (n={stat.n})" if stat.n < len(cs) else ""))
+        whole = Stat.of([sum(c) for c in cs if len(c) == n_it], confidence)
+        cells.append(whole.text(1) if whole.n else DASH)
+        if whole.n and method not in variants:
+            total_h += seeds * whole.mean / 60
         lines.append(f"| {method} | {len(cs)} | " + " | ".join(cells) + " |")
     return ("\n".join(lines) + "\n\nCPU time of the job's own process (`time.process_time`, one thread), core-minutes, mean "
             f"± {confidence:.0%} interval over runs; (n=k): k runs reached that iteration. Iteration 0 is the stream "
             "policy's evaluation (the stream's own training is the stream section's cost); iterations 1 on add the "
             "probe of failure cases, their labels and the new task's training. "
-            f"{seeds} seeds of each method with all iterations (variants left out): {total_h:.1f} core-hours, about {total_h / cores:.1f} h "
-            f"of wall time on {cores} cores kept busy, beside the streams.\n")
+            f"{seeds} seeds of each method with all iterations (variants left out): {total_h:.1f} core-hours, "
+            f"about {total_h / cores:.1f} h of wall time on {cores} cores kept busy, beside the streams.\n")
