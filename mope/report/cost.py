@@ -121,9 +121,10 @@ def iteration_costs(run: Run) -> list[float] | None:
 
 def iteration_cost_markdown(runs: Sequence[Run], seeds: int = 3, cores: int = 2, confidence: float = 0.95) -> str:
     """Per method, the core-minutes of each case-generalization iteration (mean ± interval over the runs that
-    reached it) and of a whole run's iterations (over the runs that finished them all, the most any run reached),
-    with what ``seeds`` seeds of every method would take on ``cores`` cores (labelled variants, whose ``label`` is
-    not their method, are listed but left out of that sum). Empty when no run has the keys."""
+    reached it; a cell over fewer runs than its row says how many, one run's cell by its own ``(n=1)``) and of a
+    whole run's iterations (over the runs that finished them all, the most any run reached), with what ``seeds``
+    seeds of every method would take on ``cores`` cores (labelled variants, whose ``label`` is not their method,
+    are listed but left out of that sum). Empty when no run has the keys."""
     by_method: dict[str, list[list[float]]] = {}
     variants = {run.method for run in runs if run.method != run.base_method}
     for run in runs:
@@ -140,7 +141,7 @@ def iteration_cost_markdown(runs: Sequence[Run], seeds: int = 3, cores: int = 2,
         cells = []
         for k in range(n_it):
             stat = Stat.of([c[k] for c in cs if len(c) > k], confidence)
-            cells.append(DASH if not stat.n else stat.text(1) + (f" (n={stat.n})" if stat.n < len(cs) else ""))
+            cells.append(DASH if not stat.n else stat.text(1) + (f" (n={stat.n})" if 1 < stat.n < len(cs) else ""))
         whole = Stat.of([sum(c) for c in cs if len(c) == n_it], confidence)
         cells.append(whole.text(1) if whole.n else DASH)
         if whole.n and method not in variants:
