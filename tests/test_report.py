@@ -178,6 +178,12 @@ def test_the_cost_table_sums_each_jobs_cpu_seconds_and_leaves_out_runs_without_t
     report_md = (tmp_path / "out" / "report.md").read_text()
     assert "### What a job costs" in report_md
     assert f"5 seeds of the 1 method(s) with cost data: {5 * mean / 60:.1f} core-hours" in report_md
+    # the labelled variant is listed in the table but left out of the sweep's sum
+    assert (again["er_eval_only"]["variant"], again["er"]["variant"]) == ("True", "False")
+    again_md = (tmp_path / "again" / "report.md").read_text()
+    assert "| er_eval_only | 1 |" in again_md
+    assert (f"5 seeds of the 1 method(s) with cost data (1 labelled variant(s) left out): {5 * mean / 60:.1f} "
+            "core-hours") in again_md
 
 
 def test_the_report_never_modifies_run_results_and_defaults_to_folder_report(sweep):

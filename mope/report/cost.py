@@ -49,12 +49,14 @@ def run_cost(run: Run) -> dict[str, float] | None:
 
 def cost_records(setting: tuple[str, str, str], runs_by_method: dict[str, list[Run]],
                  confidence: float = 0.95) -> list[dict]:
-    """One record per method of a setting: jobs with and without cost data, and the mean ± interval
-    of each :func:`run_cost` figure over the jobs that have it (finished runs only)."""
+    """One record per method of a setting: jobs with and without cost data, the mean ± interval of each
+    :func:`run_cost` figure over the jobs that have it (finished runs only), and ``variant``: whether the row is a
+    labelled variant of a method (its ``label`` is not its method), which a sweep's sum leaves out."""
     out = []
     for method, runs in runs_by_method.items():
         costs = [c for c in (run_cost(r) for r in runs) if c is not None]
         rec = {"experiment": setting[0], "backend": setting[1], "task_order": setting[2], "method": method,
+               "variant": any(r.method != r.base_method for r in runs),
                "jobs": len(costs), "jobs_without_cost": len(runs) - len(costs)}
         for key in ("train_core_min", "eval_core_min", "total_core_min", "eval_steps_per_cpu_s"):
             rec[key] = Stat.of([c[key] for c in costs], confidence)
@@ -63,8 +65,8 @@ def cost_records(setting: tuple[str, str, str], runs_by_method: dict[str, list[R
 
 
 def sweep_core_hours(records: Sequence[dict], seeds: int) -> float:
-    """Core-hours of ``seeds`` jobs of every method in ``records`` that has cost data."""
-    return sum(seeds * r["total_core_min"].mean for r in records if r["jobs"]) / 60
+    """Core-hours of ``seeds`` jobs of every method in ``records`` that has cost data, labelled variants left out."""
+    return sum(seeds * r["total_core_min"].mean for r in records if r["jobs"] and not r.get("variant")) / 60
 
 
 def cost_csv_rows(records: Sequence[dict]) -> list[dict]:
@@ -84,7 +86,8 @@ def cost_csv_rows(records: Sequence[dict]) -> list[dict]:
 
 def cost_markdown(records: Sequence[dict], seeds: int = 5, cores: int = 2, confidence: float = 0.95) -> str:
     """The cost table, and the wall time of a ``seeds``-seed sweep of its methods on ``cores`` cores
-    (every core busy, one job per core at a time: an estimate from the measured core-minutes)."""
+    (every core busy, one job per core at a time: an estimate from the measured core-minutes; labelled variants
+    are listed but left out of the sweep)."""
     lines = ["| method | jobs | training (core-min) | evaluation (core-min) | total (core-min) "
              "| evaluation env steps per CPU s |", "|---|---:|---:|---:|---:|---:|"]
     for r in records:
@@ -92,13 +95,15 @@ def cost_markdown(records: Sequence[dict], seeds: int = 5, cores: int = 2, confi
         cells = [r[k].text(1) if r["jobs"] else DASH
                  for k in ("train_core_min", "eval_core_min", "total_core_min", "eval_steps_per_cpu_s")]
         lines.append(f"| {r['method']} | {r['jobs']}{extra} | " + " | ".join(cells) + " |")
-    measured = [r for r in records if r["jobs"]]
+    measured = [r for r in records if r["jobs"] and not r.get("variant")]
     text = "\n".join(lines) + "\n"
     if measured:
         hours = sweep_core_hours(measured, seeds)
+        left_out = sum(1 for r in records if r["jobs"] and r.get("variant"))
+        variants = f" ({left_out} labelled variant(s) left out)" if left_out else ""
         text += (f"\nCPU time of the job's own process (`time.process_time`, one thread), mean ± {confidence:.0%} "
-                 f"interval over jobs. {seeds} seeds of the {len(measured)} method(s) with cost data: {hours:.1f} core-hours, "
-                 f"about {hours / cores:.1f} h of wall time on {cores} cores kept busy.\n")
+                 f"interval over jobs. {seeds} seeds of the {len(measured)} method(s) with cost data{variants}: "
+                 f"{hours:.1f} core-hours, about {hours / cores:.1f} h of wall time on {cores} cores kept busy.\n")
     return text
 
 
