@@ -292,6 +292,7 @@ def test_the_iteration_cost_table_adds_each_iterations_probe_label_train_and_eva
     make_report(tmp_path)
     text = (tmp_path / "report" / "report.md").read_text()
     assert "| mope_all | 3 |" in text
+    assert f"(variants left out): {3 * np.mean(whole) / 60:.1f} core-hours" in text
     # cells that only one of the row's runs reached say (n=1) once
     for k in (1, 2, 3):
         run(tmp_path / "mope" / f"seed={k}", "mope", k, [], [60.0])  # iteration 0 only
@@ -299,7 +300,6 @@ def test_the_iteration_cost_table_adds_each_iterations_probe_label_train_and_eva
     row = next(line for line in (tmp_path / "report" / "report.md").read_text().splitlines()
                if line.startswith("| mope | 4 |"))
     assert row.count("(n=1)") == 4 and "(n=1) (n=1)" not in row  # iterations 1-3 and the all-iterations cell
-    assert f"(variants left out): {3 * np.mean(whole) / 60:.1f} core-hours" in text
 
 
 def test_variants_against_their_base_run_episode_by_episode(tmp_path):

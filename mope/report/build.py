@@ -40,9 +40,9 @@ EPISODE_PAIRS_TEXT = (
     "run's last `episodes_iter_<k>.json`; records transcribed from a results page did not). The interval is a "
     "two-level percentile bootstrap: seeds with replacement, then each drawn seed's episodes with replacement, "
     "in pairs. With a handful of seeds it only sees the seed-to-seed spread that those seeds show, so it is "
-    "narrower than the Student-t interval above, which decides `resolved`. `episode noise`: the standard error of one seed's difference from its finite episodes; "
-    "`seed-to-seed SD beyond it`: what more episodes per seed cannot remove; `seeds needed`: the fewest seeds "
-    "for which a Student-t interval with this mean and spread would exclude 0 (a planning figure, not a result).")
+    "narrower than the Student-t interval above, which decides `resolved`. `episode noise`: the standard error "
+    "of one seed's difference from its finite episodes; `seed-to-seed SD beyond it`: what more episodes per seed "
+    "cannot remove; `seeds needed`: the fewest seeds for which a Student-t interval with this mean and spread would exclude 0 (a planning figure, not a result).")
 
 
 def record_path(run: Run) -> Path:

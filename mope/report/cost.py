@@ -56,7 +56,7 @@ def cost_records(setting: tuple[str, str, str], runs_by_method: dict[str, list[R
     for method, runs in runs_by_method.items():
         costs = [c for c in (run_cost(r) for r in runs) if c is not None]
         rec = {"experiment": setting[0], "backend": setting[1], "task_order": setting[2], "method": method,
-               "variant": any(r.method != r.base_method for r in runs),
+               "variant": any(r.is_variant for r in runs),
                "jobs": len(costs), "jobs_without_cost": len(runs) - len(costs)}
         for key in ("train_core_min", "eval_core_min", "total_core_min", "eval_steps_per_cpu_s"):
             rec[key] = Stat.of([c[key] for c in costs], confidence)
@@ -95,14 +95,15 @@ def cost_markdown(records: Sequence[dict], seeds: int = 5, cores: int = 2, confi
         cells = [r[k].text(1) if r["jobs"] else DASH
                  for k in ("train_core_min", "eval_core_min", "total_core_min", "eval_steps_per_cpu_s")]
         lines.append(f"| {r['method']} | {r['jobs']}{extra} | " + " | ".join(cells) + " |")
-    measured = [r for r in records if r["jobs"] and not r.get("variant")]
+    measured = [r for r in records if r["jobs"]]
+    counted = [r for r in measured if not r.get("variant")]
     text = "\n".join(lines) + "\n"
-    if measured:
-        hours = sweep_core_hours(measured, seeds)
-        left_out = sum(1 for r in records if r["jobs"] and r.get("variant"))
+    if counted:
+        hours = sweep_core_hours(counted, seeds)
+        left_out = len(measured) - len(counted)
         variants = f" ({left_out} labelled variant(s) left out)" if left_out else ""
         text += (f"\nCPU time of the job's own process (`time.process_time`, one thread), mean ± {confidence:.0%} "
-                 f"interval over jobs. {seeds} seeds of the {len(measured)} method(s) with cost data{variants}: "
+                 f"interval over jobs. {seeds} seeds of the {len(counted)} method(s) with cost data{variants}: "
                  f"{hours:.1f} core-hours, about {hours / cores:.1f} h of wall time on {cores} cores kept busy.\n")
     return text
 
@@ -131,7 +132,7 @@ def iteration_cost_markdown(runs: Sequence[Run], seeds: int = 3, cores: int = 2,
     seeds of every method would take on ``cores`` cores (labelled variants, whose ``label`` is not their method,
     are listed but left out of that sum). Empty when no run has the keys."""
     by_method: dict[str, list[list[float]]] = {}
-    variants = {run.method for run in runs if run.method != run.base_method}
+    variants = {run.method for run in runs if run.is_variant}
     for run in runs:
         c = iteration_costs(run)
         if c is not None:

@@ -94,6 +94,11 @@ class Run:
         return str(self.data.get("method", "?"))
 
     @property
+    def is_variant(self) -> bool:
+        """Whether the run is a labelled variant of its method (its ``label`` is not its method)."""
+        return self.method != self.base_method
+
+    @property
     def archived(self) -> dict | None:
         """Where an archived record came from (its ``archived`` key, e.g. a record transcribed from
         a results page after its run folder was lost); ``None`` for a run's own record."""

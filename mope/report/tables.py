@@ -110,9 +110,9 @@ def variants_markdown(runs: Sequence[Run]) -> str:
     """Every labelled variant of a case-generalization run (a run whose ``label`` is not its ``method``, e.g.
     ``label=er_all`` with ``method=er``) against the unlabelled run of its method and seed, iteration by iteration
     and episode by episode: both play the same held-out seeds, so each episode's outcome pairs."""
-    base = {(r.method, str(r.seed)): r for r in runs if r.method == r.base_method}
+    base = {(r.method, str(r.seed)): r for r in runs if not r.is_variant}
     lines = []
-    for v in sorted((r for r in runs if r.method != r.base_method), key=lambda r: (r.method, str(r.seed))):
+    for v in sorted((r for r in runs if r.is_variant), key=lambda r: (r.method, str(r.seed))):
         b = base.get((v.base_method, str(v.seed)))
         for row in paired_iterations(b, v) if b is not None else []:
             lines.append(f"| {v.method} | {v.base_method} | {v.seed} | {row.iteration} | {100 * row.variant:.0f} | "
